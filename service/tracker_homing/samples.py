@@ -1,0 +1,175 @@
+"""Raw-sample validation (SPEC 5): bytes in, a :class:`Sample` or a reject reason out.
+
+No pydantic on this path: it runs once per sample. A sample carries either an
+``orientation`` quaternion (norm within 1e-3 of 1, normalised here) or a
+``rotmat`` (a rotation within 1e-3, converted to a quaternion).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import orjson
+
+from .rotations import Quat, Vec3, matrix_to_quat
+
+MAX_PAYLOAD_BYTES = 65_536
+NORM_TOLERANCE = 1e-3
+
+# Reject reasons, counted by the service in `status`.
+TOO_LARGE = "too_large"
+NOT_JSON = "not_json"
+NON_FINITE = "non_finite"
+NOT_OBJECT = "not_object"
+BAD_POSITION = "bad_position"
+BAD_ORIENTATION = "bad_orientation"
+BAD_QUATERNION_NORM = "bad_quaternion_norm"
+NOT_ROTATION = "not_rotation"
+BAD_STAMP = "bad_stamp"
+BAD_SEQ = "bad_seq"
+REJECT_REASONS = (
+    TOO_LARGE,
+    NOT_JSON,
+    NON_FINITE,
+    NOT_OBJECT,
+    BAD_POSITION,
+    BAD_ORIENTATION,
+    BAD_QUATERNION_NORM,
+    NOT_ROTATION,
+    BAD_STAMP,
+    BAD_SEQ,
+)
+
+
+class Sample:
+    """An accepted raw pose: ``position`` p_b [m], ``orientation`` q_b,tr (unit, w x y z)."""
+
+    __slots__ = ("orientation", "position", "seq", "stamp")
+
+    def __init__(
+        self, position: Vec3, orientation: Quat, stamp: float | None = None, seq: int | None = None
+    ) -> None:
+        self.position = position
+        self.orientation = orientation
+        self.stamp = stamp
+        self.seq = seq
+
+
+class _Reject(Exception):
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+
+
+def _number(value: Any, reason: str) -> float:
+    kind = type(value)
+    if kind is float:
+        result: float = value
+    elif kind is int:
+        result = float(value)
+    else:
+        raise _Reject(reason)
+    if not math.isfinite(result):
+        raise _Reject(NON_FINITE)
+    return result
+
+
+def _vec3(obj: Any, reason: str) -> Vec3:
+    if type(obj) is not dict:
+        raise _Reject(reason)
+    try:
+        return (_number(obj["x"], reason), _number(obj["y"], reason), _number(obj["z"], reason))
+    except KeyError:
+        raise _Reject(reason) from None
+
+
+def _quaternion(obj: Any) -> Quat:
+    if type(obj) is not dict:
+        raise _Reject(BAD_ORIENTATION)
+    try:
+        w = _number(obj["w"], BAD_ORIENTATION)
+        x = _number(obj["x"], BAD_ORIENTATION)
+        y = _number(obj["y"], BAD_ORIENTATION)
+        z = _number(obj["z"], BAD_ORIENTATION)
+    except KeyError:
+        raise _Reject(BAD_ORIENTATION) from None
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if abs(norm - 1.0) > NORM_TOLERANCE:
+        raise _Reject(BAD_QUATERNION_NORM)
+    return (w / norm, x / norm, y / norm, z / norm)
+
+
+def _rotmat(obj: Any) -> Quat:
+    if type(obj) is not list or len(obj) != 3:
+        raise _Reject(BAD_ORIENTATION)
+    rows = []
+    for row in obj:
+        if type(row) is not list or len(row) != 3:
+            raise _Reject(BAD_ORIENTATION)
+        rows.append(tuple(_number(v, BAD_ORIENTATION) for v in row))
+    (a, b, c), (d, e, f), (g, h, i) = rows
+    # Columns must be orthonormal and det(R) = +1, each within the tolerance.
+    gram = (
+        a * a + d * d + g * g - 1.0,
+        b * b + e * e + h * h - 1.0,
+        c * c + f * f + i * i - 1.0,
+        a * b + d * e + g * h,
+        a * c + d * f + g * i,
+        b * c + e * f + h * i,
+        a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) - 1.0,
+    )
+    if max(abs(v) for v in gram) > NORM_TOLERANCE:
+        raise _Reject(NOT_ROTATION)
+    return matrix_to_quat(((a, b, c), (d, e, f), (g, h, i)))
+
+
+def _invalid_json_reason(payload: bytes) -> str:
+    """Why orjson refused ``payload``: ``non_finite`` when NaN, Infinity or a number that
+    overflows a double made it so (Python's json takes those), else ``not_json``."""
+    non_finite = False
+
+    def constant(_name: str) -> float:
+        nonlocal non_finite
+        non_finite = True
+        return 0.0
+
+    def number(text: str) -> float:
+        nonlocal non_finite
+        value = float(text)
+        non_finite = non_finite or not math.isfinite(value)
+        return value
+
+    try:
+        json.loads(payload, parse_constant=constant, parse_float=number, parse_int=number)
+    except (ValueError, RecursionError):
+        return NOT_JSON
+    return NON_FINITE if non_finite else NOT_JSON
+
+
+def parse_raw(payload: bytes, max_bytes: int = MAX_PAYLOAD_BYTES) -> Sample | str:
+    """A validated :class:`Sample`, or the reason (one of ``REJECT_REASONS``) it was dropped."""
+    if len(payload) > max_bytes:
+        return TOO_LARGE
+    try:
+        doc = orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        return _invalid_json_reason(payload)
+    if type(doc) is not dict:
+        return NOT_OBJECT
+    try:
+        position = _vec3(doc.get("position"), BAD_POSITION)
+        quat = doc.get("orientation")
+        matrix = doc.get("rotmat")
+        if (quat is None) == (matrix is None):
+            raise _Reject(BAD_ORIENTATION)
+        orientation = _quaternion(quat) if matrix is None else _rotmat(matrix)
+        stamp = doc.get("stamp")
+        if stamp is not None:
+            stamp = _number(stamp, BAD_STAMP)
+        seq = doc.get("seq")
+        if seq is not None and (type(seq) is not int or not 0 <= seq < 2**63):
+            raise _Reject(BAD_SEQ)
+    except _Reject as reject:
+        return reject.reason
+    return Sample(position, orientation, stamp, seq)
