@@ -130,12 +130,9 @@ def test_wait_until_returns_value_or_fails_clearly() -> None:
 
 
 def test_client_without_router_fails_to_open() -> None:
+    cfg = zenoh_config("client", connect=[tcp_endpoint(free_port())], connect_timeout_ms=0)
     with pytest.raises(zenoh.ZError):
-        zenoh.open(zenoh_config("client", connect=[tcp_endpoint(free_port())], **_fast_fail()))
-
-
-def _fast_fail() -> dict[str, Any]:
-    return {"connect_timeout_ms": 0}
+        zenoh.open(cfg)
 
 
 def test_router_process_reports_a_busy_port() -> None:
@@ -201,7 +198,7 @@ def test_peer_listening_and_client_connecting_directly_exchange_data(
         wait_until(lambda: _put_and_seen(other_peer, up, "direct/up"), 10.0, 0.05, what="p->p")
         wait_until(lambda: _put_and_seen(listener, down, "direct/down"), 10.0, 0.05, what="down")
         assert get_json_when_ready(client, "direct/q") == [(True, {"ok": True})]
-    queryable.undeclare()  # type: ignore[no-untyped-call]
+    queryable.undeclare()
 
 
 def test_queryable_replies_ok_err_and_deferred(
@@ -243,12 +240,12 @@ def test_queryable_replies_ok_err_and_deferred(
     query = held.pop()
     query.reply(query.key_expr, b'{"late": true}', encoding=zenoh.Encoding.APPLICATION_JSON)
     # Dropping finalises the query: the get ends now, not at its timeout.
-    query.drop()  # type: ignore[no-untyped-call]
+    query.drop()
     got = [r.ok for r in replies]
     assert len(got) == 1 and got[0] is not None
     assert json.loads(got[0].payload.to_bytes()) == {"late": True}
     assert str(got[0].encoding) == "application/json"
-    queryable.undeclare()  # type: ignore[no-untyped-call]
+    queryable.undeclare()
 
 
 def test_ring_channel_keeps_the_latest_and_liveliness_tokens(
@@ -279,7 +276,7 @@ def test_ring_channel_keeps_the_latest_and_liveliness_tokens(
             return [str(r.ok.key_expr) for r in replies if r.ok is not None]
 
         assert wait_until(tokens, 10.0, 0.05, what="liveliness get") == ["alive/t1"]
-        token.undeclare()  # type: ignore[no-untyped-call]
+        token.undeclare()
         alive.wait_for_match(lambda r: r.key == "alive/t1" and r.kind == "DELETE")
 
 

@@ -108,7 +108,7 @@ def open_session(
     try:
         yield session
     finally:
-        session.close()  # type: ignore[no-untyped-call]
+        session.close()
 
 
 class SessionFactory(Protocol):
@@ -410,7 +410,7 @@ class Collector:
     def close(self) -> None:
         """Undeclare the subscriber."""
         with contextlib.suppress(zenoh.ZError):
-            self._sub.undeclare()  # type: ignore[no-untyped-call]
+            self._sub.undeclare()
 
     def __enter__(self) -> Collector:
         return self

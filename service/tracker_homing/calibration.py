@@ -16,6 +16,7 @@ from .payloads import Matrix3, Quaternion, Vector3
 CALIBRATION_FORMAT: Final = "tracker-homing/calibration"
 CALIBRATION_VERSION: Final = 1
 
+
 class Window(BaseModel):
     """An averaged teach/zero window: mean pose and its spread."""
 
@@ -78,5 +79,7 @@ class Calibration(CalibrationState):
     format: Literal["tracker-homing/calibration"] = CALIBRATION_FORMAT
     version: Literal[1] = CALIBRATION_VERSION
     tracker: str
-    saved_at: datetime
+    saved_at: datetime | None = Field(
+        description="when the file was written; null for a state in memory never saved"
+    )
     parameters: HomingParams = Field(description="parameters in force when saved (for audit)")

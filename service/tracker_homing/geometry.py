@@ -48,7 +48,8 @@ def check_distance(p1: FloatArray, p: FloatArray, name: str, min_distance_m: flo
         raise FrameRejected(
             "too_close",
             f"{name} is {distance * 1000:.1f} mm from P1; it must be at least "
-            f"{min_distance_m * 1000:.1f} mm away. Move the tracker further and teach {name} again.",
+            f"{min_distance_m * 1000:.1f} mm away. Move the tracker further and teach {name} "
+            "again.",
         )
     return distance
 

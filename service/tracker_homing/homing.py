@@ -333,10 +333,21 @@ class TrackerHoming:
             details=self._flags(),
         )
 
+    def busy(self, command: str) -> CommandResult | None:
+        """The ``busy`` refusal of ``command`` while an averaging runs, else None."""
+        if self._averaging is None:
+            return None
+        return error(
+            command,
+            "busy",
+            f"{self._what(self._averaging)} is still averaging; wait for it or reset",
+        )
+
     def load(self, state: CalibrationState) -> CommandResult:
         """Replaces homing and zeroing with a stored state (the file's)."""
-        if self._averaging is not None:
-            return self._busy("load")
+        busy = self.busy("load")
+        if busy is not None:
+            return busy
         problem = check_state(state)
         if problem is not None:
             return error("load", "invalid_file", f"the calibration is inconsistent: {problem}")
@@ -377,8 +388,9 @@ class TrackerHoming:
         samples: int | None,
         timeout_s: float | None,
     ) -> CommandResult | None:
-        if self._averaging is not None:
-            return self._busy(command)
+        busy = self.busy(command)
+        if busy is not None:
+            return busy
         target = self.params.avg_samples if samples is None else samples
         if not 1 <= target <= MAX_WINDOW:
             return error(command, "bad_request", f"samples must be 1 … {MAX_WINDOW}, not {target}")
@@ -387,14 +399,6 @@ class TrackerHoming:
             return error(command, "bad_request", f"timeout must be > 0 s, not {timeout}")
         self._averaging = _Averaging(command, point, target, now + timeout)
         return None
-
-    def _busy(self, command: str) -> CommandResult:
-        assert self._averaging is not None
-        return error(
-            command,
-            "busy",
-            f"{self._what(self._averaging)} is still averaging; wait for it or reset",
-        )
 
     @staticmethod
     def _what(avg: _Averaging) -> str:

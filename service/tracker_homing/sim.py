@@ -201,7 +201,7 @@ class ZenohSink:
     def close(self) -> None:
         """Undeclare the publisher (a no-op once the session is closed)."""
         with contextlib.suppress(zenoh.ZError):
-            self._publisher.undeclare()  # type: ignore[no-untyped-call]
+            self._publisher.undeclare()
 
 
 class SimulatedTracker:
@@ -705,7 +705,7 @@ def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = 
             )
             stop.wait()  # a signal handler (main thread) or the caller sets it
         for queryable in queryables:
-            queryable.undeclare()  # type: ignore[no-untyped-call]
+            queryable.undeclare()
         log.info("sim: stopped after %d samples", sim.samples_sent)
     return 0
 

@@ -50,11 +50,22 @@ def service_config(
     return config
 
 
-def client_config(connect: list[str], timeout_s: float) -> zenoh.Config:
-    """A client-mode config for the CLI: fails to open after ``timeout_s`` without a peer."""
-    config: zenoh.Config = zenoh.Config()
+def client_config(
+    connect: list[str] | None,
+    timeout_s: float,
+    config_file: Path | None = None,
+    *,
+    wait: bool = False,
+) -> zenoh.Config:
+    """A client-mode config for the CLI (``config_file`` first, e.g. for credentials).
+
+    It fails to open after ``timeout_s`` without a router or peer, or waits for one
+    when ``wait`` is set (long-running commands such as ``watch``).
+    """
+    config: zenoh.Config = zenoh.Config() if config_file is None else _from_file(config_file)
     _insert(config, "mode", "client")
     _insert(config, "scouting/multicast/enabled", False)
-    _insert(config, "connect/endpoints", connect or [DEFAULT_ENDPOINT])
-    _insert(config, "connect/timeout_ms", max(1, int(timeout_s * 1000)))
+    if connect or config_file is None:
+        _insert(config, "connect/endpoints", connect or [DEFAULT_ENDPOINT])
+    _insert(config, "connect/timeout_ms", -1 if wait else max(1, int(timeout_s * 1000)))
     return config
