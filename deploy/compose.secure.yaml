@@ -13,10 +13,25 @@ services:
   service:
     volumes:
       - ./zenoh/secure/service.json5:/etc/tracker-homing/service.json5:ro
-    # The image's health check connects without credentials, which the secure router refuses.
-    # It is disabled here until the client commands take a Zenoh config file with credentials.
+      - ./zenoh/secure/viewer.json5:/etc/tracker-homing/viewer.json5:ro
+    # The secure router refuses the image's health check (no credentials): ask status as a viewer.
     healthcheck:
-      disable: true
+      test:
+        - CMD
+        - tracker-homing
+        - status
+        - --tracker
+        - vive1
+        - --zenoh-config
+        - /etc/tracker-homing/viewer.json5
+        - --connect
+        - tcp/router:7447
+        - --timeout
+        - "2"
+      interval: 30s
+      timeout: 10s
+      start_period: 20s
+      retries: 3
 
   sim:
     command:
