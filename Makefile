@@ -38,7 +38,7 @@ soak: $(STAMP)
 	$(BIN)/python bench/soak.py
 
 schemas: $(STAMP)
-	$(BIN)/python -m tracker_homing.schemas schemas
+	$(BIN)/python -m tracker_homing.schemas schemas service/tracker_homing/schemas
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache

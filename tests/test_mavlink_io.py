@@ -458,3 +458,29 @@ def test_localhost_reaches_an_ipv4_listener(autopilot: socket.socket) -> None:
     with MavlinkSender(f"udpout:localhost:{autopilot.getsockname()[1]}") as sender:
         assert sender.offer((1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0))
         assert receive(autopilot).x == 2.0  # ENU y -> NED x
+
+
+def test_rate_limit_runs_on_the_pose_stamps(autopilot: socket.socket) -> None:
+    """Stamped poses are decimated on their own clock, whatever the wall clock does."""
+    clock = FakeClock()  # never advances: a burst handled in no time at all
+    out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
+    q = (1.0, 0.0, 0.0, 0.0)
+    t0 = 1_765_700_000.0
+    with MavlinkSender(out, clock=clock, max_rate_hz=25.0) as sender:
+        sent = [i for i in range(101) if sender.offer((0.0, 0.0, 0.0), q, t0 + i * 0.01)]
+        assert sent == list(range(0, 101, 4))  # every 40 ms of stamp time: 26 over 1 s
+        usecs = [receive(autopilot).usec for _ in sent]
+        assert usecs == [round((t0 + i * 0.01) * 1e6) for i in sent]  # rounded, not truncated
+        # The sender's clock was reset (stamps restart lower): the grid restarts at once.
+        assert sender.offer((0.0, 0.0, 0.0), q, 5.0)
+        assert not sender.offer((0.0, 0.0, 0.0), q, 5.01)
+        assert sender.offer((0.0, 0.0, 0.0), q, 5.04)
+        assert [receive(autopilot).usec for _ in range(2)] == [5_000_000, 5_040_000]
+        assert sender.stats() == {
+            "sent": 28,
+            "dropped": 101 - 26 + 1,
+            "errors": 0,
+            "reset_counter": 0,
+            "max_rate_hz": 25.0,
+            "frame": "enu-to-ned",
+        }

@@ -182,49 +182,71 @@ def run_watch(args: argparse.Namespace) -> int:
 
 
 def run_bridge(args: argparse.Namespace) -> int:
-    """MAVLink VISION_POSITION_ESTIMATE in, raw samples out on ``{prefix}/{id}/raw``."""
+    """MAVLink VISION_POSITION_ESTIMATE in, raw samples out on ``{prefix}/{id}/raw``.
+
+    The UDP port is bound before the Zenoh session opens, so a bad endpoint or
+    mapping fails at once (exit 2). ``seq`` counts per tracker from 1; ``stamp``
+    is the message's usec / 1e6 (receive time when usec is 0).
+    """
     stop = _stop_on_signals()
-    session = _open(args, wait=True)
-    if session is None:
-        return EXIT_NO_REPLY
-    with session:
-        publishers: dict[str, zenoh.Publisher] = {}
-        seq = [0]
+    publishers: dict[str, zenoh.Publisher] = {}
+    seqs: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+    session_box: list[zenoh.Session] = []
 
-        def on_pose(tracker: str, position: Any, quat: Any, stamp: float) -> None:
-            pub = publishers.get(tracker)
-            if pub is None:
-                pub = publishers[tracker] = session.declare_publisher(
-                    TrackerKeys(args.prefix, tracker).raw, encoding=JSON
-                )
-            w, x, y, z = quat
-            seq[0] += 1
-            pub.put(
-                orjson.dumps(
-                    {
-                        "position": dict(zip("xyz", position, strict=True)),
-                        "orientation": {"x": x, "y": y, "z": z, "w": w},
-                        "stamp": stamp,
-                        "seq": seq[0],
-                    }
-                )
+    def on_pose(tracker: str, position: Any, quat: Any, stamp: float) -> None:
+        pub = publishers.get(tracker)
+        if pub is None:
+            pub = publishers[tracker] = session_box[0].declare_publisher(
+                TrackerKeys(args.prefix, tracker).raw, encoding=JSON
             )
+        w, x, y, z = quat
+        seq = seqs[tracker] = seqs.get(tracker, 0) + 1
+        pub.put(
+            orjson.dumps(
+                {
+                    "position": dict(zip("xyz", position, strict=True)),
+                    "orientation": {"x": x, "y": y, "z": z, "w": w},
+                    "stamp": stamp,
+                    "seq": seq,
+                }
+            )
+        )
 
-        rejected: dict[str, int] = {}
+    def on_reject(_tracker: str | None, reason: str) -> None:
+        rejected[reason] = rejected.get(reason, 0) + 1
 
-        def on_reject(_tracker: str | None, reason: str) -> None:
-            rejected[reason] = rejected.get(reason, 0) + 1
-
-        with MavlinkReceiver(
+    try:
+        if not is_tracker_id(args.tracker):
+            raise ValueError(f"invalid tracker id {args.tracker!r}")
+        receiver = MavlinkReceiver(
             args.mavlink_in,
             on_pose,
             on_reject,
             convention=args.convention,
             default_tracker=args.tracker,
             tracker_map=parse_tracker_map(args.mavlink_tracker),
-        ):
-            print(f"tracker-homing: bridging {args.mavlink_in} to Zenoh", file=sys.stderr)
-            stop.wait()
-        if rejected:
-            print(f"tracker-homing: dropped datagrams by reason: {rejected}", file=sys.stderr)
+        )
+    except ValueError as exc:
+        print(f"tracker-homing mavlink-bridge: {exc}", file=sys.stderr)
+        return 2
+    try:
+        session = _open(args, wait=True)
+        if session is None:
+            return EXIT_NO_REPLY
+        with session:
+            session_box.append(session)
+            host, port = receiver.address
+            with receiver:
+                print(
+                    f"tracker-homing: bridging {args.mavlink_in} (bound {host}:{port}, "
+                    f"{args.convention} convention) to {args.prefix}/*/raw",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                stop.wait()
+    finally:
+        receiver.stop()
+    if rejected:
+        print(f"tracker-homing: dropped datagrams by reason: {rejected}", file=sys.stderr)
     return EXIT_OK

@@ -59,7 +59,7 @@ def _service(folder: Path) -> Iterator[subprocess.Popen[str]]:
         assert proc.stderr is not None
         for line in proc.stderr:
             sys.stderr.write(f"  service | {line}")
-            if "serving " in line:
+            if " under " in line:  # "serving vive1 under tracker/"
                 ready.set()
         ready.set()
 

@@ -284,18 +284,20 @@ class TrackerHoming:
                 avg.quats.append(sample.orientation)
                 if len(avg.positions) >= avg.target:
                     finished = self._complete(avg)
-        pose = HomedPose(
-            seq=self._accepted if sample.seq is None else sample.seq,
-            stamp=now if sample.stamp is None else sample.stamp,
-            frame="homed" if self._state.homing is not None else "raw",
-            position=position,
-            orientation=quat,
-            rotmat=rotmat,
-            zyx_deg=matrix_to_zyx_deg(rotmat),
-            home_done=self._state.homing is not None,
-            zero_done=self._state.zero is not None,
-            teach_point_order=self.teach_point_order,
-            waiting_for_avg=self._averaging is not None,
+        state = self._state
+        home_done = state.homing is not None
+        pose = HomedPose(  # positional: this runs once per sample
+            self._accepted if sample.seq is None else sample.seq,  # seq
+            now if sample.stamp is None else sample.stamp,  # stamp
+            "homed" if home_done else "raw",  # frame
+            position,
+            quat,  # orientation
+            rotmat,
+            matrix_to_zyx_deg(rotmat),  # zyx_deg
+            home_done,
+            state.zero is not None,  # zero_done
+            self.teach_point_order,
+            self._averaging is not None,  # waiting_for_avg
         )
         return pose, finished
 

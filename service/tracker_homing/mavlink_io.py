@@ -111,6 +111,13 @@ def _resolve(host: str, port: int, passive: bool) -> tuple[int, tuple[str, int]]
     return family, (str(sockaddr[0]), int(sockaddr[1]))
 
 
+def open_udpout(endpoint: str) -> tuple[socket.socket, tuple[str, int]]:
+    """An unbound UDP socket and the resolved address of ``udpout:HOST:PORT``; ValueError."""
+    host, port = parse_endpoint(endpoint, "udpout")
+    family, addr = _resolve(host, port, passive=False)
+    return socket.socket(family, socket.SOCK_DGRAM), addr
+
+
 class MavlinkReceiver:
     """Receives ``VISION_POSITION_ESTIMATE`` on ``udpin:HOST:PORT`` in a background thread.
 
@@ -236,8 +243,18 @@ class MavlinkSender:
     second go out. Excess poses are dropped, never queued, so every message sent
     is the newest pose at the moment it goes. The slots lie on a fixed grid of
     period 1/max_rate_hz (so 250 Hz input gives 30 Hz, not 1/ceil(...)); after a
-    gap in the input the grid restarts at the next pose. ``clock`` (monotonic
-    seconds) is injectable for tests. ``reset_counter`` (0..255, wraps) is sent
+    gap in the input the grid restarts at the next pose.
+
+    The limiter runs on the poses' own clock: the ``stamp_s`` given to ``offer``
+    (the sensor's time), or ``clock()`` (monotonic seconds, injectable) for a
+    pose offered without a stamp; use one or the other. So the output is an
+    exact, reproducible decimation of the input: k messages sent span at least
+    (k - 1)/max_rate_hz of stamp time, whatever the scheduling. A stamp earlier
+    than the last one sent (the sender's clock was reset) restarts the grid. A
+    feed replayed faster than real time goes out faster than ``max_rate_hz``
+    of wall time, and a feed whose stamp never advances sends one message.
+
+    ``usec`` = round(stamp_s * 1e6). ``reset_counter`` (0..255, wraps) is sent
     in every message; call ``bump_reset_counter`` when homing or zeroing changes.
     Thread-safe.
     """
@@ -253,13 +270,12 @@ class MavlinkSender:
         compid: int = DEFAULT_COMPID,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        host, port = parse_endpoint(endpoint, "udpout")
+        parse_endpoint(endpoint, "udpout")
         if not (math.isfinite(max_rate_hz) and max_rate_hz > 0.0):
             raise ValueError(f"MAVLink output rate must be > 0 Hz, got {max_rate_hz!r}")
         if covariance is not None and len(covariance) != 21:
             raise ValueError(f"MAVLink covariance needs 21 entries, got {len(covariance)}")
         self.frame = check_out_frame(frame)
-        family, self._addr = _resolve(host, port, passive=False)
         self._period = 1.0 / max_rate_hz
         self._covariance = covariance
         self._sysid = sysid
@@ -267,12 +283,13 @@ class MavlinkSender:
         self._clock = clock
         self._lock = threading.Lock()
         self._next_due = -math.inf
+        self._last_sent = -math.inf
         self._seq = 0
         self._reset_counter = 0
         self.sent = 0
         self.dropped = 0
         self.errors = 0
-        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        self._sock, self._addr = open_udpout(endpoint)
 
     @property
     def reset_counter(self) -> int:
@@ -288,18 +305,24 @@ class MavlinkSender:
     def offer(self, position_m: Vec3, quat: Quat, stamp_s: float | None = None) -> bool:
         """Send p_c [m], q_c,tr (w, x, y, z) if the rate allows; True when sent.
 
-        ``stamp_s`` (seconds) becomes ``usec``; None or negative sends 0 (unknown).
-        A pose that cannot be encoded or sent is counted in ``errors``, never raised.
+        ``stamp_s`` (seconds) is the limiter's clock and becomes ``usec``
+        (rounded to the microsecond); None, non-finite or negative sends 0
+        (unknown) and the limiter uses ``clock()``. A pose that cannot be encoded
+        or sent is counted in ``errors``, never raised.
         """
+        stamped = stamp_s is not None and math.isfinite(stamp_s) and stamp_s > 0.0
         with self._lock:
-            now = self._clock()
+            now = stamp_s if stamped and stamp_s is not None else self._clock()
+            if now < self._last_sent:  # the clock went backwards: restart the grid
+                self._next_due = -math.inf
             if now < self._next_due:
                 self.dropped += 1
                 return False
             self._next_due += self._period
             if self._next_due <= now:
                 self._next_due = now + self._period
-            usec = int(stamp_s * 1e6) if stamp_s is not None and stamp_s > 0.0 else 0
+            self._last_sent = now
+            usec = round(stamp_s * 1e6) if stamped and stamp_s is not None else 0
             try:
                 frame = encode_vision_position_estimate(
                     position_m,
@@ -320,6 +343,18 @@ class MavlinkSender:
             self._seq = (self._seq + 1) & 0xFF
             self.sent += 1
             return True
+
+    def stats(self) -> dict[str, int | float | str]:
+        """Counters for ``status``: sent, dropped (rate), errors, reset_counter, rate, frame."""
+        with self._lock:
+            return {
+                "sent": self.sent,
+                "dropped": self.dropped,
+                "errors": self.errors,
+                "reset_counter": self._reset_counter,
+                "max_rate_hz": 1.0 / self._period,
+                "frame": self.frame,
+            }
 
     def close(self) -> None:
         """Close the socket."""

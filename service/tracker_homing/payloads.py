@@ -1,17 +1,81 @@
 """Pydantic models of the JSON payloads on the wire (SPEC 5).
 
-They are the contract and the source of the JSON Schemas in ``schemas/``. The
-hot path does not validate through them: raw samples are checked by
-:mod:`tracker_homing.samples` and poses are serialised directly.
+They are the contract and the source of the JSON Schemas in ``schemas/`` (see
+:mod:`tracker_homing.schemas`). The hot path does not validate through them: raw
+samples are checked by :mod:`tracker_homing.samples` and poses, status documents
+and replies are serialised directly; tests validate real payloads against these
+models and their schemas.
+
+Models of what the service *sends* (homed pose, status, replies) are closed
+(``extra="forbid"``, i.e. ``additionalProperties: false``) so that a field added to
+the service without its model is caught by the tests. The raw sample, which others
+send, is open: unknown fields are ignored.
+
+Command replies are discriminated unions: on ``command`` (teach, zero, reset, load)
+and, for ``teach``, on ``point`` (1 or 2: a point stored; 3: homing done, with the
+frame quality).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from datetime import datetime
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    WithJsonSchema,
+    model_validator,
+)
 
-Matrix3 = list[list[float]]
+from .keys import TRACKER_ID_PATTERN
+from .params import HomingParams
+
+_MATRIX3_SCHEMA: dict[str, Any] = {
+    "type": "array",
+    "minItems": 3,
+    "maxItems": 3,
+    "items": {"type": "array", "minItems": 3, "maxItems": 3, "items": {"type": "number"}},
+}
+Row3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+RotationMatrix = Annotated[list[Row3], Field(min_length=3, max_length=3)]
+"""A 3x3 matrix, row-major: ``[[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]]`` (validated)."""
+Matrix3 = Annotated[list[list[float]], WithJsonSchema(_MATRIX3_SCHEMA)]
+"""A 3x3 matrix, row-major, as in the calibration file: its schema says 3x3, while validation
+leaves the shape to the loader (which reports a wrong one in its own words)."""
+
+TrackerId = Annotated[
+    str,
+    Field(
+        pattern=f"^{TRACKER_ID_PATTERN}$",
+        description="tracker id: 1 to 64 of A-Z a-z 0-9 _ -",
+    ),
+]
+TeachPointOrder = Annotated[
+    int, Field(ge=0, le=3, description="0 none, 1 P1 stored, 2 P2 stored, 3 P3 stored (homed)")
+]
+ErrorCode = Literal[
+    "busy",
+    "too_close",
+    "collinear",
+    "moved",
+    "timeout",
+    "cancelled",
+    "shutting_down",
+    "no_file",
+    "invalid_file",
+    "save_failed",
+    "unknown_tracker",
+    "bad_request",
+    "internal",
+]
+"""Every error code a reply or ``status.last_error`` can carry."""
+
+_CLOSED = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class Vector3(BaseModel):
@@ -35,36 +99,353 @@ class Quaternion(BaseModel):
     w: float
 
 
+# --- raw sample (in) ----------------------------------------------------------------------
+
+
+def _raw_sample_schema(schema: dict[str, Any]) -> None:
+    """Exactly one of ``orientation``/``rotmat``; neither may be null (the model allows None
+    only to mean "absent")."""
+    properties = schema["properties"]
+    for name in ("orientation", "rotmat"):
+        prop = properties[name]
+        (value,) = [s for s in prop.pop("anyOf") if s.get("type") != "null"]
+        prop.pop("default", None)
+        prop.update(value)
+    schema["oneOf"] = [{"required": ["orientation"]}, {"required": ["rotmat"]}]
+
+
 class RawSample(BaseModel):
-    """A raw tracker pose in the base-station frame F_b."""
+    """A raw tracker pose in the base-station frame F_b.
 
-    model_config = ConfigDict(extra="allow")
+    Exactly one of ``orientation`` and ``rotmat`` gives R_b,tr. Every number is finite
+    (JSON has no NaN or Infinity; a sample carrying them is dropped). Unknown fields
+    are ignored.
+    """
 
-    position: Vector3 = Field(description="tracker origin in F_b [m]")
+    model_config = ConfigDict(
+        extra="allow", allow_inf_nan=False, json_schema_extra=_raw_sample_schema
+    )
+
+    position: Vector3 = Field(description="tracker origin p_b in F_b [m]")
     orientation: Quaternion | None = Field(
         None, description="R_b,tr as a unit quaternion (|q| within 1e-3 of 1)"
     )
-    rotmat: Matrix3 | None = Field(
-        None, min_length=3, max_length=3, description="R_b,tr as a 3x3 row-major matrix"
+    rotmat: RotationMatrix | None = Field(
+        None, description="R_b,tr as a 3x3 row-major matrix (a rotation within 1e-3)"
     )
-    stamp: float | None = Field(None, description="seconds (any epoch)")
-    seq: int | None = Field(None, description="sequence number")
+    stamp: float | None = Field(None, description="seconds (any epoch); receive time if absent")
+    seq: int | None = Field(None, ge=0, lt=2**63, description="sequence number")
+
+    @model_validator(mode="after")
+    def _one_finite_orientation(self) -> RawSample:
+        if (self.orientation is None) == (self.rotmat is None):
+            raise ValueError("give exactly one of orientation and rotmat")
+        numbers = [*self.position.model_dump().values()]
+        if self.orientation is not None:
+            numbers += self.orientation.model_dump().values()
+        for row in self.rotmat or []:
+            numbers += row
+        if not all(math.isfinite(v) for v in numbers):
+            raise ValueError("every number must be finite")
+        return self
+
+
+# --- homed pose (out) ---------------------------------------------------------------------
 
 
 class HomedPose(BaseModel):
     """One output pose per accepted raw sample, in F_c (``frame='homed'``) or F_b (``'raw'``)."""
 
-    tracker: str
-    seq: int
-    stamp: float
+    model_config = _CLOSED
+
+    tracker: TrackerId
+    seq: int = Field(ge=0, description="the raw sample's seq, or a counter where it had none")
+    stamp: float = Field(description="the raw sample's stamp [s], or its receive time")
     frame: Literal["raw", "homed"]
     position: Vector3 = Field(description="[m]")
     orientation: Quaternion = Field(description="unit, w >= 0")
-    rotmat: Matrix3
+    rotmat: RotationMatrix = Field(description="the orientation as a row-major rotation matrix")
     zyx_deg: list[float] = Field(
         min_length=3, max_length=3, description="[gamma, beta, alpha] deg, R = Rz Ry Rx"
     )
     home_done: bool
     zero_done: bool
-    teach_point_order: int = Field(ge=0, le=3)
+    teach_point_order: TeachPointOrder
     waiting_for_avg: bool
+
+
+# --- command replies ----------------------------------------------------------------------
+
+
+class FrameQuality(BaseModel):
+    """|P1P2|, |P1P3| [m] and the angle between P1→P2 and P1→P3 [deg]."""
+
+    model_config = _CLOSED
+
+    p1_p2_m: float = Field(ge=0.0)
+    p1_p3_m: float = Field(ge=0.0)
+    angle_deg: float = Field(ge=0.0, le=180.0)
+
+
+class _Ok(BaseModel):
+    model_config = _CLOSED
+
+    ok: Literal[True]
+    message: str = Field(description="what was done, a sentence for a person")
+
+
+class _Flags(BaseModel):
+    """The flags after the command."""
+
+    model_config = _CLOSED
+
+    home_done: bool
+    zero_done: bool
+    teach_point_order: TeachPointOrder
+
+
+class _Window(BaseModel):
+    """The averaged window: samples used and their spread."""
+
+    model_config = _CLOSED
+
+    samples: int = Field(ge=1, description="samples averaged")
+    spread_mm: float = Field(ge=0.0, description="RMS distance of the positions to their mean")
+    spread_deg: float = Field(ge=0.0, description="RMS angle of the orientations to their mean")
+
+
+class _TeachWindow(_Window):
+    position_b: Vector3 = Field(description="the averaged position in F_b [m]")
+    orientation_b: Quaternion = Field(description="the averaged orientation in F_b")
+
+
+class TeachPointResult(_Ok, _TeachWindow, _Flags):
+    """``teach`` stored P1 or P2; teach the next point."""
+
+    command: Literal["teach"]
+    point: Literal[1, 2]
+
+
+class TeachHomedResult(_Ok, _TeachWindow, _Flags):
+    """``teach`` stored P3: homing done (and saved), with the frame quality."""
+
+    command: Literal["teach"]
+    point: Literal[3]
+    quality: FrameQuality
+
+
+class ZeroResult(_Ok, _Window, _Flags):
+    """``zero`` done (and saved): the offset (p0, R0) taken on the homed or the raw pose."""
+
+    command: Literal["zero"]
+    p0: Vector3 = Field(description="position offset p0 [m]")
+    r0: Quaternion = Field(description="orientation offset R0")
+
+
+class ResetResult(_Ok, _Flags):
+    """``reset`` cleared homing and zeroing in memory (the file is unchanged)."""
+
+    command: Literal["reset"]
+
+
+class LoadResult(_Ok, _Flags):
+    """``load`` replaced homing and zeroing with the file's."""
+
+    command: Literal["load"]
+
+
+class CommandFailure(BaseModel):
+    """A command that failed (without the ``tracker`` field, as recorded in ``status``)."""
+
+    model_config = _CLOSED
+
+    ok: Literal[False]
+    command: str = Field(
+        description="the command (teach, zero, reset, load), or what was asked when the key "
+        "itself was refused (an unknown command's name, 'cmd/teach', 'status', ...)"
+    )
+    error: ErrorCode
+    message: str = Field(description="what went wrong, a sentence for a person")
+
+
+class _Replied(BaseModel):
+    tracker: TrackerId
+
+
+class TeachPointReply(TeachPointResult, _Replied):
+    """Ok reply: P1 or P2 stored."""
+
+
+class TeachHomedReply(TeachHomedResult, _Replied):
+    """Ok reply: P3 stored, homing done."""
+
+
+class ZeroReply(ZeroResult, _Replied):
+    """Ok reply: zeroed."""
+
+
+class ResetReply(ResetResult, _Replied):
+    """Ok reply: reset."""
+
+
+class LoadReply(LoadResult, _Replied):
+    """Ok reply: calibration loaded."""
+
+
+class CommandError(CommandFailure):
+    """An error reply (``reply_err``) to a command, status or calibration query."""
+
+    tracker: TrackerId | None = Field(
+        description="the tracker asked for; null when the id in the key was invalid or the "
+        "query failed before it was routed"
+    )
+
+
+class _At(BaseModel):
+    at: datetime = Field(description="when the command finished (UTC)")
+
+
+class RecordedTeachPoint(TeachPointResult, _At):
+    """``status.last_result`` after P1/P2."""
+
+
+class RecordedTeachHomed(TeachHomedResult, _At):
+    """``status.last_result`` after P3."""
+
+
+class RecordedZero(ZeroResult, _At):
+    """``status.last_result`` after a zero."""
+
+
+class RecordedReset(ResetResult, _At):
+    """``status.last_result`` after a reset."""
+
+
+class RecordedLoad(LoadResult, _At):
+    """``status.last_result`` after a load."""
+
+
+class RecordedFailure(CommandFailure, _At):
+    """``status.last_error``: the last command that failed."""
+
+
+def _result_tag(value: Any) -> str | None:
+    """The union member of a reply or recorded result: the command, and for teach the point."""
+    if isinstance(value, dict):
+        command, point = value.get("command"), value.get("point")
+    else:
+        command, point = getattr(value, "command", None), getattr(value, "point", None)
+    if command == "teach":
+        return "teach-homed" if point == 3 else "teach-point"
+    return command if isinstance(command, str) else None
+
+
+CommandReply = Annotated[
+    Annotated[TeachPointReply, Tag("teach-point")]
+    | Annotated[TeachHomedReply, Tag("teach-homed")]
+    | Annotated[ZeroReply, Tag("zero")]
+    | Annotated[ResetReply, Tag("reset")]
+    | Annotated[LoadReply, Tag("load")],
+    Discriminator(_result_tag),
+]
+"""The ok reply to ``get`` on ``cmd/<name>``: one of five shapes (exactly one matches)."""
+
+RecordedResult = Annotated[
+    Annotated[RecordedTeachPoint, Tag("teach-point")]
+    | Annotated[RecordedTeachHomed, Tag("teach-homed")]
+    | Annotated[RecordedZero, Tag("zero")]
+    | Annotated[RecordedReset, Tag("reset")]
+    | Annotated[RecordedLoad, Tag("load")],
+    Discriminator(_result_tag),
+]
+"""``status.last_result``: an ok reply without ``tracker``, with ``at``."""
+
+
+# --- status (out) -------------------------------------------------------------------------
+
+
+class PendingCommand(BaseModel):
+    """The teach or zero now averaging."""
+
+    model_config = _CLOSED
+
+    command: Literal["teach", "zero"]
+    point: int | None = Field(ge=1, le=3, description="the point a teach averages; null for zero")
+    collected: int = Field(ge=0, description="samples collected so far")
+    target: int = Field(ge=1, description="samples to average")
+    source: Literal["query", "put"] = Field(description="a get waits for the reply, or a put")
+
+
+class SampleCounters(BaseModel):
+    """Raw samples accepted and rejected since the service started."""
+
+    model_config = _CLOSED
+
+    accepted: int = Field(ge=0)
+    rejected: int = Field(ge=0)
+    rejected_by_reason: dict[str, Annotated[int, Field(ge=0)]] = Field(
+        description="reason (not_json, non_finite, bad_quaternion_norm, not_rotation, ...) -> count"
+    )
+
+
+class MavlinkOutStats(BaseModel):
+    """The MAVLink output of the homed pose (only for the tracker it sends)."""
+
+    model_config = _CLOSED
+
+    sent: int = Field(ge=0, description="VISION_POSITION_ESTIMATE messages sent")
+    dropped: int = Field(ge=0, description="poses skipped by the rate limit")
+    errors: int = Field(ge=0, description="send errors")
+    reset_counter: int = Field(ge=0, description="the message's reset_counter (bumped on a jump)")
+    max_rate_hz: float = Field(gt=0.0, description="[Hz]")
+    frame: Literal["enu-to-ned", "none"]
+
+
+_STATUS_OPTIONAL = ("mavlink_unrouted", "mavlink_out")
+
+
+def _status_schema(schema: dict[str, Any]) -> None:
+    """The MAVLink fields are present only when the service has that MAVLink input/output."""
+    schema["required"] = [name for name in schema["required"] if name not in _STATUS_OPTIONAL]
+    for name in _STATUS_OPTIONAL:
+        prop = schema["properties"][name]
+        (value,) = [s for s in prop.pop("anyOf") if s.get("type") != "null"]
+        prop.pop("default", None)
+        prop.update(value)
+
+
+class Status(BaseModel):
+    """The status of one tracker: flags, pending command, tracking, counters, last results."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra=_status_schema)
+
+    tracker: TrackerId
+    frame: Literal["raw", "homed"] = Field(description="the frame of the homed poses")
+    home_done: bool
+    zero_done: bool
+    teach_point_order: TeachPointOrder
+    waiting_for_avg: bool
+    pending: PendingCommand | None
+    tracking: Literal["ok", "lost", "never"] = Field(
+        description="ok: samples arrive; lost: none for loss_timeout_s; never: none yet"
+    )
+    last_sample_age_s: float | None = Field(ge=0.0, description="[s]; null before any sample")
+    loss_timeout_s: float = Field(gt=0.0, description="[s]")
+    lost_count: int = Field(ge=0, description="times tracking was lost since the start")
+    last_lost_at: datetime | None = Field(description="when tracking was last lost (UTC)")
+    last_gap_s: float | None = Field(
+        ge=0.0, description="[s] without samples before tracking was last regained"
+    )
+    samples: SampleCounters
+    last_error: RecordedFailure | None
+    last_result: RecordedResult | None
+    parameters: HomingParams
+    calibration_path: str
+    version: str = Field(description="the service's package version")
+    mavlink_unrouted: dict[str, Annotated[int, Field(ge=0)]] | None = Field(
+        None,
+        description="only with a MAVLink input: messages not routed to a tracker, by reason",
+    )
+    mavlink_out: MavlinkOutStats | None = Field(
+        None, description="only on the tracker whose homed pose goes out over MAVLink"
+    )

@@ -12,6 +12,7 @@ than numpy for a single 3x3; the window functions (means and spreads) use numpy.
 from __future__ import annotations
 
 import math
+from math import atan2, cos, degrees, hypot, sin
 
 import numpy as np
 import numpy.typing as npt
@@ -98,22 +99,22 @@ def matrix_to_zyx_deg(r: Mat3) -> Vec3:
     error even next to gimbal lock.
     """
     (r00, r01, r02), (r10, r11, r12), (r20, _r21, _r22) = r
-    cos_beta = math.hypot(r00, r10)
-    beta = math.atan2(-r20, cos_beta)
+    cos_beta = hypot(r00, r10)
+    beta = atan2(-r20, cos_beta)
     if cos_beta < _GIMBAL_COS:
-        gamma = math.atan2(-r01, r11)
+        gamma = atan2(-r01, r11)
         alpha = 0.0
     else:
-        gamma = math.atan2(r10, r00)
-        sg, cg = math.sin(gamma), math.cos(gamma)
-        alpha = math.atan2(sg * r02 - cg * r12, cg * r11 - sg * r01)
-    return (_half_open_deg(gamma), math.degrees(beta), _half_open_deg(alpha))
-
-
-def _half_open_deg(angle_rad: float) -> float:
-    """Degrees in (-180, 180]."""
-    deg = math.degrees(angle_rad)
-    return 180.0 if deg <= -180.0 else deg
+        gamma = atan2(r10, r00)
+        sg, cg = sin(gamma), cos(gamma)
+        alpha = atan2(sg * r02 - cg * r12, cg * r11 - sg * r01)
+    # Once per sample: gamma and alpha to degrees in (-180, 180], written out.
+    gamma_deg, alpha_deg = degrees(gamma), degrees(alpha)
+    return (
+        180.0 if gamma_deg <= -180.0 else gamma_deg,
+        degrees(beta),
+        180.0 if alpha_deg <= -180.0 else alpha_deg,
+    )
 
 
 def zyx_deg_to_matrix(gamma: float, beta: float, alpha: float) -> Mat3:

@@ -2,7 +2,8 @@
 
 No pydantic on this path: it runs once per sample. A sample carries either an
 ``orientation`` quaternion (norm within 1e-3 of 1, normalised here) or a
-``rotmat`` (a rotation within 1e-3, converted to a quaternion).
+``rotmat`` (a rotation within 1e-3, converted to a quaternion). Position
+coordinates beyond ±1e9 m are refused (``bad_position``): they could overflow later.
 """
 
 from __future__ import annotations
@@ -17,6 +18,11 @@ from .rotations import Quat, Vec3, matrix_to_quat
 
 MAX_PAYLOAD_BYTES = 65_536
 NORM_TOLERANCE = 1e-3
+MAX_ABS_POSITION_M = 1e9
+"""Largest accepted |coordinate| of a raw position [m]; larger ones are ``bad_position``.
+
+Finite but huge coordinates (e.g. 1e308) would overflow to infinity in the homing
+transform and the zero offset, so they are refused at the input."""
 
 # Reject reasons, counted by the service in `status`.
 TOO_LARGE = "too_large"
@@ -75,13 +81,18 @@ def _number(value: Any, reason: str) -> float:
     return result
 
 
-def _vec3(obj: Any, reason: str) -> Vec3:
+def _position(obj: Any) -> Vec3:
     if type(obj) is not dict:
-        raise _Reject(reason)
+        raise _Reject(BAD_POSITION)
     try:
-        return (_number(obj["x"], reason), _number(obj["y"], reason), _number(obj["z"], reason))
+        x = _number(obj["x"], BAD_POSITION)
+        y = _number(obj["y"], BAD_POSITION)
+        z = _number(obj["z"], BAD_POSITION)
     except KeyError:
-        raise _Reject(reason) from None
+        raise _Reject(BAD_POSITION) from None
+    if max(abs(x), abs(y), abs(z)) > MAX_ABS_POSITION_M:
+        raise _Reject(BAD_POSITION)
+    return (x, y, z)
 
 
 def _quaternion(obj: Any) -> Quat:
@@ -124,6 +135,45 @@ def _rotmat(obj: Any) -> Quat:
     return matrix_to_quat(((a, b, c), (d, e, f), (g, h, i)))
 
 
+def _common_sample(doc: dict[str, Any]) -> Sample | None:
+    """The hot path: a sample of float coordinates and quaternion, a float stamp or none and
+    an int seq or none, every check passed. None sends ``doc`` through the full checks,
+    which give the reason of a reject (or accept the rarer shapes: ints, ``rotmat``).
+
+    It accepts exactly what the full checks accept for such a sample, with the same
+    values: NaN and infinities fail the range and norm comparisons and fall through.
+    """
+    try:
+        position, quat = doc["position"], doc["orientation"]
+        x, y, z = position["x"], position["y"], position["z"]
+        w, qx, qy, qz = quat["w"], quat["x"], quat["y"], quat["z"]
+    except (KeyError, TypeError):  # missing, or not objects
+        return None
+    stamp, seq = doc.get("stamp"), doc.get("seq")
+    if not (
+        "rotmat" not in doc
+        and type(position) is dict
+        and type(quat) is dict
+        and type(x) is float
+        and type(y) is float
+        and type(z) is float
+        and type(w) is float
+        and type(qx) is float
+        and type(qy) is float
+        and type(qz) is float
+        and (stamp is None or (type(stamp) is float and math.isfinite(stamp)))
+        and (seq is None or (type(seq) is int and 0 <= seq < 2**63))
+        and abs(x) <= MAX_ABS_POSITION_M
+        and abs(y) <= MAX_ABS_POSITION_M
+        and abs(z) <= MAX_ABS_POSITION_M
+    ):
+        return None
+    norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+    if not abs(norm - 1.0) <= NORM_TOLERANCE:
+        return None
+    return Sample((x, y, z), (w / norm, qx / norm, qy / norm, qz / norm), stamp, seq)
+
+
 def _invalid_json_reason(payload: bytes) -> str:
     """Why orjson refused ``payload``: ``non_finite`` when NaN, Infinity or a number that
     overflows a double made it so (Python's json takes those), else ``not_json``."""
@@ -157,8 +207,11 @@ def parse_raw(payload: bytes, max_bytes: int = MAX_PAYLOAD_BYTES) -> Sample | st
         return _invalid_json_reason(payload)
     if type(doc) is not dict:
         return NOT_OBJECT
+    common = _common_sample(doc)
+    if common is not None:
+        return common
     try:
-        position = _vec3(doc.get("position"), BAD_POSITION)
+        position = _position(doc.get("position"))
         quat = doc.get("orientation")
         matrix = doc.get("rotmat")
         if (quat is None) == (matrix is None):

@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import signal
 import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from types import FrameType
-from typing import Any, cast
+from typing import Any
 
 import orjson
 import zenoh
@@ -59,6 +60,12 @@ def _guarded(handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], 
     return callback
 
 
+def query_parameters(text: str) -> dict[str, str]:
+    """``key=value`` pairs of selector parameters, split on ``;`` (Zenoh) or ``&`` (URLs)."""
+    pairs = (part.partition("=") for part in re.split(r"[;&]", text) if part)
+    return {key: value for key, _, value in pairs}
+
+
 def is_trigger(payload: bytes) -> bool:
     """A put payload triggers a command unless it is JSON ``false`` or ``0`` (a falling edge)."""
     try:
@@ -76,6 +83,15 @@ class HomingService:
         self.prefix = settings.prefix
         self._stop = threading.Event()
         self._unrouted: Counter[str] = Counter()
+        self._tracker_map = parse_tracker_map(settings.mavlink_trackers)
+        out_tracker = settings.mavlink_out_tracker or settings.trackers[0]
+        for tracker in {out_tracker, *self._tracker_map.values()}:
+            if tracker not in settings.trackers:
+                raise ValueError(
+                    f"MAVLink option names tracker {tracker!r}, which this service does not "
+                    f"serve (it serves {', '.join(settings.trackers)})"
+                )
+        self._out_tracker = out_tracker
         self._mavlink_out = (
             MavlinkSender(
                 settings.mavlink_out,
@@ -85,7 +101,6 @@ class HomingService:
             if settings.mavlink_out
             else None
         )
-        out_tracker = settings.mavlink_out_tracker or settings.trackers[0]
         congestion = (
             zenoh.CongestionControl.BLOCK
             if settings.homed_congestion == "block"
@@ -116,6 +131,15 @@ class HomingService:
         self._ticker = threading.Thread(target=self._tick_loop, name="tick", daemon=True)
         self._ticker.start()
         self._mavlink_in = self._start_mavlink_in()
+        if self._mavlink_out is not None:
+            log.info(
+                "MAVLink out to %s: %s homed, frame %s, at most %g Hz",
+                settings.mavlink_out,
+                out_tracker,
+                settings.mavlink_out_frame,
+                settings.mavlink_out_rate,
+                extra={"tracker": "-"},
+            )
         log.info(
             "serving %s under %s/",
             ", ".join(self.trackers),
@@ -159,7 +183,16 @@ class HomingService:
     def _on_command_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
         if not _is_concrete(key):
-            query.drop()
+            _reply_error(
+                query,
+                None,
+                error(
+                    "cmd",
+                    "bad_request",
+                    f"commands need a concrete key such as {self.prefix}/vive1/cmd/teach, "
+                    f"not {key!r}; nothing was run",
+                ),
+            )
             return
         routed = self._route(query)
         if routed is None:
@@ -173,8 +206,7 @@ class HomingService:
                 error(name, "bad_request", f"unknown command {name!r}; use {', '.join(COMMANDS)}"),
             )
             return
-        parameters = dict(cast(Iterable[tuple[str, str]], query.parameters))
-        self.trackers[tracker].command(name, parameters, query)
+        self.trackers[tracker].command(name, query_parameters(str(query.parameters)), query)
 
     def _on_command_put(self, sample: zenoh.Sample) -> None:
         try:
@@ -232,6 +264,8 @@ class HomingService:
         doc = server.status()
         if self._mavlink_in is not None:
             doc["mavlink_unrouted"] = dict(self._unrouted)
+        if self._mavlink_out is not None and server.tracker == self._out_tracker:
+            doc["mavlink_out"] = self._mavlink_out.stats()
         return doc
 
     # --- timers and MAVLink -------------------------------------------------------------
@@ -273,12 +307,15 @@ class HomingService:
             on_reject,
             convention=self.settings.mavlink_convention,
             default_tracker=self.settings.trackers[0],
-            tracker_map=parse_tracker_map(self.settings.mavlink_trackers),
+            tracker_map=self._tracker_map,
         )
         receiver.start()
+        host, port = receiver.address
         log.info(
-            "MAVLink in on %s (%s convention)",
+            "MAVLink in on %s (bound %s:%d, %s convention)",
             endpoint,
+            host,
+            port,
             self.settings.mavlink_convention,
             extra={"tracker": "-"},
         )
@@ -299,6 +336,12 @@ class HomingService:
         self._ticker.join(timeout=1.0)
         if self._mavlink_out is not None:
             self._mavlink_out.close()
+            log.info(
+                "MAVLink out: %(sent)d sent, %(dropped)d dropped by the rate limit, "
+                "%(errors)d errors",
+                self._mavlink_out.stats(),
+                extra={"tracker": "-"},
+            )
 
 
 class _TrackerField(logging.Filter):

@@ -15,8 +15,13 @@ is the wall time [s]. The ground truth never leaves the simulator except through
 check that the service recovers it.
 
 Samples go to *sinks* (:class:`SampleSink`); the default one publishes JSON on
-``{prefix}/{id}/raw``. Other transports (e.g. MAVLink) plug in as extra sinks,
-see :func:`build_extra_sinks`.
+``{prefix}/{id}/raw``. Other transports plug in as extra sinks, see
+:func:`build_extra_sinks`: :class:`MavlinkSink` sends each sample as a MAVLink
+``VISION_POSITION_ESTIMATE`` (``--mavlink-out udpout:HOST:PORT``), in the
+REXYGEN convention (mm, R_b,tr row by row in ``covariance[0..8]``) or the
+standard one (metres, roll/pitch/yaw rad), MAVLink 2 or 1. With
+``--mavlink-out`` the Zenoh raw publishing is off unless ``--zenoh-raw`` is
+given; the Zenoh session still serves ``sim/goto`` and ``sim/truth``.
 """
 
 from __future__ import annotations
@@ -39,6 +44,15 @@ import numpy as np
 import orjson
 import zenoh
 
+from .mavlink_codec import (
+    CONVENTIONS,
+    DEFAULT_COMPID,
+    DEFAULT_SYSID,
+    Convention,
+    check_convention,
+    encode_raw_pose,
+)
+from .mavlink_io import open_udpout
 from .rotations import (
     IDENTITY_QUAT,
     FloatArray,
@@ -53,6 +67,7 @@ from .rotations import (
 
 __all__ = [
     "DEFAULT_CONNECT",
+    "MavlinkSink",
     "SampleSink",
     "SimSample",
     "SimTruth",
@@ -202,6 +217,66 @@ class ZenohSink:
         """Undeclare the publisher (a no-op once the session is closed)."""
         with contextlib.suppress(zenoh.ZError):
             self._publisher.undeclare()
+
+
+class MavlinkSink:
+    """Sends samples to ``udpout:HOST:PORT`` as ``VISION_POSITION_ESTIMATE``, one datagram each.
+
+    ``convention`` ``rexygen`` (x, y, z = p_b [mm], covariance[0..8] = R_b,tr row
+    by row) or ``standard`` (p_b [m], roll/pitch/yaw [rad]); ``mavlink_version``
+    1 or 2 (a REXYGEN MAVLink 1 frame carries the extension fields, as pymavlink's
+    ``force_mavlink1`` packs them). ``usec`` = round(stamp * 1e6); the MAVLink
+    sequence number is ``seq`` mod 256. Send errors are counted in ``errors``.
+    """
+
+    def __init__(
+        self,
+        endpoint: str,
+        convention: Convention = "rexygen",
+        mavlink_version: int = 2,
+        *,
+        sysid: int = DEFAULT_SYSID,
+        compid: int = DEFAULT_COMPID,
+    ) -> None:
+        if mavlink_version not in (1, 2):
+            raise ValueError(f"MAVLink version must be 1 or 2, got {mavlink_version!r}")
+        if not (0 <= sysid <= 255 and 0 <= compid <= 255):
+            raise ValueError("MAVLink system and component ids are 0..255")
+        self.endpoint = endpoint
+        self.convention = check_convention(convention)
+        self.mavlink_version = mavlink_version
+        self.sysid = sysid
+        self.compid = compid
+        self._sock, self._addr = open_udpout(endpoint)
+        self.sent = 0
+        self.errors = 0
+
+    def encode(self, sample: SimSample) -> bytes:
+        """The MAVLink frame of one sample."""
+        return encode_raw_pose(
+            sample.position,
+            sample.orientation,
+            max(0, round(sample.stamp * 1e6)),
+            self.convention,
+            mavlink_version=self.mavlink_version,
+            sysid=self.sysid,
+            compid=self.compid,
+            seq=sample.seq,
+        )
+
+    def emit(self, sample: SimSample) -> None:
+        """Send one sample (an OSError is counted, not raised)."""
+        try:
+            self._sock.sendto(self.encode(sample), self._addr)
+        except OSError as exc:
+            self.errors += 1
+            log.debug("sim: MAVLink send failed: %s", exc)
+            return
+        self.sent += 1
+
+    def close(self) -> None:
+        """Close the socket."""
+        self._sock.close()
 
 
 class SimulatedTracker:
@@ -562,7 +637,45 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         metavar=("X", "Y", "Z"),
         help="initial position in F_c [m] (default 0 0 0)",
     )
+    mavlink = parser.add_argument_group("MAVLink output (instead of Zenoh raw)")
+    mavlink.add_argument(
+        "--mavlink-out",
+        default=None,
+        metavar="udpout:HOST:PORT",
+        help="send the samples as MAVLink VISION_POSITION_ESTIMATE to HOST:PORT",
+    )
+    mavlink.add_argument(
+        "--convention",
+        choices=CONVENTIONS,
+        default="rexygen",
+        help="rexygen: mm + rotation matrix in covariance[0..8]; standard: m + roll/pitch/yaw "
+        "(default rexygen)",
+    )
+    mavlink.add_argument(
+        "--mavlink-version", type=int, choices=(1, 2), default=2, help="framing (default 2)"
+    )
+    mavlink.add_argument(
+        "--mavlink-sysid", type=int, default=DEFAULT_SYSID, help=f"default {DEFAULT_SYSID}"
+    )
+    mavlink.add_argument(
+        "--mavlink-compid", type=int, default=DEFAULT_COMPID, help=f"default {DEFAULT_COMPID}"
+    )
+    mavlink.add_argument(
+        "--zenoh-raw",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also publish raw samples on Zenoh (default: on, off with --mavlink-out)",
+    )
     return parser
+
+
+def publishes_zenoh_raw(namespace: argparse.Namespace) -> bool:
+    """Whether ``tracker-homing sim`` publishes on ``{prefix}/{id}/raw``: ``--zenoh-raw``,
+    else only when there is no ``--mavlink-out``."""
+    explicit: bool | None = getattr(namespace, "zenoh_raw", None)
+    if explicit is not None:
+        return explicit
+    return getattr(namespace, "mavlink_out", None) is None
 
 
 def sim_zenoh_config(namespace: argparse.Namespace) -> zenoh.Config:
@@ -586,8 +699,22 @@ def sim_zenoh_config(namespace: argparse.Namespace) -> zenoh.Config:
 
 
 def build_extra_sinks(namespace: argparse.Namespace) -> list[SampleSink]:
-    """Sinks besides Zenoh, from the CLI options. Seam for the MAVLink output (added later)."""
-    return []
+    """Sinks besides Zenoh raw, from the CLI options: a :class:`MavlinkSink` for ``--mavlink-out``.
+
+    ValueError for a bad endpoint, convention or id.
+    """
+    endpoint: str | None = getattr(namespace, "mavlink_out", None)
+    if endpoint is None:
+        return []
+    return [
+        MavlinkSink(
+            endpoint,
+            namespace.convention,
+            namespace.mavlink_version,
+            sysid=namespace.mavlink_sysid,
+            compid=namespace.mavlink_compid,
+        )
+    ]
 
 
 def _reply_json(query: zenoh.Query, doc: dict[str, Any]) -> None:
@@ -675,10 +802,13 @@ def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = 
         session = zenoh.open(cfg)
     except zenoh.ZError as exc:
         print(f"sim: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        for sink in extra:
+            sink.close()
         return 1
     with session:
+        zenoh_raw = publishes_zenoh_raw(namespace)
         sim = SimulatedTracker(
-            session,
+            session if zenoh_raw else None,
             namespace.tracker,
             prefix=namespace.prefix,
             rate_hz=namespace.rate,
@@ -691,11 +821,16 @@ def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = 
         sim.move_to(namespace.position)
         queryables = declare_sim_queryables(session, sim)
         with sim:
+            targets = ([sim.key] if zenoh_raw else []) + [
+                f"MAVLink {sink.endpoint} ({sink.convention}, v{sink.mavlink_version})"
+                for sink in extra
+                if isinstance(sink, MavlinkSink)
+            ]
             log.info(
                 "sim: tracker %s publishing %s at %g Hz (noise %g mm, %g deg, seed %d); "
                 "control on %s/%s/sim/{goto,truth}",
                 sim.tracker_id,
-                sim.key,
+                " and ".join(targets) or "nowhere",
                 sim.rate_hz,
                 sim.noise_mm,
                 sim.noise_deg,

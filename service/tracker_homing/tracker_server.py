@@ -119,6 +119,9 @@ class TrackerServer:
         self._rejected: Counter[str] = Counter()
         self._last_sample_at: float | None = None
         self._tracking = "never"
+        self._lost_count = 0
+        self._last_lost_at: str | None = None
+        self._last_gap_s: float | None = None
         self._last_error: dict[str, Any] | None = None
         self._last_result: dict[str, Any] | None = None
         self._pending_query: zenoh.Query | None = None
@@ -158,18 +161,23 @@ class TrackerServer:
                 return
             if parsed.stamp is None:
                 parsed.stamp = time.time()
-            self._last_sample_at = now
+            previous, self._last_sample_at = self._last_sample_at, now
             pose, finished = self._core.feed(parsed, now)
             self._homed.put(encode_pose(self.tracker, pose))
             if self._mavlink_out is not None and pose.home_done:
                 self._mavlink_out.offer(pose.position, pose.orientation, pose.stamp)
+            # Only the tracking state or a finished command can change the status signature
+            # here; skipping the check otherwise keeps it off the per-sample path.
+            status_may_change = self._tracking != "ok" or finished is not None
             if self._tracking != "ok":
-                if self._tracking == "lost":
-                    self.log.info("tracking regained")
+                if self._tracking == "lost" and previous is not None:
+                    self._last_gap_s = now - previous
+                    self.log.info("tracking regained after %.3f s without samples", now - previous)
                 self._tracking = "ok"
             if finished is not None:
                 self._finish(finished)
-            self._publish_status_if_changed()
+            if status_may_change:
+                self._publish_status_if_changed()
 
     def count_reject(self, reason: str) -> None:
         """Counts a sample dropped before parsing (e.g. a bad MAVLink datagram)."""
@@ -187,6 +195,8 @@ class TrackerServer:
             last = self._last_sample_at
             if self._tracking == "ok" and last is not None and now - last > self.loss_timeout_s:
                 self._tracking = "lost"
+                self._lost_count += 1
+                self._last_lost_at = _utc_now().isoformat()
                 self.log.warning("tracking lost: no sample for %.3f s", now - last)
             self._publish_status_if_changed()
 
@@ -350,6 +360,9 @@ class TrackerServer:
             "tracking": self._tracking,
             "last_sample_age_s": None if last is None else now - last,
             "loss_timeout_s": self.loss_timeout_s,
+            "lost_count": self._lost_count,
+            "last_lost_at": self._last_lost_at,
+            "last_gap_s": self._last_gap_s,
             "samples": {
                 "accepted": core.accepted,
                 "rejected": sum(self._rejected.values()),

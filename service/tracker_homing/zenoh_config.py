@@ -9,6 +9,9 @@ import zenoh
 
 from .settings import DEFAULT_ENDPOINT
 
+# Reconnect attempts every 0.2 s at first, backing off to 1 s at most.
+RECONNECT = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.5}
+
 
 def _insert(config: zenoh.Config, key: str, value: object) -> None:
     config.insert_json5(key, json.dumps(value))
@@ -45,8 +48,10 @@ def service_config(
         _insert(config, "connect/endpoints", connect)
     effective_mode = json.loads(config.get_json("mode") or '"peer"')
     if effective_mode == "client":
+        # wait for the router at start, and come back quickly once it returns
         _insert(config, "connect/timeout_ms", -1)
         _insert(config, "connect/exit_on_failure", False)
+        _insert(config, "connect/retry", RECONNECT)
     return config
 
 
