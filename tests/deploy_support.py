@@ -1,6 +1,6 @@
 """Helpers for the deploy/security tests: a router subprocess and role-playing client sessions.
 
-The router is a zenoh-python session in router mode run by ``zenoh_router_proc.py`` from one
+The router is a zenoh-python session in router mode run by ``router_main.py`` from one
 of the committed configs in ``deploy/zenoh``; only the listener (and, for the secure config,
 the dictionary path) are overridden, the way ``zenohd --cfg`` would.
 """
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import queue
-import socket
 import subprocess
 import sys
 import threading
@@ -21,30 +20,24 @@ from typing import Any
 
 import zenoh
 
+from zenoh_support import free_port
+
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 ZENOH_DIR = DEPLOY / "zenoh"
 SECURE_DIR = ZENOH_DIR / "secure"
-ROUTER_PROC = Path(__file__).with_name("zenoh_router_proc.py")
+ROUTER_MAIN = Path(__file__).with_name("router_main.py")
 CREDENTIALS = SECURE_DIR / "credentials.txt"
 
 WAIT_S = 5.0
 """Upper bound of every wait in these tests, seconds (they normally take milliseconds)."""
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-    return port
-
-
 class RouterProcess:
     """A router subprocess listening on ``endpoint``; stop it with :meth:`stop`."""
 
     def __init__(self, config: Path, endpoint: str, overrides: dict[str, Any]) -> None:
-        args = [sys.executable, str(ROUTER_PROC), str(config)]
+        args = [sys.executable, str(ROUTER_MAIN), "--config", str(config), "--stop-on-stdin-eof"]
         settings: dict[str, Any] = {"listen/endpoints": [endpoint], **overrides}
         for path, value in settings.items():
             args += ["--set", f"{path}={json.dumps(value)}"]
@@ -63,7 +56,7 @@ class RouterProcess:
         except queue.Empty:
             self.stop()
             raise RuntimeError("router did not report READY in time") from None
-        if not first.startswith("READY"):
+        if not first.startswith("ROUTER READY"):
             self.stop()
             raise RuntimeError(f"router failed to start: {first.strip()}")
 

@@ -1,9 +1,11 @@
 """A Zenoh router for tests: a zenoh-python session in router mode.
 
 Usage: ``python tests/router_main.py --listen tcp/127.0.0.1:PORT [--listen ...] [--config F.json5]
-[--stop-on-stdin-eof]``
+[--set PATH=JSON5]... [--stop-on-stdin-eof]``
 
-Multicast scouting is off. Prints ``ROUTER READY <zid>`` on stdout (flushed) once
+Multicast scouting is off. Each ``--set`` is applied with ``Config.insert_json5`` after the
+file, the way ``zenohd --cfg PATH:VALUE`` does, so committed configs stay production-shaped
+while a test moves a listener to a free port. Prints ``ROUTER READY <zid>`` on stdout (flushed) once
 the session is open, or ``ROUTER FAILED <error>`` and exits 1; serves until SIGTERM
 or SIGINT (or, with ``--stop-on-stdin-eof``, until stdin closes), then closes the
 session and exits 0.
@@ -29,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Zenoh router for tests")
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     parser.add_argument("--config", default=None, metavar="FILE")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="P=V")
     parser.add_argument(
         "--stop-on-stdin-eof",
         action="store_true",
@@ -57,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         config.insert_json5("scouting/multicast/enabled", "false")
         if args.listen:
             config.insert_json5("listen/endpoints", json.dumps(args.listen))
+        for item in args.overrides:
+            path, _, value = item.partition("=")
+            config.insert_json5(path, value)
         session = zenoh.open(config)
     except Exception as exc:
         print(f"{FAILED} {exc}", flush=True)

@@ -937,6 +937,11 @@ def _inconsistent_states() -> dict[str, CalibrationState]:
         "zero_not_unit": good.model_copy(
             update={"zero": good.zero.model_copy(update={"orientation": long_q})}
         ),
+        "zero_position_huge": good.model_copy(
+            update={
+                "zero": good.zero.model_copy(update={"position": Vector3(x=1.7e308, y=0.0, z=0.0)})
+            }
+        ),
     }
 
 

@@ -43,7 +43,7 @@ from .rotations import (
     rms_distance,
     rotation_error,
 )
-from .samples import Sample
+from .samples import MAX_ABS_POSITION_M, Sample
 
 AveragingCommand = Literal["teach", "zero"]
 MAX_WINDOW = 100_000
@@ -188,6 +188,11 @@ def _transform_for(state: CalibrationState) -> PoseTransform:
 def check_state(state: CalibrationState) -> str | None:
     """Why a stored state is inconsistent (a sentence), or None when it is sound."""
     homing, zero = state.homing, state.zero
+    positions = [w.position for w in (homing.p1, homing.p2, homing.p3)] if homing else []
+    positions += [zero.position] if zero else []
+    for p in positions:
+        if not all(math.isfinite(v) and abs(v) <= MAX_ABS_POSITION_M for v in (p.x, p.y, p.z)):
+            return f"a position is not finite or beyond ±{MAX_ABS_POSITION_M:g} m"
     if homing is not None:
         r_bc = np.array(homing.r_bc, dtype=float)
         if r_bc.shape != (3, 3) or not np.all(np.isfinite(r_bc)):

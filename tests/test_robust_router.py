@@ -1,0 +1,53 @@
+"""The router killed and restarted under a 1 kHz stream: the client-mode service resumes.
+
+The service and the test's sessions are Zenoh clients of one router (a separate process,
+SIGKILLed and started again on the same port). The service must publish homed poses of
+samples sent after the router's return within 5 s of it being ready, on its own (no
+restart, no command), and its ``status`` must show the gap: ``lost_count`` up by one,
+``last_lost_at`` set, ``last_gap_s`` longer than the loss timeout and ``tracking`` ok.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from robust_router import RESUME_DEADLINE_S, RouterFigures, router_cycle, router_service
+from robust_support import PoseChecker, RawStreamer, status
+from zenoh_support import RouterProcess, get_json_when_ready, open_session
+
+CYCLES = 2
+
+
+def test_service_resumes_after_router_restart(router: RouterProcess, tmp_path: Path) -> None:
+    figures = RouterFigures()
+    with (
+        router_service(tmp_path, router, loss_timeout_s=0.3) as service,
+        open_session("client", connect=[router.endpoint]) as session,
+    ):
+        get_json_when_ready(session, "tracker/vive1/status")
+        checker = PoseChecker(session, "tracker/vive1/homed", keep_seqs=True)
+        streamer = RawStreamer(session, rate_hz=1000.0)
+        try:
+            streamer.set_pose((0.1, 0.2, 0.3))
+            streamer.resume()
+            checker.wait_count(100, timeout_s=10.0)
+            assert status(session)["tracking"] == "ok"
+            for _ in range(CYCLES):
+                router_cycle(router, service, session, streamer, checker, figures)
+        finally:
+            streamer.close()
+            checker.close()
+        assert service.proc is not None and service.proc.poll() is None
+    assert figures.cycles == CYCLES
+    assert max(figures.resume_s) <= RESUME_DEADLINE_S
+    print(
+        "\nrouter restarts: down "
+        + ", ".join(f"{s:.2f}" for s in figures.down_s)
+        + " s; service publishing again "
+        + ", ".join(f"{s:.2f}" for s in figures.resume_s)
+        + " s after the router was ready ("
+        + ", ".join(f"{s:.2f}" for s in figures.outage_s)
+        + " s after the kill); reported gaps "
+        + ", ".join(f"{s:.2f}" for s in figures.gaps_s)
+        + " s"
+    )
