@@ -1,5 +1,7 @@
 # Two commands for a newcomer: `make demo` and `make test`. Both create .venv when needed.
 PYTHON ?= python3
+BENCH_ARGS ?=
+SOAK_ARGS ?=
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
@@ -32,10 +34,10 @@ bench-core: $(STAMP)
 	$(BIN)/python bench/bench_core.py
 
 bench: $(STAMP)
-	$(BIN)/python bench/bench_service.py
+	$(BIN)/python bench/bench_service.py $(BENCH_ARGS)
 
 soak: $(STAMP)
-	$(BIN)/python bench/soak.py
+	$(BIN)/python bench/soak.py $(SOAK_ARGS)
 
 schemas: $(STAMP)
 	$(BIN)/python -m tracker_homing.schemas schemas service/tracker_homing/schemas

@@ -137,7 +137,9 @@ class TrackerServer:
         self._status = session.declare_publisher(
             self.keys.status, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK
         )
-        self._raw = session.declare_subscriber(self.keys.raw, self._on_raw)
+        self._raw = session.declare_subscriber(
+            self.keys.raw, zenoh.handlers.Callback(self._on_raw, indirect=False)
+        )
         self._token = session.liveliness().declare_token(self.keys.alive)
         with self._lock:
             self._publish_status_if_changed()
