@@ -13,15 +13,11 @@
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import math
 import os
 import random
-import shutil
 import signal
-import subprocess
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -602,33 +598,6 @@ class KillLoop:
             self._raw.undeclare()
         with contextlib.suppress(zenoh.ZError):
             self._zero.undeclare()
-
-
-# ---------------------------------------------------------------------- mount namespaces
-@functools.cache
-def unshare_prefix() -> tuple[str, ...] | None:
-    """A command prefix that runs its argument in a private mount namespace where it may
-    mount (root: ``unshare --mount``; else a user namespace), or None where none works."""
-    exe = shutil.which("unshare")
-    if exe is None:
-        return None
-    variants: list[tuple[str, ...]] = [
-        (exe, "--user", "--map-root-user", "--mount", "--propagation", "private")
-    ]
-    if os.geteuid() == 0:
-        variants.insert(0, (exe, "--mount", "--propagation", "private"))
-    with tempfile.TemporaryDirectory() as probe:
-        for prefix in variants:
-            script = 'mount -t tmpfs -o size=64k tmpfs "$0" && touch "$0/x"'
-            try:
-                done = subprocess.run(
-                    [*prefix, "sh", "-c", script, probe], capture_output=True, timeout=30
-                )
-            except (OSError, subprocess.SubprocessError):
-                continue
-            if done.returncode == 0 and not os.listdir(probe):
-                return prefix
-    return None
 
 
 class WrappedService(ServiceProcess):

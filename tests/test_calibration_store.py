@@ -10,7 +10,6 @@ cannot mount), and RLIMIT_FSIZE (EFBIG) in a child process.
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import math
 import os
@@ -28,6 +27,7 @@ from typing import Any
 import pytest
 
 from calibration_helpers import TRACKER, make_calibration, make_homing
+from mount_support import unshare_prefix
 from tracker_homing.calibration_store import (
     MAX_FILE_BYTES,
     CalibrationError,
@@ -451,31 +451,6 @@ def test_failed_save_leaves_an_invalid_file_where_it_was(tmp_path: Path) -> None
     assert_save_failed(result, path, "file too large")
     assert path.read_bytes() == b"not a calibration"
     assert os.listdir(tmp_path) == ["vive1.json"]
-
-
-@functools.cache
-def unshare_prefix() -> tuple[str, ...] | None:
-    """A command prefix that runs its argument in a private mount namespace where it may mount."""
-    exe = shutil.which("unshare")
-    if exe is None:
-        return None
-    variants: list[tuple[str, ...]] = [
-        (exe, "--user", "--map-root-user", "--mount", "--propagation", "private")
-    ]
-    if os.geteuid() == 0:
-        variants.insert(0, (exe, "--mount", "--propagation", "private"))
-    with tempfile.TemporaryDirectory() as probe:
-        for prefix in variants:
-            script = 'mount -t tmpfs -o size=64k tmpfs "$0" && touch "$0/x"'
-            try:
-                done = subprocess.run(
-                    [*prefix, "sh", "-c", script, probe], capture_output=True, timeout=30
-                )
-            except (OSError, subprocess.SubprocessError):
-                continue
-            if done.returncode == 0 and not os.listdir(probe):
-                return prefix
-    return None
 
 
 def in_mount_namespace(script: str, *args: str) -> dict[str, Any]:

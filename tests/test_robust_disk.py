@@ -32,13 +32,13 @@ from typing import Any
 import pytest
 
 from calibration_helpers import make_calibration
+from mount_support import unshare_prefix
 from robust_support import (
     PoseChecker,
     RawStreamer,
     WrappedService,
     command,
     status,
-    unshare_prefix,
 )
 from service_support import ServiceProcess
 from tracker_homing.calibration_store import load_calibration, save_calibration
