@@ -24,14 +24,8 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from tracker_homing.rotations import Quat
-from tracker_homing.sim import (
-    SimSample,
-    SimTruth,
-    SimulatedTracker,
-    add_sim_arguments,
-    parse_pose_json,
-    run_sim,
-)
+from tracker_homing.sim import SimSample, SimTruth, SimulatedTracker, parse_pose_json
+from tracker_homing.sim_cli import add_sim_arguments, run_sim
 from zenoh_support import (
     Collector,
     Received,
@@ -475,7 +469,7 @@ def test_parse_pose_json_accepts_quaternion_rotmat_or_nothing() -> None:
 # ---------------------------------------------------------------------- CLI
 @pytest.fixture
 def sim_process() -> Iterator[list[subprocess.Popen[str]]]:
-    """Started ``python -m tracker_homing.sim`` processes, killed if a test leaves them."""
+    """Started ``python -m tracker_homing.sim_cli`` processes, killed if a test leaves them."""
     procs: list[subprocess.Popen[str]] = []
     yield procs
     for proc in procs:
@@ -485,7 +479,7 @@ def sim_process() -> Iterator[list[subprocess.Popen[str]]]:
 
 
 def _start_sim(procs: list[subprocess.Popen[str]], *args: str) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "tracker_homing.sim", *args]
+    cmd = [sys.executable, "-m", "tracker_homing.sim_cli", *args]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
     )

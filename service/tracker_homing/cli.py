@@ -91,7 +91,7 @@ def _add_client_options(parser: argparse.ArgumentParser, timeout: float) -> None
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
-    from .sim import add_sim_arguments
+    from .sim_cli import add_sim_arguments
 
     parser = argparse.ArgumentParser(
         prog="tracker-homing",
@@ -144,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "serve":
         return _serve(args)
     if args.command == "sim":
-        from .sim import run_sim
+        from .sim_cli import run_sim
 
         return run_sim(args)
     from .client import run_bridge, run_client_command, run_watch
