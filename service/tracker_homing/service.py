@@ -155,12 +155,13 @@ class HomingService:
         parts = split_key(self.prefix, key)
         assert parts is not None
         tracker, rest = parts
+        command = rest[-1] if rest else "query"  # the command, or status / calibration
         if not is_tracker_id(tracker):
             _reply_error(
                 query,
                 None,
                 error(
-                    rest[0] if rest else "query",
+                    command,
                     "bad_request",
                     f"invalid tracker id {tracker[:80]!r}: use 1 to 64 of A-Z a-z 0-9 _ -",
                 ),
@@ -172,7 +173,7 @@ class HomingService:
                 query,
                 tracker,
                 error(
-                    "/".join(rest),
+                    command,
                     "unknown_tracker",
                     f"this service does not serve tracker {tracker!r} (it serves {served})",
                 ),
@@ -187,7 +188,7 @@ class HomingService:
                 query,
                 None,
                 error(
-                    "cmd",
+                    key.rsplit("/", 1)[-1],
                     "bad_request",
                     f"commands need a concrete key such as {self.prefix}/vive1/cmd/teach, "
                     f"not {key!r}; nothing was run",
