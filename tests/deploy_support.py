@@ -13,7 +13,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -112,17 +112,6 @@ def client_config(
 def open_role(role: str, endpoint: str, overrides: dict[str, Any] | None = None) -> zenoh.Session:
     """Open a client session with the credentials of ``deploy/zenoh/secure/<role>.json5``."""
     return zenoh.open(client_config(SECURE_DIR / f"{role}.json5", endpoint, overrides))
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = WAIT_S) -> bool:
-    """Poll ``predicate`` every 20 ms until it holds or ``timeout`` seconds pass."""
-    deadline = time.monotonic() + timeout
-    while True:
-        if predicate():
-            return True
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.02)
 
 
 class Inbox:

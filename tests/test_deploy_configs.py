@@ -25,8 +25,8 @@ from deploy_support import (
     Inbox,
     client_config,
     router,
-    wait_until,
 )
+from zenoh_support import wait_until
 
 JSON5_FILES = sorted(ZENOH_DIR.rglob("*.json5"))
 ZENOH_VERSION = importlib.metadata.version("eclipse-zenoh")

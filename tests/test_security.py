@@ -30,8 +30,8 @@ from deploy_support import (
     open_role,
     router,
     secure_router_overrides,
-    wait_until,
 )
+from zenoh_support import wait_until
 
 SECURE_ROUTER = SECURE_DIR / "router.json5"
 
