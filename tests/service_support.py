@@ -9,8 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
-import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +21,7 @@ import zenoh
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from process_support import LoggedProcess
 from tracker_homing.keys import TrackerKeys
 from tracker_homing.sim import SimulatedTracker, sample_to_json
 from zenoh_support import Collector, free_port, get_json, open_session
@@ -35,7 +34,8 @@ class ServiceProcess:
     """A running `tracker-homing serve`; stderr is collected, the ready line awaited.
 
     ``args`` are extra serve options; by default the service is a peer listening on
-    a free loopback port, with its calibration under ``folder``.
+    a free loopback port, with its calibration under ``folder``. :meth:`start` may be
+    called again after :meth:`stop` (a restart on the same port).
     """
 
     def __init__(
@@ -53,10 +53,17 @@ class ServiceProcess:
         self.args = list(args)
         self.listen = listen
         self.env = env
-        self.lines: list[str] = []
-        self._eof_of: subprocess.Popen[str] | None = None  # the process whose stderr ended
-        self._cond = threading.Condition()
-        self.proc: subprocess.Popen[str] | None = None
+        self.process: LoggedProcess | None = None
+
+    @property
+    def proc(self) -> subprocess.Popen[str] | None:
+        """The running (or last) process."""
+        return None if self.process is None else self.process.proc
+
+    @property
+    def lines(self) -> list[str]:
+        """The stderr lines of the running (or last) process."""
+        return [] if self.process is None else self.process.lines
 
     def command_line(self) -> list[str]:
         """The serve command run."""
@@ -67,63 +74,24 @@ class ServiceProcess:
 
     def start(self, timeout_s: float = 20.0) -> ServiceProcess:
         """Starts the process and waits for its ready line."""
-        env = {**os.environ, **(self.env or {})}
-        self.lines = []
-        self.proc = subprocess.Popen(
-            self.command_line(),
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-        )
-        threading.Thread(target=self._read, args=(self.proc,), daemon=True).start()
+        self.process = LoggedProcess(self.command_line(), env={**os.environ, **(self.env or {})})
         self.wait_for_log(READY_LINE, timeout_s)
         return self
 
-    def _read(self, proc: subprocess.Popen[str]) -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
-        with self._cond:
-            self._eof_of = proc
-            self._cond.notify_all()
-
     def wait_for_log(self, text: str, timeout_s: float = 10.0, start: int = 0) -> str:
         """The first stderr line from index ``start`` on that contains ``text``."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                for line in self.lines[start:]:
-                    if text in line:
-                        return line
-                remaining = deadline - time.monotonic()
-                # The process closed stderr (it exited): every line it wrote has been read.
-                exited = self.proc is not None and self._eof_of is self.proc
-                if remaining <= 0 or exited:
-                    log = "\n".join(self.lines[-40:])
-                    state = "exited" if exited else "still running"
-                    raise AssertionError(f"no log line with {text!r} ({state}); stderr:\n{log}")
-                self._cond.wait(min(remaining, 0.2))
+        assert self.process is not None
+        return self.process.wait_for_log(text, timeout_s, start)
 
     def log_mark(self) -> int:
         """Index of the next stderr line (for ``wait_for_log(start=...)``)."""
-        with self._cond:
-            return len(self.lines)
+        assert self.process is not None
+        return self.process.log_mark()
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> int:
         """Sends ``sig`` and waits for the exit code (SIGKILL after the timeout)."""
-        assert self.proc is not None
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        return self.proc.returncode
+        assert self.process is not None
+        return self.process.stop(sig, timeout_s)
 
     def kill(self) -> None:
         """SIGKILL, as a crash."""

@@ -25,11 +25,8 @@ from __future__ import annotations
 
 import math
 import re
-import signal
 import socket
 import subprocess
-import threading
-import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -45,6 +42,7 @@ from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink2
 from scipy.spatial.transform import Rotation
 
+from process_support import LoggedProcess
 from service_support import CLI, ServiceProcess
 from tracker_homing.mavlink_codec import check_convention, encode_rexygen, encode_standard
 from tracker_homing.rotations import Quat, Vec3
@@ -567,53 +565,9 @@ def test_autopilot_receives_the_homed_pose(
 
 
 # ---------------------------------------------------------------------- the bridge
-class CliProcess:
-    """A `tracker-homing` subprocess whose stderr lines are collected by a thread."""
-
-    def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen(
-            [*CLI, *args], stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-        )
-        self.lines: list[str] = []
-        self._eof = False
-        self._cond = threading.Condition()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
-        with self._cond:
-            self._eof = True
-            self._cond.notify_all()
-
-    def wait_for(self, pattern: str) -> re.Match[str]:
-        """The first match of ``pattern`` in a stderr line."""
-        deadline = time.monotonic() + WAIT_S
-        with self._cond:
-            while True:
-                for line in self.lines:
-                    if match := re.search(pattern, line):
-                        return match
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self.proc.poll() is not None:
-                    raise AssertionError(f"no {pattern!r} on stderr:\n" + "\n".join(self.lines))
-                self._cond.wait(min(remaining, 0.2))
-
-    def stop(self) -> tuple[int, str]:
-        """SIGTERM; (exit code, stderr)."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            code = self.proc.wait(WAIT_S)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            code = self.proc.wait(WAIT_S)
-        with self._cond:  # the reader sees EOF once the process has exited
-            self._cond.wait_for(lambda: self._eof, timeout=WAIT_S)
-            return code, "\n".join(self.lines)
+def cli_process(*args: str) -> LoggedProcess:
+    """A `tracker-homing` subprocess whose stderr lines are collected."""
+    return LoggedProcess([*CLI, *args])
 
 
 @pytest.mark.parametrize("convention", ["rexygen", "standard"])
@@ -631,7 +585,7 @@ def test_mavlink_bridge_publishes_raw_samples(
         Collector(session, "tracker/vive1/raw") as raw1,
         Collector(session, "tracker/vive2/raw") as raw2,
     ):
-        bridge = CliProcess(
+        bridge = cli_process(
             "mavlink-bridge",
             "--mavlink-in",
             "udpin:127.0.0.1:0",
@@ -645,7 +599,10 @@ def test_mavlink_bridge_publishes_raw_samples(
             "2:*=vive2",
         )
         try:
-            address = ("127.0.0.1", int(bridge.wait_for(r"bound [^ ]+:(\d+),").group(1)))
+            address = (
+                "127.0.0.1",
+                int(bridge.wait_for_match(r"bound [^ ]+:(\d+),", WAIT_S).group(1)),
+            )
 
             def probe() -> bool:  # until the bridge knows our subscriber
                 udp.sendto(encode((0.0, 0.0, 0.0), r1.as_matrix(), 5), address)
@@ -662,7 +619,7 @@ def test_mavlink_bridge_publishes_raw_samples(
             raw1.wait_for_match(lambda r: usec_of(r.json()["stamp"]) == USEC0 + 5, WAIT_S)
             raw2.wait_for(5, WAIT_S)
         finally:
-            code, err = bridge.stop()
+            code, err = bridge.stop(timeout_s=WAIT_S), bridge.log()
         assert code == 0, err
         assert "'unknown_sender': 1" in err and "'bad_frame': 1" in err, err
         scale = 1000.0 if convention == "rexygen" else 1.0
@@ -723,10 +680,10 @@ def test_sim_cli_sends_mavlink(
         "--mavlink-version",
         str(version),
     ]
-    sim = CliProcess(*args, *(["--zenoh-raw"] if zenoh_raw else []))
+    sim = cli_process(*args, *(["--zenoh-raw"] if zenoh_raw else []))
     target_p, target_zyx = (0.3, -0.2, 0.1), (60.0, -30.0, 15.0)
     try:
-        line = sim.wait_for(r"publishing (.*) at 200 Hz").group(1)
+        line = sim.wait_for_match(r"publishing (.*) at 200 Hz", WAIT_S).group(1)
         assert (f"tracker/{TRACKER}/raw" in line) == zenoh_raw
         assert f"MAVLink udpout:127.0.0.1:{autopilot.getsockname()[1]}" in line
         session = zsession("client", connect=[f"tcp/127.0.0.1:{port}"])
@@ -750,7 +707,7 @@ def test_sim_cli_sends_mavlink(
             else:
                 assert raw.count == 0
     finally:
-        code, err = sim.stop()
+        code, err = sim.stop(timeout_s=WAIT_S), sim.log()
     assert code == 0, err
     r_bc = np.array(truth_doc["r_bc"])
     p_bc = np.array([truth_doc["p_bc"][k] for k in "xyz"])

@@ -18,11 +18,9 @@ import os
 import re
 import shlex
 import shutil
-import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import zipfile
 from collections.abc import Iterator
@@ -36,6 +34,7 @@ import pytest
 from packaging.requirements import Requirement
 
 from deploy_support import ZENOH_DIR, router
+from process_support import LoggedProcess
 
 REPO = Path(__file__).resolve().parents[1]
 DOCKERFILE = REPO / "deploy" / "Dockerfile"
@@ -278,54 +277,6 @@ def test_installed_schemas_equal_the_committed_ones(installed: Installed) -> Non
     run(check, env=installed.env)
 
 
-class Serving:
-    """The image's start command run from the venv; stderr lines collected."""
-
-    def __init__(self, cmd: list[str], env: dict[str, str], cwd: Path) -> None:
-        self.cmd = cmd
-        self.lines: list[str] = []
-        self._cond = threading.Condition()
-        self.proc = subprocess.Popen(
-            cmd,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-            cwd=cwd,
-        )
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
-        with self._cond:
-            self._cond.notify_all()
-
-    def wait_for(self, text: str, timeout: float = WAIT_S) -> None:
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while not any(text in line for line in self.lines):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self.proc.poll() is not None:
-                    log = "\n".join(self.lines[-30:])
-                    raise AssertionError(f"{self.cmd}: no {text!r} in its log:\n{log}")
-                self._cond.wait(min(remaining, 0.2))
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        return self.proc.returncode
-
-
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
@@ -351,7 +302,7 @@ def container_command(root: Path, router_endpoint: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def serving(installed: Installed) -> Iterator[tuple[Serving, str, Path]]:
+def serving(installed: Installed) -> Iterator[tuple[LoggedProcess, str, Path]]:
     root = installed.root / "container"
     volume = root / "var" / "lib" / "tracker-homing"
     volume.mkdir(parents=True)
@@ -359,12 +310,12 @@ def serving(installed: Installed) -> Iterator[tuple[Serving, str, Path]]:
         cmd = container_command(root, proc.endpoint)
         assert cmd[0] == "tracker-homing"  # found on PATH: the venv's console script
         cmd[0] = str(installed.venv / "bin" / "tracker-homing")
-        service = Serving(cmd, installed.env, cwd=volume)
+        service = LoggedProcess(cmd, env=installed.env, cwd=volume)
         try:
-            service.wait_for("serving ")
+            service.wait_for_log(" under ", WAIT_S)
             yield service, proc.endpoint, volume
         finally:
-            assert service.stop() == 0, "\n".join(service.lines[-30:])
+            assert service.stop(timeout_s=15) == 0, "\n".join(service.lines[-30:])
 
 
 def _healthcheck(installed: Installed, endpoint: str) -> subprocess.CompletedProcess[str]:
@@ -377,7 +328,7 @@ def _healthcheck(installed: Installed, endpoint: str) -> subprocess.CompletedPro
 
 
 def test_image_start_command_serves_from_the_venv(
-    installed: Installed, serving: tuple[Serving, str, Path]
+    installed: Installed, serving: tuple[LoggedProcess, str, Path]
 ) -> None:
     service, endpoint, volume = serving
     # the image's HEALTHCHECK, as Docker runs it (retried while the routes settle)

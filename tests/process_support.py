@@ -1,0 +1,91 @@
+"""A subprocess whose stderr lines a thread collects, with waits on them under deadlines."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+
+class LoggedProcess:
+    """Starts ``cmd`` (stdin and stdout closed off) and collects its stderr line by line."""
+
+    def __init__(
+        self, cmd: Sequence[str], *, env: dict[str, str] | None = None, cwd: Path | None = None
+    ) -> None:
+        self.cmd = list(cmd)
+        self.lines: list[str] = []
+        self._eof = False
+        self._cond = threading.Condition()
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=cwd,
+        )
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            with self._cond:
+                self.lines.append(line.rstrip("\n"))
+                self._cond.notify_all()
+        with self._cond:
+            self._eof = True
+            self._cond.notify_all()
+
+    def wait_for_match(
+        self, pattern: str, timeout_s: float = 10.0, start: int = 0
+    ) -> re.Match[str]:
+        """The first match of ``pattern`` in a stderr line from index ``start`` on."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                for line in self.lines[start:]:
+                    if match := re.search(pattern, line):
+                        return match
+                remaining = deadline - time.monotonic()
+                # stderr closed: the process exited and every line it wrote has been read
+                if remaining <= 0 or self._eof:
+                    state = "exited" if self._eof else "still running"
+                    log = "\n".join(self.lines[-40:])
+                    raise AssertionError(
+                        f"{' '.join(self.cmd[:4])}: no stderr line matching {pattern!r} "
+                        f"({state}); stderr:\n{log}"
+                    )
+                self._cond.wait(min(remaining, 0.2))
+
+    def wait_for_log(self, text: str, timeout_s: float = 10.0, start: int = 0) -> str:
+        """The first stderr line from index ``start`` on that contains ``text``."""
+        return self.wait_for_match(re.escape(text), timeout_s, start).string
+
+    def log_mark(self) -> int:
+        """Index of the next stderr line (for ``start=``)."""
+        with self._cond:
+            return len(self.lines)
+
+    def log(self) -> str:
+        """Every stderr line so far."""
+        with self._cond:
+            return "\n".join(self.lines)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> int:
+        """Sends ``sig`` (SIGKILL after ``timeout_s``), waits for the exit and the last line."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        with self._cond:
+            self._cond.wait_for(lambda: self._eof, timeout=5)
+        return self.proc.returncode
