@@ -1,8 +1,9 @@
-"""Shared pytest fixtures: a Zenoh router subprocess and a session factory."""
+"""Shared pytest fixtures: a Zenoh router subprocess, a session factory, a UDP receiver."""
 
 from __future__ import annotations
 
 import contextlib
+import socket
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -38,3 +39,14 @@ def zsession() -> Iterator[SessionFactory]:
             return stack.enter_context(open_session(mode, listen, connect, **kwargs))
 
         yield factory
+
+
+@pytest.fixture
+def autopilot() -> Iterator[socket.socket]:
+    """A UDP socket on a free port of 127.0.0.1 that the test owns (an autopilot's, say)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(15.0)
+    yield sock
+    sock.close()

@@ -324,16 +324,6 @@ class FakeClock:
         return self.now
 
 
-@pytest.fixture
-def autopilot() -> Iterator[socket.socket]:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-    sock.bind(("127.0.0.1", 0))
-    sock.settimeout(WAIT_S)
-    yield sock
-    sock.close()
-
-
 def receive(sock: socket.socket) -> Any:
     """One datagram, parsed by pymavlink as an autopilot would."""
     data = sock.recv(65535)

@@ -155,17 +155,6 @@ def udp() -> Iterator[socket.socket]:
     sock.close()
 
 
-@pytest.fixture
-def autopilot() -> Iterator[socket.socket]:
-    """A receiving socket on a free port that the test owns."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-    sock.bind(("127.0.0.1", 0))
-    sock.settimeout(WAIT_S)
-    yield sock
-    sock.close()
-
-
 def receive_frames(sock: socket.socket) -> list[Any]:
     """The frames of one datagram, parsed by pymavlink as an autopilot would."""
     data = sock.recv(65535)
