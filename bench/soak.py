@@ -29,8 +29,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis.strategies import SearchStrategy
 
 from robust_fuzz import QUERY_BATCHES, RAW_BATCHES, FuzzRig, circling_pose
-from robust_router import RouterFigures, router_cycle, router_service
-from robust_support import KillLoop, PoseChecker, RawStreamer, command, status
+from robust_router import RouterFigures, routed_stream, router_cycle
+from robust_support import KillLoop, command, status
 from service_support import ServiceProcess, rss_bytes
 from zenoh_support import RouterProcess, get_json_when_ready, open_session
 
@@ -145,23 +145,11 @@ def soak_router(folder: Path, seconds: float) -> None:
     """Router kill/restart cycles under a 1 kHz stream until ``seconds`` have passed."""
     started = time.monotonic()
     figures = RouterFigures()
-    with (
-        RouterProcess() as router,
-        router_service(folder, router, loss_timeout_s=0.3) as service,
-        open_session("client", connect=[router.endpoint]) as session,
-    ):
-        get_json_when_ready(session, "tracker/vive1/status")
-        checker = PoseChecker(session, "tracker/vive1/homed", keep_seqs=True)
-        streamer = RawStreamer(session, rate_hz=1000.0)
-        try:
-            streamer.set_pose((0.1, 0.2, 0.3))
-            streamer.resume()
-            checker.wait_count(100, timeout_s=10.0)
-            while time.monotonic() < started + seconds:
-                last = router_cycle(router, service, session, streamer, checker, figures)
-        finally:
-            streamer.close()
-            checker.close()
+    with RouterProcess() as router, routed_stream(folder, router) as run:
+        while time.monotonic() < started + seconds:
+            last = router_cycle(
+                router, run.service, run.session, run.streamer, run.checker, figures
+            )
     print(
         f"router: {figures.cycles} kill/restart cycles in {time.monotonic() - started:.0f} s; "
         f"router down {_figures(figures.down_s)}; service publishing again after the "

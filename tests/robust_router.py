@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
+import zenoh
+
 from robust_support import PoseChecker, RawStreamer, status
 from service_support import ServiceProcess
-from zenoh_support import RouterProcess, get_json, wait_until
+from zenoh_support import RouterProcess, get_json, get_json_when_ready, open_session, wait_until
 
 RESUME_DEADLINE_S = 5.0
 """The service must publish again within this long of the router's return."""
@@ -33,6 +37,36 @@ def router_service(folder: Any, router: RouterProcess, loss_timeout_s: float) ->
     """The service in client mode on ``router`` (no listen endpoint of its own)."""
     args = ["--mode", "client", "--connect", router.endpoint]
     return ServiceProcess(folder, [*args, "--loss-timeout-s", str(loss_timeout_s)], listen=False)
+
+
+@dataclass
+class RoutedStream:
+    """A client-mode service behind ``router``, fed at 1 kHz and watched by a pose checker."""
+
+    service: ServiceProcess
+    session: zenoh.Session
+    streamer: RawStreamer
+    checker: PoseChecker
+
+
+@contextmanager
+def routed_stream(folder: Any, router: RouterProcess) -> Iterator[RoutedStream]:
+    """Starts the service on ``router`` and a 1 kHz raw stream; yields once poses flow."""
+    with (
+        router_service(folder, router, loss_timeout_s=0.3) as service,
+        open_session("client", connect=[router.endpoint]) as session,
+    ):
+        get_json_when_ready(session, "tracker/vive1/status")
+        checker = PoseChecker(session, "tracker/vive1/homed", keep_seqs=True)
+        streamer = RawStreamer(session, rate_hz=1000.0)
+        try:
+            streamer.set_pose((0.1, 0.2, 0.3))
+            streamer.resume()
+            checker.wait_count(100, timeout_s=10.0)
+            yield RoutedStream(service, session, streamer, checker)
+        finally:
+            streamer.close()
+            checker.close()
 
 
 def router_cycle(

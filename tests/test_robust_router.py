@@ -11,33 +11,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from robust_router import RESUME_DEADLINE_S, RouterFigures, router_cycle, router_service
-from robust_support import PoseChecker, RawStreamer, status
-from zenoh_support import RouterProcess, get_json_when_ready, open_session
+from robust_router import RESUME_DEADLINE_S, RouterFigures, routed_stream, router_cycle
+from robust_support import status
+from zenoh_support import RouterProcess
 
 CYCLES = 2
 
 
 def test_service_resumes_after_router_restart(router: RouterProcess, tmp_path: Path) -> None:
     figures = RouterFigures()
-    with (
-        router_service(tmp_path, router, loss_timeout_s=0.3) as service,
-        open_session("client", connect=[router.endpoint]) as session,
-    ):
-        get_json_when_ready(session, "tracker/vive1/status")
-        checker = PoseChecker(session, "tracker/vive1/homed", keep_seqs=True)
-        streamer = RawStreamer(session, rate_hz=1000.0)
-        try:
-            streamer.set_pose((0.1, 0.2, 0.3))
-            streamer.resume()
-            checker.wait_count(100, timeout_s=10.0)
-            assert status(session)["tracking"] == "ok"
-            for _ in range(CYCLES):
-                router_cycle(router, service, session, streamer, checker, figures)
-        finally:
-            streamer.close()
-            checker.close()
-        assert service.proc is not None and service.proc.poll() is None
+    with routed_stream(tmp_path, router) as run:
+        assert status(run.session)["tracking"] == "ok"
+        for _ in range(CYCLES):
+            router_cycle(router, run.service, run.session, run.streamer, run.checker, figures)
+        assert run.service.proc is not None and run.service.proc.poll() is None
     assert figures.cycles == CYCLES
     assert max(figures.resume_s) <= RESUME_DEADLINE_S
     print(
