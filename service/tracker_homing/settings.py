@@ -107,4 +107,4 @@ def load_settings(config_file: Path | None = None, **overrides: Any) -> ServiceS
 
     if config_file is not None and not config_file.is_file():
         raise FileNotFoundError(f"config file {config_file} not found")
-    return ServiceSettings.model_validate(_FromFile(**overrides).model_dump())
+    return _FromFile(**overrides)
