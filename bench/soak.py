@@ -48,7 +48,7 @@ def _figures(values: list[float]) -> str:
 def soak_fuzz(folder: Path, seconds: float) -> None:
     """Raw and command batches from hypothesis until ``seconds`` have passed."""
     args = ["--avg-samples", "3", "--avg-timeout-s", "2", "--loss-timeout-s", "5"]
-    args += ["--max-payload-bytes", "4096", "--homed-congestion", "block"]
+    args += ["--max-payload-bytes", "4096"]
     started = time.monotonic()
     with (
         ServiceProcess(folder, args) as service,

@@ -34,7 +34,9 @@ class ServiceProcess:
     """A running `tracker-homing serve`; stderr is collected, the ready line awaited.
 
     ``args`` are extra serve options; by default the service is a peer listening on
-    a free loopback port, with its calibration under ``folder``. :meth:`start` may be
+    a free loopback port, with its calibration under ``folder``, and publishes ``homed``
+    with congestion control BLOCK, so that tests which count poses see every one (the
+    production default DROP may drop under load; ``args`` may say otherwise). :meth:`start` may be
     called again after :meth:`stop` (a restart on the same port).
     """
 
@@ -68,6 +70,7 @@ class ServiceProcess:
     def command_line(self) -> list[str]:
         """The serve command run."""
         cmd = [*CLI, "serve", "--calibration-path", str(self.folder / "{id}.json")]
+        cmd += ["--homed-congestion", "block"]
         if self.listen:
             cmd += ["--listen", self.endpoint]
         return cmd + self.args

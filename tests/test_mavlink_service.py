@@ -244,7 +244,6 @@ def test_simulator_over_mavlink_homes_the_tracker(
     tmp_path: Path, zsession: SessionFactory, udp: socket.socket, convention: str, version: int
 ) -> None:
     args = ["--mavlink-in", "udpin:127.0.0.1:0", "--avg-samples", str(AVG)]
-    args += ["--homed-congestion", "block"]  # every homed pose reaches the test
     if convention == "standard":
         args += ["--mavlink-convention", "standard"]  # rexygen is the default
     with start_service(tmp_path, args) as service:
@@ -349,7 +348,7 @@ def test_flood_of_malformed_datagrams_is_counted_and_good_ones_pass(
         ("no_rotation", lambda: encode_standard((0.0, 0.0, 0.0), q_ok, 1)),  # cov[0] NaN
     ]
     bad_per_batch, batches = 60, 12
-    args = ["--mavlink-in", "udpin:127.0.0.1:0", "--homed-congestion", "block"]
+    args = ["--mavlink-in", "udpin:127.0.0.1:0"]
     with start_service(tmp_path, args) as service:
         address = ("127.0.0.1", mavlink_in_port(service))
         session = zsession("client", connect=[service.endpoint])
@@ -460,7 +459,7 @@ def test_autopilot_receives_the_homed_pose(
     rate_hz: float,
 ) -> None:
     out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
-    args = ["--mavlink-out", out, "--avg-samples", "10", "--homed-congestion", "block"]
+    args = ["--mavlink-out", out, "--avg-samples", "10"]
     if frame != "enu-to-ned":  # the defaults: enu-to-ned, 30 Hz
         args += ["--mavlink-out-frame", frame]
     if rate_hz != 30.0:

@@ -68,8 +68,6 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FuzzRig]:
         "5",
         "--max-payload-bytes",
         str(MAX_PAYLOAD_BYTES),
-        "--homed-congestion",
-        "block",
     ]
     service = ServiceProcess(folder, args)
     service.start()

@@ -29,7 +29,7 @@ def _tracking(collector: Collector, state: str, start: int, timeout_s: float = 5
 def test_lost_tracker_stops_publishing_and_recovers(tmp_path: Path) -> None:
     args = ["--tracker", "vive1", "--tracker", "vive2", "--loss-timeout-s", str(LOSS_TIMEOUT_S)]
     with (
-        ServiceProcess(tmp_path, [*args, "--homed-congestion", "block"]) as service,
+        ServiceProcess(tmp_path, args) as service,
         open_session("client", connect=[service.endpoint]) as session,
         Collector(session, "tracker/vive1/status") as status1,
     ):

@@ -1,7 +1,7 @@
 """Over a thousand malformed raw payloads while a good stream flows: counted, never fatal.
 
-The service runs with ``--homed-congestion block`` so that "every good sample is
-published" can be checked exactly (the default DROP may drop under congestion).
+The test services publish ``homed`` with congestion control BLOCK (``ServiceProcess``), so
+that "every good sample is published" can be checked exactly (DROP may drop under load).
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ def _big() -> tuple[str, bytes]:
 
 def test_malformed_payloads_are_counted_while_good_samples_flow(tmp_path: Path) -> None:
     rng = random.Random(7)
-    with served(tmp_path, ["--homed-congestion", "block"]) as cell:
+    with served(tmp_path) as cell:
         pid = cell.service.proc.pid if cell.service.proc else 0
         sent: Counter[str] = Counter()
 
