@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m tracker_homing.demo
+	$(BIN)/python -m tracker_homing.sim.demo
 
 test: lint typecheck pytest
 
@@ -37,10 +37,10 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_service.py $(BENCH_ARGS)
 
 soak: $(STAMP)
-	$(BIN)/python bench/soak.py $(SOAK_ARGS)
+	PYTHONPATH=tests $(BIN)/python tests/robust/soak.py $(SOAK_ARGS)
 
 schemas: $(STAMP)
-	$(BIN)/python -m tracker_homing.schemas schemas service/tracker_homing/schemas
+	$(BIN)/python -m tracker_homing.io.schema_files schemas service/tracker_homing/contract/schemas
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache

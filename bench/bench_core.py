@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from tracker_homing.homing import Proposal, TrackerHoming
-from tracker_homing.params import HomingParams
-from tracker_homing.rotations import Quat, Vec3
-from tracker_homing.samples import Sample, parse_raw
+from tracker_homing.contract.params import HomingParams
+from tracker_homing.core.homing import Proposal, TrackerHoming
+from tracker_homing.core.rotations import Quat, Vec3
+from tracker_homing.core.samples import Sample, parse_raw
 
 TARGET = 100_000  # samples/s the core must sustain on one core (issue 2)
 PAYLOADS = 4096  # distinct payloads cycled through (like a live stream, not one cached object)

@@ -54,8 +54,8 @@ import numpy.typing as npt
 import zenoh
 
 from bench_core import cpu_model, homed_and_zeroed_tracker, random_quat
-from tracker_homing.calibration import Calibration
-from tracker_homing.calibration_store import save_calibration
+from tracker_homing.contract.calibration import Calibration
+from tracker_homing.io.calibration_store import save_calibration
 
 PREFIX = "tracker"
 BODIES = 4096  # distinct poses cycled through by the publisher
@@ -586,9 +586,9 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
     The last one, ``TrackerServer.ingest(parse_raw(...))``, is the whole raw callback
     except Zenoh's delivery: lock, parse, feed, encode and a put without subscribers.
     """
-    from tracker_homing.params import HomingParams
-    from tracker_homing.samples import Sample, parse_raw
-    from tracker_homing.tracker_server import TrackerServer, encode_pose
+    from tracker_homing.contract.params import HomingParams
+    from tracker_homing.core.samples import Sample, parse_raw
+    from tracker_homing.io.tracker_server import TrackerServer, encode_pose
 
     bodies = pose_bodies(random.Random(7))
     payloads = [b'{"seq":%d,%s}' % (i, body) for i, body in enumerate(bodies)]

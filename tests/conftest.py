@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from zenoh_support import Mode, RouterProcess, SessionFactory, open_session
+from support.sessions import Mode, RouterProcess, SessionFactory, open_session
 
 
 @pytest.fixture

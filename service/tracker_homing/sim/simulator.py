@@ -1,0 +1,588 @@
+"""A simulated 6-DoF tracker with a hidden base frame, for tests and the demo.
+
+The simulator holds a random (seeded) transform of the cell frame F_c into the
+base-station frame F_b: ``R_bc`` and ``p_bc`` (the origin O_c = P1, in F_b [m]).
+It is told where the tracker is as a pose in F_c and publishes what a real
+tracker would report, raw samples in F_b (SPEC 5)::
+
+    p_b = p_bc + R_bc p_c + n_p            n_p ~ N(0, noise_mm^2) per axis [mm → m]
+    R_b,tr = R_bc R_c,tr Exp([n_r]x)       n_r ~ N(0, noise_deg^2) per axis [deg → rad]
+
+The orientation noise is a rotation vector applied in the tracker frame; each
+quaternion is sent as q or -q at random. ``seq`` counts up from 0 and ``stamp``
+is the wall time [s]. The ground truth never leaves the simulator except through
+:attr:`SimulatedTracker.truth` and the ``sim/truth`` queryable, so a test can
+check that the service recovers it.
+
+Samples go to *sinks* (:class:`SampleSink`); the default one publishes JSON on
+``{prefix}/{id}/raw``. Other transports plug in as extra sinks, see
+:func:`build_extra_sinks`: :class:`MavlinkSink` sends each sample as a MAVLink
+``VISION_POSITION_ESTIMATE`` (``--mavlink-out udpout:HOST:PORT``), in the
+REXYGEN convention (mm, R_b,tr row by row in ``covariance[0..8]``) or the
+standard one (metres, roll/pitch/yaw rad), MAVLink 2 or 1. With
+``--mavlink-out`` the Zenoh raw publishing is off unless ``--zenoh-raw`` is
+given; the Zenoh session still serves ``sim/goto`` and ``sim/truth``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Protocol
+
+import numpy as np
+import orjson
+import zenoh
+
+from ..core.mavlink_codec import (
+    DEFAULT_COMPID,
+    DEFAULT_SYSID,
+    Convention,
+    check_convention,
+    encode_raw_pose,
+)
+from ..core.rotations import (
+    IDENTITY_QUAT,
+    FloatArray,
+    Mat3,
+    Quat,
+    Vec3,
+    matrix_to_quat,
+    quat_multiply,
+    quat_normalize,
+    quat_to_matrix,
+)
+from ..io.mavlink_udp import open_udpout
+
+__all__ = [
+    "MavlinkSink",
+    "SampleSink",
+    "SimSample",
+    "SimTruth",
+    "SimulatedTracker",
+    "ZenohSink",
+    "parse_pose_json",
+]
+
+log = logging.getLogger("tracker_homing.sim")
+
+_NOISE_BLOCK = 256  # noise rows drawn from the generator at once
+_MAX_LAG_S = 0.25  # behind schedule by more than this: skip ahead instead of bursting
+
+Rotation = Quat | Mat3 | FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class SimSample:
+    """One simulated raw sample: the tracker pose in F_b.
+
+    ``position`` [m]; ``orientation`` unit quaternion (w, x, y, z) of R_b,tr with
+    the random sign it is sent with; ``stamp`` wall time [s]; ``seq`` from 0.
+    """
+
+    seq: int
+    stamp: float
+    position: Vec3
+    orientation: Quat
+
+
+@dataclass(frozen=True, slots=True)
+class SimTruth:
+    """The hidden transform of F_c into F_b: ``p_b = p_bc + R_bc p_c``."""
+
+    r_bc: Mat3
+    p_bc: Vec3
+
+    @property
+    def q_bc(self) -> Quat:
+        """R_bc as a unit quaternion (w >= 0)."""
+        return matrix_to_quat(self.r_bc)
+
+    def to_base(self, position_c: Vec3, rotation_c: Rotation = IDENTITY_QUAT) -> tuple[Vec3, Quat]:
+        """Noise-free pose in F_b (p_b [m], q_b,tr) of a pose given in F_c."""
+        r = self.r_bc
+        x, y, z = (float(v) for v in position_c)
+        p_b = (
+            self.p_bc[0] + r[0][0] * x + r[0][1] * y + r[0][2] * z,
+            self.p_bc[1] + r[1][0] * x + r[1][1] * y + r[1][2] * z,
+            self.p_bc[2] + r[2][0] * x + r[2][1] * y + r[2][2] * z,
+        )
+        q_b = quat_normalize(quat_multiply(self.q_bc, as_quat(rotation_c)))
+        return p_b, q_b
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``sim/truth`` reply: ``{"r_bc": [[...]], "p_bc": {x,y,z}, "q_bc": {x,y,z,w}}``."""
+        w, x, y, z = self.q_bc
+        return {
+            "r_bc": [list(row) for row in self.r_bc],
+            "p_bc": {"x": self.p_bc[0], "y": self.p_bc[1], "z": self.p_bc[2]},
+            "q_bc": {"x": x, "y": y, "z": z, "w": w},
+        }
+
+
+def as_quat(rotation: Rotation) -> Quat:
+    """A unit quaternion (w, x, y, z) from a quaternion or a 3x3 rotation matrix."""
+    arr = np.asarray(rotation, dtype=np.float64)
+    if arr.shape == (4,):
+        n = float(np.linalg.norm(arr))
+        if not math.isfinite(n) or n < 1e-9:
+            raise ValueError("quaternion must be finite and non-zero")
+        w, x, y, z = (float(v) / n for v in arr)
+        return (w, x, y, z)
+    if arr.shape == (3, 3):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("rotation matrix must be finite")
+        return matrix_to_quat(arr)
+    raise ValueError(f"rotation must be a quaternion (4,) or a matrix (3, 3), not {arr.shape}")
+
+
+def random_truth(rng: np.random.Generator) -> SimTruth:
+    """A uniformly random R_bc and an origin p_bc in a ±2 m box [m]."""
+    q = rng.standard_normal(4)
+    q /= np.linalg.norm(q)
+    r_bc = quat_to_matrix((float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+    p = rng.uniform(-2.0, 2.0, 3)
+    return SimTruth(r_bc=r_bc, p_bc=(float(p[0]), float(p[1]), float(p[2])))
+
+
+class SampleSink(Protocol):
+    """Where simulated samples go. ``emit`` is called from the publishing thread."""
+
+    def emit(self, sample: SimSample) -> None:
+        """Send one sample; must be cheap and must not raise for transient errors."""
+
+    def close(self) -> None:
+        """Release the transport (called once by :meth:`SimulatedTracker.stop`)."""
+
+
+def sample_to_json(sample: SimSample, rotmat: bool = False) -> bytes:
+    """The SPEC 5 raw-sample JSON of a sample (``rotmat`` instead of ``orientation`` if asked)."""
+    px, py, pz = sample.position
+    doc: dict[str, Any] = {"position": {"x": px, "y": py, "z": pz}}
+    if rotmat:
+        doc["rotmat"] = quat_to_matrix(sample.orientation)
+    else:
+        w, x, y, z = sample.orientation
+        doc["orientation"] = {"x": x, "y": y, "z": z, "w": w}
+    doc["stamp"] = sample.stamp
+    doc["seq"] = sample.seq
+    return orjson.dumps(doc)
+
+
+class ZenohSink:
+    """Publishes samples as JSON (``application/json``) on a key, by default ``{prefix}/{id}/raw``.
+
+    Congestion control defaults to BLOCK so that bursts (:meth:`SimulatedTracker.send_samples`)
+    are not dropped silently; pass DROP to behave like a lossy sensor.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        *,
+        rotmat: bool = False,
+        congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.BLOCK,
+    ) -> None:
+        self.key = key
+        self._rotmat = rotmat
+        self._publisher = session.declare_publisher(
+            key,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=congestion_control,
+        )
+
+    def emit(self, sample: SimSample) -> None:
+        """Publish one sample."""
+        self._publisher.put(sample_to_json(sample, self._rotmat))
+
+    def close(self) -> None:
+        """Undeclare the publisher (a no-op once the session is closed)."""
+        with contextlib.suppress(zenoh.ZError):
+            self._publisher.undeclare()
+
+
+class MavlinkSink:
+    """Sends samples to ``udpout:HOST:PORT`` as ``VISION_POSITION_ESTIMATE``, one datagram each.
+
+    ``convention`` ``rexygen`` (x, y, z = p_b [mm], covariance[0..8] = R_b,tr row
+    by row) or ``standard`` (p_b [m], roll/pitch/yaw [rad]); ``mavlink_version``
+    1 or 2 (a REXYGEN MAVLink 1 frame carries the extension fields, as pymavlink's
+    ``force_mavlink1`` packs them). ``usec`` = round(stamp * 1e6); the MAVLink
+    sequence number is ``seq`` mod 256. Send errors are counted in ``errors``.
+    """
+
+    def __init__(
+        self,
+        endpoint: str,
+        convention: Convention = "rexygen",
+        mavlink_version: int = 2,
+        *,
+        sysid: int = DEFAULT_SYSID,
+        compid: int = DEFAULT_COMPID,
+    ) -> None:
+        if mavlink_version not in (1, 2):
+            raise ValueError(f"MAVLink version must be 1 or 2, got {mavlink_version!r}")
+        if not (0 <= sysid <= 255 and 0 <= compid <= 255):
+            raise ValueError("MAVLink system and component ids are 0..255")
+        self.endpoint = endpoint
+        self.convention = check_convention(convention)
+        self.mavlink_version = mavlink_version
+        self.sysid = sysid
+        self.compid = compid
+        self._sock, self._addr = open_udpout(endpoint)
+        self.sent = 0
+        self.errors = 0
+
+    def encode(self, sample: SimSample) -> bytes:
+        """The MAVLink frame of one sample."""
+        return encode_raw_pose(
+            sample.position,
+            sample.orientation,
+            max(0, round(sample.stamp * 1e6)),
+            self.convention,
+            mavlink_version=self.mavlink_version,
+            sysid=self.sysid,
+            compid=self.compid,
+            seq=sample.seq,
+        )
+
+    def emit(self, sample: SimSample) -> None:
+        """Send one sample (an OSError is counted, not raised)."""
+        try:
+            self._sock.sendto(self.encode(sample), self._addr)
+        except OSError as exc:
+            self.errors += 1
+            log.debug("sim: MAVLink send failed: %s", exc)
+            return
+        self.sent += 1
+
+    def close(self) -> None:
+        """Close the socket."""
+        self._sock.close()
+
+
+class SimulatedTracker:
+    """A tracker that publishes noisy raw samples in F_b of a pose commanded in F_c.
+
+    ``rate_hz`` samples per second; ``noise_mm`` position sigma per axis [mm];
+    ``noise_deg`` orientation sigma per axis of the rotation-vector noise [deg];
+    ``seed`` fixes the hidden frame and the noise. ``truth`` replaces the random
+    hidden frame. ``session=None`` publishes only to ``extra_sinks``.
+
+    Thread-safe: :meth:`move_to`, :meth:`jump`, :meth:`pause`, :meth:`resume` and
+    :meth:`send_samples` may be called from any thread while it runs.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session | None,
+        tracker_id: str,
+        prefix: str = "tracker",
+        rate_hz: float = 250.0,
+        noise_mm: float = 0.3,
+        noise_deg: float = 0.05,
+        seed: int = 0,
+        *,
+        truth: SimTruth | None = None,
+        rotmat: bool = False,
+        random_signs: bool = True,
+        congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.BLOCK,
+        extra_sinks: Sequence[SampleSink] = (),
+    ) -> None:
+        if not rate_hz > 0.0 or not math.isfinite(rate_hz):
+            raise ValueError("rate_hz must be positive")
+        if noise_mm < 0.0 or noise_deg < 0.0:
+            raise ValueError("noise must be >= 0")
+        self.tracker_id = tracker_id
+        self.prefix = prefix
+        self.key = f"{prefix}/{tracker_id}/raw"
+        self.rate_hz = float(rate_hz)
+        self.noise_mm = float(noise_mm)
+        self.noise_deg = float(noise_deg)
+        self._sigma_p = self.noise_mm * 1e-3
+        self._sigma_r = math.radians(self.noise_deg)
+        self._random_signs = random_signs
+        self._rng = np.random.default_rng(seed)
+        self._truth = truth if truth is not None else random_truth(self._rng)
+        self._session = session
+        self._rotmat = rotmat
+        self._congestion_control = congestion_control
+        self._extra_sinks = list(extra_sinks)
+        self._sinks: list[SampleSink] = []
+
+        # Commanded pose in F_c and its noise-free image in F_b (swapped as one tuple).
+        self._commanded: tuple[Vec3, Quat] = ((0.0, 0.0, 0.0), IDENTITY_QUAT)
+        self._target_b: tuple[Vec3, Quat] = self._truth.to_base(*self._commanded)
+        self._pending_jump: tuple[int, Vec3] | None = None  # (at samples_sent, offset in F_c)
+
+        self._emit_lock = threading.Lock()  # one sample at a time: seq, noise, sinks
+        self._cv = threading.Condition()
+        self._paused = False
+        self._parked = False  # the thread is waiting in the paused state
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        self._seq = 0
+        self._noise: list[list[float]] = []
+        self._signs: list[bool] = []
+        self._noise_i = 0
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def truth(self) -> SimTruth:
+        """The hidden R_bc and p_bc [m]."""
+        return self._truth
+
+    @property
+    def commanded(self) -> tuple[Vec3, Quat]:
+        """The pose now commanded, in F_c: (p_c [m], q_c,tr)."""
+        return self._commanded
+
+    @property
+    def samples_sent(self) -> int:
+        """Samples emitted so far (also the next ``seq``)."""
+        return self._seq
+
+    @property
+    def paused(self) -> bool:
+        """True while the periodic publishing is paused (a lost tracker)."""
+        return self._paused
+
+    @property
+    def running(self) -> bool:
+        """True between :meth:`start` and :meth:`stop`."""
+        return self._thread is not None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> SimulatedTracker:
+        """Declare the sinks and start the publishing thread."""
+        if self._thread is not None:
+            raise RuntimeError("simulator already started")
+        self._open_sinks()
+        with self._cv:
+            self._stopping = False
+        self._thread = threading.Thread(
+            target=self._run, name=f"sim-{self.tracker_id}", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread (joined within 1 s) and close the sinks. Idempotent."""
+        with self._cv:
+            self._stopping = True
+            self._cv.notify_all()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=1.0)
+        with self._emit_lock:
+            sinks, self._sinks = self._sinks, []
+        for sink in sinks:
+            try:
+                sink.close()
+            except Exception:  # a sink failing to close must not stop the others
+                log.exception("sim: closing a sink failed")
+
+    def __enter__(self) -> SimulatedTracker:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    def _open_sinks(self) -> None:
+        sinks: list[SampleSink] = []
+        if self._session is not None:
+            sinks.append(
+                ZenohSink(
+                    self._session,
+                    self.key,
+                    rotmat=self._rotmat,
+                    congestion_control=self._congestion_control,
+                )
+            )
+        sinks.extend(self._extra_sinks)
+        with self._emit_lock:
+            self._sinks = sinks
+
+    # ------------------------------------------------------------------ control
+    def move_to(self, position_c: Sequence[float], rotation_c: Rotation = IDENTITY_QUAT) -> None:
+        """Put the tracker at ``position_c`` [m] with orientation ``rotation_c`` (R_c,tr), in F_c.
+
+        ``rotation_c`` is a quaternion (w, x, y, z) or a 3x3 matrix. Takes effect
+        from the next sample; cancels a pending :meth:`jump`.
+        """
+        p = _as_vec3(position_c)
+        q = as_quat(rotation_c)
+        with self._emit_lock:
+            self._pending_jump = None
+            self._set_commanded(p, q)
+
+    def jump(self, offset_c: Sequence[float] = (0.01, 0.0, 0.0), after_samples: int = 0) -> None:
+        """Move the commanded position by ``offset_c`` [m, F_c] after ``after_samples`` samples.
+
+        The default is a sudden 10 mm step along X_c: emitted in the middle of a
+        teach window it must make the service reject the window (``moved``).
+        """
+        if after_samples < 0:
+            raise ValueError("after_samples must be >= 0")
+        offset = _as_vec3(offset_c)
+        with self._emit_lock:
+            if after_samples == 0:
+                self._apply_offset(offset)
+            else:
+                self._pending_jump = (self._seq + after_samples, offset)
+
+    def pause(self) -> None:
+        """Stop the periodic publishing (the tracker is lost); :meth:`send_samples` still works.
+
+        Returns once the publishing thread is parked (within one period), so no
+        periodic sample is emitted after it returns.
+        """
+        with self._cv:
+            self._paused = True
+            self._cv.notify_all()
+            thread = self._thread
+            if thread is not None and thread.is_alive():
+                self._cv.wait_for(
+                    lambda: self._parked or self._stopping or not thread.is_alive(), timeout=1.0
+                )
+
+    def resume(self) -> None:
+        """Restart the periodic publishing, on a fresh schedule."""
+        with self._cv:
+            self._paused = False
+            self._cv.notify_all()
+
+    def send_samples(self, n: int) -> list[SimSample]:
+        """Emit ``n`` samples now from the caller's thread (deterministic bursts, e.g. paused)."""
+        if not self._sinks and self._session is not None:
+            raise RuntimeError("start() the simulator before sending samples")
+        return [self._emit() for _ in range(n)]
+
+    def sample(self) -> SimSample:
+        """Draw the next sample without sending it (advances ``seq`` and the noise)."""
+        with self._emit_lock:
+            return self._next_sample()
+
+    # ------------------------------------------------------------------ internals
+    def _set_commanded(self, p: Vec3, q: Quat) -> None:
+        self._commanded = (p, q)
+        self._target_b = self._truth.to_base(p, q)
+
+    def _apply_offset(self, offset: Vec3) -> None:
+        (x, y, z), q = self._commanded
+        self._set_commanded((x + offset[0], y + offset[1], z + offset[2]), q)
+
+    def _refill_noise(self) -> None:
+        self._noise = self._rng.standard_normal((_NOISE_BLOCK, 6)).tolist()
+        self._signs = (self._rng.random(_NOISE_BLOCK) < 0.5).tolist()
+        self._noise_i = 0
+
+    def _next_sample(self) -> SimSample:
+        """Caller holds ``_emit_lock``."""
+        if self._pending_jump is not None and self._seq >= self._pending_jump[0]:
+            offset = self._pending_jump[1]
+            self._pending_jump = None
+            self._apply_offset(offset)
+        if self._noise_i >= len(self._noise):
+            self._refill_noise()
+        n = self._noise[self._noise_i]
+        flip = self._random_signs and self._signs[self._noise_i]
+        self._noise_i += 1
+
+        (px, py, pz), q_b = self._target_b
+        sp, sr = self._sigma_p, self._sigma_r
+        position = (px + sp * n[0], py + sp * n[1], pz + sp * n[2])
+        vx, vy, vz = sr * n[3], sr * n[4], sr * n[5]
+        angle = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if angle > 0.0:
+            s = math.sin(0.5 * angle) / angle
+            q_noise = (math.cos(0.5 * angle), vx * s, vy * s, vz * s)
+            q = quat_multiply(q_b, q_noise)
+        else:
+            q = q_b
+        if flip:
+            q = (-q[0], -q[1], -q[2], -q[3])
+        sample = SimSample(seq=self._seq, stamp=time.time(), position=position, orientation=q)
+        self._seq += 1
+        return sample
+
+    def _emit(self) -> SimSample:
+        with self._emit_lock:
+            sample = self._next_sample()
+            for sink in self._sinks:
+                try:
+                    sink.emit(sample)
+                except Exception:  # keep publishing: a transient transport error is not fatal
+                    log.exception("sim: sink failed on seq %d", sample.seq)
+        return sample
+
+    def _run(self) -> None:
+        """Deadline-based loop: next_t += period, sleep until then; skip ahead when far behind."""
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while True:
+            with self._cv:
+                if self._paused and not self._stopping:
+                    self._parked = True
+                    self._cv.notify_all()
+                    self._cv.wait_for(lambda: not self._paused or self._stopping)
+                    self._parked = False
+                    next_t = time.monotonic()
+                if self._stopping:
+                    return
+            self._emit()
+            next_t += period
+            with self._cv:
+                delay = next_t - time.monotonic()
+                if delay > 0.0:
+                    if self._cv.wait_for(lambda: self._stopping, timeout=delay):
+                        return
+                elif delay < -_MAX_LAG_S:
+                    next_t = time.monotonic()
+
+
+def _as_vec3(v: Sequence[float] | FloatArray) -> Vec3:
+    x, y, z = (float(c) for c in v)
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise ValueError("position must be finite")
+    return (x, y, z)
+
+
+def parse_pose_json(payload: bytes) -> tuple[Vec3, Quat]:
+    """Parse a ``sim/goto`` payload: ``{"position": {x,y,z}, "orientation": {x,y,z,w}}`` in F_c.
+
+    ``orientation`` may be left out (identity) or replaced by ``"rotmat": [[...]]``.
+    Raises ValueError with a message for a person.
+    """
+    try:
+        doc = json.loads(payload)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"payload is not JSON: {exc}") from exc
+    if not isinstance(doc, dict) or not isinstance(doc.get("position"), dict):
+        raise ValueError('expected {"position": {"x": .., "y": .., "z": ..}, "orientation": ..}')
+    try:
+        pos = doc["position"]
+        position = _as_vec3((pos["x"], pos["y"], pos["z"]))
+        if doc.get("orientation") is not None:
+            o = doc["orientation"]
+            rotation: Rotation = (float(o["w"]), float(o["x"]), float(o["y"]), float(o["z"]))
+        elif doc.get("rotmat") is not None:
+            rotation = np.asarray(doc["rotmat"], dtype=np.float64)
+        else:
+            rotation = IDENTITY_QUAT
+        return position, as_quat(rotation)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"bad pose: {exc!r}") from exc
