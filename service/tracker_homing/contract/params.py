@@ -1,4 +1,9 @@
-"""Homing parameters (SPEC 2), validated once when the service starts."""
+"""Homing parameters (SPEC 2): the one declaration of their names, defaults, bounds and units.
+
+Settings, environment variables, the TOML file, ``serve`` flags and their help are derived
+from these fields; every bound is a sane range for a real cell, so that no value can make
+the service spin, overflow or accept nonsense.
+"""
 
 from __future__ import annotations
 
@@ -10,20 +15,47 @@ class HomingParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    avg_samples: int = Field(100, ge=1, le=100_000, description="samples averaged per teach/zero")
+    avg_samples: int = Field(
+        100, ge=1, le=100_000, description="samples averaged per teach, zero and verify"
+    )
     zero_after_home: bool = Field(False, description="zero the orientation at P1 after homing")
     min_point_distance_m: float = Field(
-        0.02, gt=0.0, description="P2 and P3 must be at least this far from P1 [m]"
+        0.02, ge=0.001, le=100.0, description="P2 and P3 must be at least this far from P1 [m]"
     )
     min_axis_angle_deg: float = Field(
-        5.0, gt=0.0, lt=90.0, description="P3 must be this far [deg] from the X axis"
+        5.0, ge=0.1, le=89.0, description="P3 must be at least this far from the X axis [deg]"
     )
     max_spread_mm: float = Field(
-        5.0, gt=0.0, description="max RMS position spread of a window [mm]"
+        5.0,
+        ge=0.01,
+        le=1000.0,
+        description="a window with a position farther than this from its mean is refused [mm]",
     )
     max_spread_deg: float = Field(
-        2.0, gt=0.0, description="max RMS orientation spread of a window [deg]"
+        2.0,
+        ge=0.01,
+        le=180.0,
+        description="a window with an orientation farther than this from its mean is refused [deg]",
     )
     avg_timeout_s: float = Field(
-        10.0, gt=0.0, description="a teach/zero not complete after this fails [s]"
+        10.0, ge=0.1, le=3600.0, description="a teach/zero/verify not complete after this fails [s]"
+    )
+    verify_tolerance_mm: float = Field(
+        2.0,
+        ge=0.01,
+        le=1000.0,
+        description="a verified point farther than this from its taught position is out of "
+        "tolerance [mm]",
+    )
+    reference_drift_mm: float = Field(
+        3.0,
+        ge=0.01,
+        le=1000.0,
+        description="a reference tracker moved more than this since homing: F_b moved [mm]",
+    )
+    reference_drift_deg: float = Field(
+        0.5,
+        ge=0.01,
+        le=180.0,
+        description="a reference tracker turned more than this since homing: F_b moved [deg]",
     )
