@@ -1,0 +1,127 @@
+"""A reference tracker fixed to the cell: its drift and the base-frame change (docs/trust-maths.md).
+
+REF's averaged raw pose (p_b [m], R_b,ref) is stored when a homing completes. A later
+averaged pose of the same, unmoved REF differs only because F_b moved: the rigid change
+``T = T_now · T_stored⁻¹`` maps a cell point's old F_b coordinates x_b to its new ones
+``R_T x_b + t_T``. Carrying the homing through T keeps homed poses in F_c.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from .rotations import FloatArray, Quat, Vec3, angles_to_deg, chordal_mean, quat_to_matrix
+
+
+class ReferencePose(NamedTuple):
+    """An averaged raw pose of REF: ``position`` p_b [m] (3,), ``rotation`` R_b,ref (3, 3)."""
+
+    position: FloatArray
+    rotation: FloatArray
+
+
+class BaseChange(NamedTuple):
+    """The rigid change T of F_b: new F_b coordinates = ``rotation`` @ old + ``translation`` [m]."""
+
+    rotation: FloatArray
+    translation: FloatArray
+
+
+def drift(stored: ReferencePose, now: ReferencePose) -> tuple[float, float]:
+    """``(drift_mm, drift_deg)``: distance between REF's two mean positions in F_b [mm] and the
+    angle between its two orientations [deg] (atan2 form: accurate near 0 and 180 deg)."""
+    distance_mm = float(np.linalg.norm(now.position - stored.position)) * 1000.0
+    angle_deg = float(angles_to_deg(now.rotation[None], stored.rotation)[0])
+    return distance_mm, angle_deg
+
+
+def base_change(stored: ReferencePose, now: ReferencePose) -> BaseChange:
+    """T = T_now · T_stored⁻¹: ``R_T = R_now R_storedᵀ``, ``t_T = p_now − R_T p_stored``."""
+    r_t = now.rotation @ stored.rotation.T
+    return BaseChange(rotation=r_t, translation=now.position - r_t @ stored.position)
+
+
+def carry_point(p_b: FloatArray, change: BaseChange) -> FloatArray:
+    """A cell point's F_b position [m] after the change: ``R_T p_b + t_T``."""
+    carried: FloatArray = change.rotation @ p_b + change.translation
+    return carried
+
+
+def compensated_homing(
+    r_bc: FloatArray, p1: FloatArray, change: BaseChange
+) -> tuple[FloatArray, FloatArray]:
+    """The homing ``(R_bc, P1)`` carried through the change: ``(R_T R_bc, R_T P1 + t_T)``.
+
+    Raw samples of the moved base homed with it give the homed poses that the unmoved
+    base's samples gave with ``(R_bc, P1)``.
+    """
+    r_bc_moved: FloatArray = change.rotation @ r_bc
+    return r_bc_moved, carry_point(p1, change)
+
+
+class RollingPose:
+    """Mean of REF's last ``capacity`` raw poses, O(1) per sample.
+
+    Running sums of the positions and of the rotation matrices over a ring buffer; each
+    ``capacity`` additions the sums are recomputed exactly (``math.fsum``) from the buffer, so
+    rounding never accumulates over more than 2·capacity updates. The chordal mean (SVD) is
+    taken only in :meth:`mean`.
+    """
+
+    __slots__ = ("_buffer", "_capacity", "_next", "_since_resum", "_sums")
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"a rolling mean needs a capacity of at least 1, not {capacity}")
+        self._capacity = capacity
+        self._buffer: list[tuple[float, ...]] = []
+        self._next = 0
+        self._since_resum = 0
+        self._sums = [0.0] * 12
+
+    @property
+    def capacity(self) -> int:
+        """The number of samples averaged when the buffer is full."""
+        return self._capacity
+
+    @property
+    def count(self) -> int:
+        """The number of samples in the mean (at most ``capacity``)."""
+        return len(self._buffer)
+
+    def add(self, position: Vec3, orientation: Quat) -> None:
+        """Add a raw sample: p_b [m] and a unit quaternion q_b,ref (w, x, y, z)."""
+        r = quat_to_matrix(orientation)
+        entry = (position[0], position[1], position[2], *r[0], *r[1], *r[2])
+        if len(self._buffer) < self._capacity:
+            self._buffer.append(entry)
+            self._sums = [s + e for s, e in zip(self._sums, entry, strict=True)]
+        else:
+            old = self._buffer[self._next]
+            self._buffer[self._next] = entry
+            self._next = (self._next + 1) % self._capacity
+            self._sums = [s + e - o for s, e, o in zip(self._sums, entry, old, strict=True)]
+        self._since_resum += 1
+        if self._since_resum >= self._capacity:
+            self._sums = [math.fsum(column) for column in zip(*self._buffer, strict=True)]
+            self._since_resum = 0
+
+    def clear(self) -> None:
+        """Forget every sample (e.g. when REF was lost, so no stale sample enters the mean)."""
+        self._buffer.clear()
+        self._next = 0
+        self._since_resum = 0
+        self._sums = [0.0] * 12
+
+    def mean(self) -> ReferencePose | None:
+        """Mean position and chordal-mean rotation of the buffered samples; None when empty."""
+        n = len(self._buffer)
+        if n == 0:
+            return None
+        position = np.array(self._sums[:3]) / n
+        # The chordal mean of one matrix (the sum) is its projection onto SO(3).
+        rotation = chordal_mean(np.array(self._sums[3:]).reshape(1, 3, 3))
+        return ReferencePose(position=position, rotation=rotation)
