@@ -375,6 +375,7 @@ def homed_calibration(tracker: str) -> Calibration:
     """A homed and zeroed calibration (tilted, offset frame, turned zero) for ``tracker``."""
     core = homed_and_zeroed_tracker()
     return Calibration(
+        prefix=PREFIX,
         tracker=tracker,
         saved_at=None,
         parameters=core.params,
@@ -586,9 +587,14 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
     The last one, ``TrackerServer.ingest(parse_raw(...))``, is the whole raw callback
     except Zenoh's delivery: lock, parse, feed, encode and a put without subscribers.
     """
+    from datetime import datetime, timezone
+
     from tracker_homing.contract.params import HomingParams
+    from tracker_homing.contract.payloads import ServiceInfo
+    from tracker_homing.core.pose_json import encode_pose
     from tracker_homing.core.samples import Sample, parse_raw
-    from tracker_homing.io.tracker_server import TrackerServer, encode_pose
+    from tracker_homing.core.tracker import TrackerCore
+    from tracker_homing.io.tracker_server import TrackerServer
 
     bodies = pose_bodies(random.Random(7))
     payloads = [b'{"seq":%d,%s}' % (i, body) for i, body in enumerate(bodies)]
@@ -611,16 +617,28 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
         ("encode_pose (orjson.dumps)", cost(lambda i: encode_pose("t0", poses[i]))),
     ]
     with zenoh.open(zenoh_config("peer", [], [])) as session:
-        server = TrackerServer(
-            session,
+        info = ServiceInfo(
+            zid=str(session.info.zid()),
+            host="bench",
+            pid=os.getpid(),
+            started_at=datetime.now(timezone.utc),
+        )
+        tracker = TrackerCore(
             PREFIX,
             "t0",
             HomingParams(),
-            str(folder / "{id}.json"),
             loss_timeout_s=60.0,
+            calibration_path=str(folder / "t0.json"),
+            service=info,
+            version="bench",
+        )
+        server = TrackerServer(
+            tracker,
+            folder / "t0.json",
             max_payload_bytes=65_536,
             homed_congestion=zenoh.CongestionControl.BLOCK,
         )
+        server.start(session)
         try:
             whole = cost(lambda i: server.ingest(parse_raw(payloads[i])))
         finally:

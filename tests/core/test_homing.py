@@ -11,256 +11,48 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from support.cells import (
+    EXACT,
+    MOVED,
+    P1_C,
+    P2_C,
+    P3_C,
+    PROBES,
+    R_P1,
+    R_P2,
+    R_P3,
+    WORLD,
+    Cell,
+    N,
+    Point,
+    World,
+    assert_flags,
+    assert_output_pose,
+    assert_quat,
+    assert_raw,
+    assert_spread,
+    error_of,
+    expected_spread,
+    rotation_of,
+    snapshot,
+    still,
+)
 from support.strategies import PROPERTY_SETTINGS, BaseFrame, base_frames, unit_quaternions
 from tracker_homing.contract.calibration import CalibrationState, ZeroOffset
-from tracker_homing.contract.params import HomingParams
+from tracker_homing.contract.params import MAX_WINDOW, HomingParams
 from tracker_homing.contract.payloads import Quaternion, Vector3
 from tracker_homing.core.homing import (
-    MAX_WINDOW,
-    CommandResult,
-    HomedPose,
     Pending,
     Proposal,
-    TrackerHoming,
 )
 from tracker_homing.core.samples import Sample
-
-FloatArray = npt.NDArray[np.float64]
-Finished = CommandResult | Proposal | None
-Point = Sequence[float] | FloatArray  # a position [m]
-
-EXACT = 1e-9
-DT = 0.004  # s between samples (250 Hz)
-N = 6  # avg_samples in most tests (even: antithetic noise comes in pairs)
-
-# Teach points in F_c [m]: P1 at the origin, P2 on +X, P3 on the +Y side but not on the Y axis.
-P1_C = (0.0, 0.0, 0.0)
-P2_C = (0.8, 0.0, 0.0)
-P3_C = (0.3, 0.5, 0.0)
-# The tracker's orientation in F_c at each point (any orientation is allowed).
-R_P1 = Rotation.from_euler("ZYX", [30.0, -20.0, 10.0], degrees=True)
-R_P2 = Rotation.from_euler("ZYX", [-100.0, 45.0, 170.0], degrees=True)
-R_P3 = Rotation.from_euler("ZYX", [5.0, 80.0, -60.0], degrees=True)
-
-# Poses in F_c at which the outputs are checked (away from gimbal lock and the ±180° cut).
-PROBES: list[tuple[tuple[float, float, float], Rotation]] = [
-    ((0.0, 0.0, 0.0), Rotation.identity()),
-    ((0.1, 0.2, 0.3), Rotation.from_euler("ZYX", [10.0, 20.0, 30.0], degrees=True)),
-    ((-1.5, 2.25, -0.75), Rotation.from_euler("ZYX", [-135.0, -60.0, 95.0], degrees=True)),
-    ((3.0, -0.4, 1.1), Rotation.from_rotvec([0.3, -2.0, 1.2])),
-]
-
-
-def wxyz(r: Rotation) -> tuple[float, float, float, float]:
-    """Quaternion (w, x, y, z) of a scipy rotation (scipy's order is x, y, z, w)."""
-    x, y, z, w = (float(v) for v in r.as_quat())
-    return (w, x, y, z)
-
-
-def rotation_of(q: Sequence[float]) -> Rotation:
-    """scipy rotation of a quaternion (w, x, y, z)."""
-    return Rotation.from_quat([q[1], q[2], q[3], q[0]])
-
-
-def vec(p: Point) -> tuple[float, float, float]:
-    return (float(p[0]), float(p[1]), float(p[2]))
-
-
-@dataclass(frozen=True)
-class World:
-    """The hidden truth: F_c seen from F_b (rotation R_bc, origin P1 in F_b [m])."""
-
-    r_bc: Rotation
-    origin: FloatArray
-
-    @classmethod
-    def of(cls, frame: BaseFrame) -> World:
-        return cls(Rotation.from_matrix(frame.r_bc), np.asarray(frame.origin, dtype=np.float64))
-
-    def raw(
-        self,
-        p_c: Point,
-        r_c: Rotation,
-        seq: int | None = None,
-        stamp: float | None = None,
-    ) -> Sample:
-        """The raw sample (p_b, q_b,tr) of the tracker at pose (p_c, R_c,tr) in F_c."""
-        p_b = self.origin + self.r_bc.apply(np.asarray(p_c, dtype=np.float64))
-        return Sample(vec(p_b), wxyz(self.r_bc * r_c), stamp, seq)
-
-    def homed(self, sample: Sample) -> tuple[FloatArray, Rotation]:
-        """The F_c pose (p_c, R_c,tr) of a raw sample, by the SPEC 3 formula."""
-        p_c = self.r_bc.inv().apply(np.asarray(sample.position) - self.origin)
-        return p_c, self.r_bc.inv() * rotation_of(sample.orientation)
-
-
-WORLD = World(
-    Rotation.from_euler("ZYX", [70.0, -25.0, 140.0], degrees=True), np.array([1.2, -0.7, 2.3])
-)
-# The same room after a base station was moved.
-MOVED = World(
-    Rotation.from_euler("ZYX", [-40.0, 10.0, -5.0], degrees=True), np.array([-0.3, 2.0, 0.4])
-)
-
-
-def still(
-    world: World,
-    p_c: Point,
-    r_c: Rotation,
-    n: int = N,
-    noise_m: float = 0.0,
-    noise_rad: float = 0.0,
-    seed: int = 0,
-    flip: bool = False,
-) -> list[Sample]:
-    """``n`` samples of a tracker held still at (p_c, R_c,tr), with antithetic noise.
-
-    Sample 2k gets (+d_k, R·exp(+w_k)) and sample 2k+1 gets (−d_k, R·exp(−w_k)), so the mean
-    position is p_c and the chordal mean is R_c,tr exactly. ``flip`` negates every other
-    quaternion (the same rotation).
-    """
-    rng = np.random.default_rng(seed)
-    out: list[Sample] = []
-    for k in range(n):
-        if k % 2 == 0:
-            d = rng.normal(size=3) * noise_m
-            w = rng.normal(size=3) * noise_rad
-        sign = 1.0 if k % 2 == 0 else -1.0
-        p = np.asarray(p_c, dtype=np.float64) + sign * d
-        s = world.raw(p, r_c * Rotation.from_rotvec(sign * w))
-        if flip and k % 2 == 1:
-            s = Sample(s.position, (-s.orientation[0], -s.orientation[1], -s.orientation[2],
-                                    -s.orientation[3]))  # fmt: skip
-        out.append(s)
-    return out
-
-
-def expected_spread(n: int, noise_m: float, noise_rad: float, seed: int) -> tuple[float, float]:
-    """The RMS spreads [mm], [deg] of :func:`still`'s window, computed from its draws."""
-    rng = np.random.default_rng(seed)
-    d2: list[float] = []
-    w2: list[float] = []
-    for k in range(n):
-        if k % 2 == 0:
-            d = rng.normal(size=3) * noise_m
-            w = rng.normal(size=3) * noise_rad
-        d2.append(float(d @ d))
-        w2.append(float(w @ w))
-    return math.sqrt(sum(d2) / n) * 1000.0, math.degrees(math.sqrt(sum(w2) / n))
-
-
-class Cell:
-    """A TrackerHoming driven by an injected clock that advances ``DT`` per sample."""
-
-    def __init__(self, params: HomingParams | None = None) -> None:
-        self.th = TrackerHoming(params or HomingParams(avg_samples=N))
-        self.now = 100.0
-
-    def feed(self, sample: Sample) -> tuple[HomedPose, Finished]:
-        self.now += DT
-        return self.th.feed(sample, self.now)
-
-    def window(self, samples: Sequence[Sample]) -> CommandResult | Proposal:
-        """Feeds a window; only its last sample may finish the command."""
-        for s in samples[:-1]:
-            pose, finished = self.feed(s)
-            assert finished is None
-            assert pose.waiting_for_avg
-        _pose, finished = self.feed(samples[-1])
-        assert finished is not None
-        assert not self.th.waiting_for_avg
-        return finished
-
-    def teach(self, samples: Sequence[Sample], n: int | None = None) -> CommandResult | Proposal:
-        assert self.th.start_teach(self.now, samples=n) is None
-        assert self.th.waiting_for_avg
-        return self.window(samples)
-
-    def zero(self, samples: Sequence[Sample], n: int | None = None) -> CommandResult | Proposal:
-        assert self.th.start_zero(self.now, samples=n) is None
-        return self.window(samples)
-
-    def ok(self, finished: CommandResult | Proposal) -> CommandResult:
-        """The ok result of a finished command, accepting a proposal as a successful save would."""
-        result = self.th.accept(finished) if isinstance(finished, Proposal) else finished
-        assert result.ok, result.payload()
-        return result
-
-    def home(
-        self, world: World = WORLD, noise_m: float = 0.0, noise_rad: float = 0.0
-    ) -> CommandResult:
-        """Teaches P1, P2, P3 of ``world`` and accepts the homing."""
-        for p, r in ((P1_C, R_P1), (P2_C, R_P2)):
-            result = self.teach(still(world, p, r, noise_m=noise_m, noise_rad=noise_rad))
-            assert isinstance(result, CommandResult)
-            assert result.ok, result.payload()
-        proposal = self.teach(still(world, P3_C, R_P3, noise_m=noise_m, noise_rad=noise_rad))
-        assert isinstance(proposal, Proposal)
-        return self.ok(proposal)
-
-    def out(self, sample: Sample) -> HomedPose:
-        pose, finished = self.feed(sample)
-        assert finished is None
-        return pose
-
-
-def error_of(finished: Finished, code: str) -> CommandResult:
-    assert isinstance(finished, CommandResult), finished
-    assert not finished.ok
-    assert finished.code == code, finished.payload()
-    assert finished.message
-    return finished
-
-
-def assert_pose(pose: HomedPose, p: Point, r: Rotation, tol: float = EXACT) -> None:
-    """The outputs equal position ``p`` [m] and rotation ``r``: rotmat, quaternion, Euler."""
-    np.testing.assert_allclose(pose.position, p, atol=tol, rtol=0)
-    np.testing.assert_allclose(np.array(pose.rotmat), r.as_matrix(), atol=tol, rtol=0)
-    assert_quat(pose.orientation, r, tol)
-    np.testing.assert_allclose(pose.zyx_deg, r.as_euler("ZYX", degrees=True), atol=1e-6, rtol=0)
-
-
-def assert_quat(q: Sequence[float], r: Rotation, tol: float = EXACT) -> None:
-    """``q`` is the unit quaternion of ``r`` with w ≥ 0 (either sign when w = 0)."""
-    assert q[0] >= 0.0
-    ref = np.array(wxyz(r))
-    if np.linalg.norm(ref + np.asarray(q)) < np.linalg.norm(ref - np.asarray(q)):
-        assert ref[0] <= tol  # the sign may only differ when w is 0
-        ref = -ref
-    np.testing.assert_allclose(q, ref, atol=tol, rtol=0)
-
-
-def assert_raw(pose: HomedPose, sample: Sample) -> None:
-    """The outputs are the raw pose itself (no homing, no zero)."""
-    assert pose.frame == "raw"
-    assert_pose(pose, sample.position, rotation_of(sample.orientation))
-
-
-def assert_flags(th: TrackerHoming, order: int, home: bool, zero: bool, waiting: bool) -> None:
-    assert th.teach_point_order == order
-    assert th.home_done is home
-    assert th.zero_done is zero
-    assert th.waiting_for_avg is waiting
-
-
-def snapshot(cell: Cell) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
-    """Outputs for the probes (fed through the cell; no command may be running)."""
-    outs: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
-    for p, r in PROBES:
-        pose = cell.out(WORLD.raw(p, r))
-        outs.append((pose.position, pose.orientation))
-    return outs
-
 
 # --- homing ----------------------------------------------------------------------------------
 
@@ -285,7 +77,7 @@ def test_three_point_teach_gives_the_known_poses(noise_m: float, noise_rad: floa
         pose = cell.out(WORLD.raw(p, r))
         assert pose.frame == "homed"
         assert (pose.home_done, pose.zero_done, pose.teach_point_order) == (True, False, 3)
-        assert_pose(pose, p, r)
+        assert_output_pose(pose, p, r)
     # R_bc in force is the hidden one.
     assert cell.th.state.homing is not None
     np.testing.assert_allclose(cell.th.state.homing.r_bc, WORLD.r_bc.as_matrix(), atol=EXACT)
@@ -348,7 +140,7 @@ def test_random_base_frames_give_the_known_poses(
     for i, (p, q) in enumerate(points):
         finished = cell.teach(still(world, p, rotation_of(q), n=2))
         result = cell.ok(finished)
-        assert result.details["point"] == i + 1
+        assert result.model_dump(mode="json")["point"] == i + 1
     r = rotation_of(probe_q)
     pose = cell.out(world.raw(probe_p, r))
     np.testing.assert_allclose(pose.position, probe_p, atol=EXACT, rtol=0)
@@ -389,11 +181,9 @@ def test_flags_and_results_at_each_step() -> None:
     assert finished is not None
     result = cell.ok(finished)
     assert_flags(th, 1, False, False, False)
-    spread_mm, spread_deg = expected_spread(N, 0.001, 0.002, 3)
-    d = result.details
+    d = result.model_dump(mode="json")
     assert d["point"] == 1 and d["samples"] == N
-    assert d["spread_mm"] == pytest.approx(spread_mm, abs=1e-9)
-    assert d["spread_deg"] == pytest.approx(spread_deg, abs=1e-9)
+    assert_spread(d, expected_spread(N, 0.001, 0.002, 3))
     p1_b = WORLD.raw(P1_C, R_P1)
     np.testing.assert_allclose(
         [d["position_b"][k] for k in "xyz"], p1_b.position, atol=EXACT, rtol=0
@@ -401,7 +191,7 @@ def test_flags_and_results_at_each_step() -> None:
     assert (d["home_done"], d["zero_done"], d["teach_point_order"]) == (False, False, 1)
 
     result = cell.ok(cell.teach(still(WORLD, P2_C, R_P2)))
-    assert result.details["point"] == 2
+    assert result.model_dump(mode="json")["point"] == 2
     assert_flags(th, 2, False, False, False)
 
     assert th.start_teach(cell.now) is None
@@ -416,8 +206,8 @@ def test_flags_and_results_at_each_step() -> None:
     result = th.accept(proposal)
     assert result is proposal.result
     assert_flags(th, 3, True, False, False)
-    assert result.details["point"] == 3
-    assert result.details["quality"] == pytest.approx(
+    assert result.model_dump(mode="json")["point"] == 3
+    assert result.model_dump(mode="json")["quality"] == pytest.approx(
         {
             "p1_p2_m": 0.8,
             "p1_p3_m": math.hypot(0.3, 0.5),
@@ -452,11 +242,11 @@ def test_teach_while_homed_keeps_the_old_homing_until_the_new_p3() -> None:
             assert pose.home_done and pose.frame == "homed" and pose.waiting_for_avg
             assert pose.teach_point_order == (3 if point == 1 else point - 1)
         result = cell.ok(cell.window(still(MOVED, p, r)[-1:]))
-        assert result.details["point"] == point
+        assert result.model_dump(mode="json")["point"] == point
         assert_flags(cell.th, point, True, False, False)
         pose = cell.out(probe)
         assert pose.home_done and pose.teach_point_order == point
-        assert_pose(pose, old_p, old_r)
+        assert_output_pose(pose, old_p, old_r)
     old_state = cell.th.state
     proposal = cell.teach(still(MOVED, P3_C, R_P3))
     assert isinstance(proposal, Proposal)
@@ -465,7 +255,7 @@ def test_teach_while_homed_keeps_the_old_homing_until_the_new_p3() -> None:
     cell.ok(proposal)
     assert_flags(cell.th, 3, True, False, False)
     new_p, new_r = MOVED.homed(probe)
-    assert_pose(cell.out(probe), new_p, new_r)
+    assert_output_pose(cell.out(probe), new_p, new_r)
     np.testing.assert_allclose(new_p, (0.4, 0.1, -0.2), atol=EXACT)
 
 
@@ -474,14 +264,14 @@ def test_zero_in_force_survives_a_reteach_until_p3_then_clears() -> None:
     cell.home()
     cell.ok(cell.zero(still(WORLD, (0.2, 0.2, 0.2), R_P2)))
     probe = WORLD.raw((0.2, 0.2, 0.2), R_P2)
-    assert_pose(cell.out(probe), (0, 0, 0), Rotation.identity())
+    assert_output_pose(cell.out(probe), (0, 0, 0), Rotation.identity())
     cell.ok(cell.teach(still(WORLD, P1_C, R_P1)))
     assert_flags(cell.th, 1, True, True, False)
-    assert_pose(cell.out(probe), (0, 0, 0), Rotation.identity())
+    assert_output_pose(cell.out(probe), (0, 0, 0), Rotation.identity())
     cell.ok(cell.teach(still(WORLD, P2_C, R_P2)))
     cell.ok(cell.teach(still(WORLD, P3_C, R_P3)))
     assert_flags(cell.th, 3, True, False, False)
-    assert_pose(cell.out(probe), (0.2, 0.2, 0.2), R_P2)
+    assert_output_pose(cell.out(probe), (0.2, 0.2, 0.2), R_P2)
 
 
 def test_rejected_p3_of_a_reteach_keeps_the_old_homing() -> None:
@@ -495,7 +285,7 @@ def test_rejected_p3_of_a_reteach_keeps_the_old_homing() -> None:
     assert_flags(cell.th, 2, True, False, False)
     probe = MOVED.raw((1.0, 2.0, 3.0), R_P3)
     p, r = WORLD.homed(probe)
-    assert_pose(cell.out(probe), p, r)
+    assert_output_pose(cell.out(probe), p, r)
 
 
 # --- busy, reset -----------------------------------------------------------------------------
@@ -543,15 +333,14 @@ def test_reset_during_averaging_cancels_and_clears() -> None:
     error_of(cancelled, "cancelled")
     assert cancelled.command == "teach" and "P2" in cancelled.message
     assert result.ok and result.command == "reset"
-    assert (result.details["home_done"], result.details["zero_done"]) == (False, False)
-    assert result.details["teach_point_order"] == 0
+    assert (result.home_done, result.zero_done, result.teach_point_order) == (False, False, 0)
     assert_flags(cell.th, 0, False, False, False)
     assert cell.th.state == CalibrationState()
     assert cell.th.pending is None
     s = WORLD.raw(P2_C, R_P2)
     assert_raw(cell.out(s), s)
     # The next teach starts a fresh sequence at P1.
-    assert cell.ok(cell.teach(still(WORLD, P1_C, R_P1))).details["point"] == 1
+    assert cell.ok(cell.teach(still(WORLD, P1_C, R_P1))).model_dump(mode="json")["point"] == 1
 
 
 def test_reset_without_averaging_has_nothing_to_cancel() -> None:
@@ -594,9 +383,9 @@ def test_p2_on_p1_is_too_close_and_p2_can_be_retaught(p2: tuple[float, float, fl
     rejected = error_of(cell.teach(still(WORLD, p2, R_P2, noise_m=1e-5)), "too_close")
     assert rejected.command == "teach" and "P2" in rejected.message
     _assert_rejection_kept_state(cell, before, 1)
-    assert cell.ok(cell.teach(still(WORLD, P2_C, R_P2))).details["point"] == 2
+    assert cell.ok(cell.teach(still(WORLD, P2_C, R_P2))).model_dump(mode="json")["point"] == 2
     cell.ok(cell.teach(still(WORLD, P3_C, R_P3)))
-    assert_pose(cell.out(WORLD.raw((0.1, 0.2, 0.3), R_P3)), (0.1, 0.2, 0.3), R_P3)
+    assert_output_pose(cell.out(WORLD.raw((0.1, 0.2, 0.3), R_P3)), (0.1, 0.2, 0.3), R_P3)
 
 
 @pytest.mark.parametrize(
@@ -646,14 +435,28 @@ def test_p3_too_close_to_p1() -> None:
 
 
 def test_ten_mm_jump_in_a_window_is_moved() -> None:
-    """A 10 mm step half-way gives an RMS spread of 5 mm (= |step|/2)."""
+    """A 10 mm step half-way puts every sample 5 mm (= |step|/2) from the mean."""
     cell = _taught_p1(HomingParams(avg_samples=N, max_spread_mm=4.0))
     before = cell.th.state
     window = still(WORLD, P2_C, R_P2)[:3] + still(WORLD, (0.81, 0.0, 0.0), R_P2)[:3]
     rejected = error_of(cell.teach(window), "moved")
     assert "5.00 mm" in rejected.message
     _assert_rejection_kept_state(cell, before, 1)
-    assert cell.ok(cell.teach(still(WORLD, P2_C, R_P2))).details["point"] == 2
+    assert cell.ok(cell.teach(still(WORLD, P2_C, R_P2))).model_dump(mode="json")["point"] == 2
+
+
+@pytest.mark.parametrize("at", [1, N - 1])
+def test_a_late_or_early_ten_mm_jump_is_moved_with_default_limits(at: int) -> None:
+    """One sample 10 mm off lies 10 (N−1)/N mm from the mean, while the RMS is only
+    10 √(N−1)/N mm (3.7 mm for N = 6, inside the 5 mm limit): the rule is on the peak."""
+    cell = Cell(HomingParams(avg_samples=N))
+    window = still(WORLD, P1_C, R_P1)
+    window[at] = WORLD.raw((0.0, 0.0, 0.010), R_P1)
+    rejected = error_of(cell.teach(window), "moved")
+    peak_mm, rms_mm = 10.0 * (N - 1) / N, 10.0 * math.sqrt(N - 1) / N
+    assert rms_mm < HomingParams().max_spread_mm < peak_mm
+    assert f"{peak_mm:.2f} mm" in rejected.message and f"RMS {rms_mm:.2f} mm" in rejected.message
+    assert_flags(cell.th, 0, False, False, False)
 
 
 def test_twelve_mm_jump_is_moved_with_default_limits() -> None:
@@ -700,7 +503,7 @@ def test_timeout_by_tick() -> None:
     assert cell.th.tick(start + 20.0) is None
     _assert_rejection_kept_state(cell, before, 1)
     cell.now = start + 11.0
-    assert cell.ok(cell.teach(still(WORLD, P2_C, R_P2))).details["point"] == 2
+    assert cell.ok(cell.teach(still(WORLD, P2_C, R_P2))).model_dump(mode="json")["point"] == 2
 
 
 def test_timeout_by_a_late_sample() -> None:
@@ -741,15 +544,17 @@ def test_zero_before_homing_works_on_the_raw_pose() -> None:
     assert proposal.state.zero is not None and proposal.state.zero.frame == "raw"
     result = cell.ok(proposal)
     assert_flags(cell.th, 0, False, True, False)
-    d = result.details
+    d = result.model_dump(mode="json")
     np.testing.assert_allclose([d["p0"][k] for k in "xyz"], at.position, atol=EXACT)
     p0, r0 = np.asarray(at.position), rotation_of(at.orientation)
     pose = cell.out(at)
     assert pose.frame == "raw" and pose.zero_done and not pose.home_done
-    assert_pose(pose, (0.0, 0.0, 0.0), Rotation.identity())
+    assert_output_pose(pose, (0.0, 0.0, 0.0), Rotation.identity())
     for p, r in PROBES:
         s = WORLD.raw(p, r)
-        assert_pose(cell.out(s), np.asarray(s.position) - p0, rotation_of(s.orientation) * r0.inv())
+        assert_output_pose(
+            cell.out(s), np.asarray(s.position) - p0, rotation_of(s.orientation) * r0.inv()
+        )
 
 
 def test_zero_after_homing_works_on_the_homed_pose() -> None:
@@ -763,14 +568,12 @@ def test_zero_after_homing_works_on_the_homed_pose() -> None:
     result = cell.ok(proposal)
     assert cell.th.state.zero is not None and cell.th.state.zero.frame == "homed"
     assert_flags(cell.th, 3, True, True, False)
-    d = result.details
-    spread_mm, spread_deg = expected_spread(N, 2e-4, 2e-3, 5)
-    assert d["spread_mm"] == pytest.approx(spread_mm, abs=1e-9)
-    assert d["spread_deg"] == pytest.approx(spread_deg, abs=1e-9)
+    d = result.model_dump(mode="json")
+    assert_spread(d, expected_spread(N, 2e-4, 2e-3, 5))
     np.testing.assert_allclose([d["p0"][k] for k in "xyz"], p0, atol=EXACT)
-    assert_pose(cell.out(WORLD.raw(p0, r0)), (0.0, 0.0, 0.0), Rotation.identity())
+    assert_output_pose(cell.out(WORLD.raw(p0, r0)), (0.0, 0.0, 0.0), Rotation.identity())
     for p, r in PROBES:
-        assert_pose(cell.out(WORLD.raw(p, r)), np.subtract(p, p0), r * r0.inv())
+        assert_output_pose(cell.out(WORLD.raw(p, r)), np.subtract(p, p0), r * r0.inv())
 
 
 def test_zero_during_the_first_sequence_is_cleared_by_the_homing() -> None:
@@ -780,26 +583,26 @@ def test_zero_during_the_first_sequence_is_cleared_by_the_homing() -> None:
     cell.ok(cell.teach(still(WORLD, P2_C, R_P2)))
     proposal = cell.teach(still(WORLD, P3_C, R_P3))
     assert isinstance(proposal, Proposal) and proposal.state.zero is None
-    assert proposal.result.details["zero_done"] is False
+    assert proposal.result.model_dump(mode="json")["zero_done"] is False
     cell.ok(proposal)
     assert_flags(cell.th, 3, True, False, False)
-    assert_pose(cell.out(WORLD.raw(P2_C, R_P2)), P2_C, R_P2)
+    assert_output_pose(cell.out(WORLD.raw(P2_C, R_P2)), P2_C, R_P2)
 
 
 def test_zero_after_home_zeroes_the_orientation_at_p1() -> None:
     cell = Cell(HomingParams(avg_samples=N, zero_after_home=True))
     cell.ok(cell.zero(still(WORLD, P2_C, R_P2)))  # an earlier zero is replaced
     result = cell.home(noise_m=3e-4, noise_rad=1e-3)
-    assert result.details["zero_done"] is True
+    assert result.model_dump(mode="json")["zero_done"] is True
     assert "zeroed at P1" in result.message
     assert_flags(cell.th, 3, True, True, False)
     zero = cell.th.state.zero
     assert zero is not None and zero.frame == "homed" and zero.samples == N
     # Back at P1 in the same orientation: zero position, identity orientation.
-    assert_pose(cell.out(WORLD.raw(P1_C, R_P1)), (0.0, 0.0, 0.0), Rotation.identity())
+    assert_output_pose(cell.out(WORLD.raw(P1_C, R_P1)), (0.0, 0.0, 0.0), Rotation.identity())
     # p0 = 0: positions are F_c's; orientations are relative to the P1 orientation.
     for p, r in PROBES:
-        assert_pose(cell.out(WORLD.raw(p, r)), p, r * R_P1.inv())
+        assert_output_pose(cell.out(WORLD.raw(p, r)), p, r * R_P1.inv())
 
 
 def test_zero_after_home_false_clears_an_earlier_zero() -> None:
@@ -809,7 +612,7 @@ def test_zero_after_home_false_clears_an_earlier_zero() -> None:
     assert cell.th.zero_done
     cell.home()
     assert_flags(cell.th, 3, True, False, False)
-    assert_pose(cell.out(WORLD.raw(P2_C, R_P2)), P2_C, R_P2)
+    assert_output_pose(cell.out(WORLD.raw(P2_C, R_P2)), P2_C, R_P2)
 
 
 # --- proposal protocol -----------------------------------------------------------------------
@@ -821,7 +624,7 @@ def test_refused_homing_leaves_the_state_and_p3_can_be_retaught() -> None:
     proposal = cell.teach(still(WORLD, P3_C, R_P3))
     assert isinstance(proposal, Proposal)
     refused = cell.th.refuse(proposal, "save_failed", "cannot write calibration/vive1.json")
-    assert refused.payload() == {
+    assert refused.model_dump(mode="json") == {
         "ok": False,
         "command": "teach",
         "error": "save_failed",
@@ -845,7 +648,7 @@ def test_refused_zero_leaves_the_old_zero() -> None:
     assert isinstance(proposal, Proposal)
     assert error_of(cell.th.refuse(proposal, "save_failed", "disk full"), "save_failed")
     assert cell.th.state is before
-    assert_pose(cell.out(WORLD.raw(P2_C, R_P2)), (0.0, 0.0, 0.0), Rotation.identity())
+    assert_output_pose(cell.out(WORLD.raw(P2_C, R_P2)), (0.0, 0.0, 0.0), Rotation.identity())
 
 
 def test_only_the_pending_proposal_can_be_accepted() -> None:
@@ -859,7 +662,7 @@ def test_only_the_pending_proposal_can_be_accepted() -> None:
     with pytest.raises(RuntimeError):
         cell.th.accept(proposal)  # only once
     with pytest.raises(RuntimeError):
-        cell.th.refuse(proposal, "x", "y")
+        cell.th.refuse(proposal, "save_failed", "y")
 
 
 # --- load ------------------------------------------------------------------------------------
@@ -879,13 +682,19 @@ def test_load_of_a_consistent_state(zero: bool) -> None:
     cell = _taught_p1()  # a sequence under way is dropped by the load
     result = cell.th.load(state)
     assert result.ok and result.command == "load"
-    assert result.details == {"home_done": True, "zero_done": zero, "teach_point_order": 3}
+    assert result.model_dump(exclude={"ok", "command", "message"}) == {
+        "home_done": True,
+        "zero_done": zero,
+        "teach_point_order": 3,
+    }
     assert_flags(cell.th, 3, True, zero, False)
     assert cell.th.state == state
     expected = (0.0, 0.0, 0.0) if zero else P2_C
-    assert_pose(cell.out(WORLD.raw(P2_C, R_P2)), expected, Rotation.identity() if zero else R_P2)
+    assert_output_pose(
+        cell.out(WORLD.raw(P2_C, R_P2)), expected, Rotation.identity() if zero else R_P2
+    )
     # After a load the next teach is P1 of a new sequence.
-    assert cell.ok(cell.teach(still(WORLD, P1_C, R_P1))).details["point"] == 1
+    assert cell.ok(cell.teach(still(WORLD, P1_C, R_P1))).model_dump(mode="json")["point"] == 1
 
 
 def test_load_of_an_empty_state_and_of_a_raw_zero() -> None:
@@ -897,7 +706,7 @@ def test_load_of_an_empty_state_and_of_a_raw_zero() -> None:
     raw_zero.ok(raw_zero.zero(still(WORLD, P2_C, R_P2)))
     assert cell.th.load(raw_zero.th.state).ok
     assert_flags(cell.th, 0, False, True, False)
-    assert_pose(cell.out(WORLD.raw(P2_C, R_P2)), (0.0, 0.0, 0.0), Rotation.identity())
+    assert_output_pose(cell.out(WORLD.raw(P2_C, R_P2)), (0.0, 0.0, 0.0), Rotation.identity())
 
 
 def _inconsistent_states() -> dict[str, CalibrationState]:
@@ -913,6 +722,8 @@ def _inconsistent_states() -> dict[str, CalibrationState]:
         samples=1,
         spread_mm=0.0,
         spread_deg=0.0,
+        rms_mm=0.0,
+        rms_deg=0.0,
     )
     long_q = Quaternion(x=0.0, y=0.0, z=0.0, w=1.01)
     return {
@@ -972,9 +783,9 @@ def test_load_of_an_inconsistent_state_is_refused(case: str) -> None:
 def test_per_call_samples_override() -> None:
     cell = Cell()
     result = cell.ok(cell.teach(still(WORLD, P1_C, R_P1, n=3), n=3))
-    assert result.details["samples"] == 3
+    assert result.model_dump(mode="json")["samples"] == 3
     result = cell.ok(cell.teach(still(WORLD, P2_C, R_P2, n=1), n=1))
-    assert result.details["samples"] == 1
+    assert result.model_dump(mode="json")["samples"] == 1
     proposal = cell.teach(still(WORLD, P3_C, R_P3, n=10), n=10)
     assert isinstance(proposal, Proposal) and proposal.state.homing is not None
     assert proposal.state.homing.p3.samples == 10
@@ -1004,14 +815,14 @@ def test_quaternion_sign_flips_do_not_change_the_mean() -> None:
             window = still(WORLD, p, r, noise_m=1e-4, noise_rad=0.01, seed=11, flip=flip)
             if flip:
                 assert any(s.orientation[0] < 0 for s in window)
-            results.append(cell.ok(cell.teach(window)).details)
-        assert_pose(cell.out(WORLD.raw(P2_C, R_P2)), P2_C, R_P2)
+            results.append(cell.ok(cell.teach(window)).model_dump(mode="json"))
+        assert_output_pose(cell.out(WORLD.raw(P2_C, R_P2)), P2_C, R_P2)
     plain, flipped = results[:3], results[3:]
     for a, b in zip(plain, flipped, strict=True):
         for key in ("x", "y", "z", "w"):
             assert a["orientation_b"][key] == pytest.approx(b["orientation_b"][key], abs=1e-12)
         assert a["spread_deg"] == pytest.approx(b["spread_deg"], abs=1e-9)
-        assert a["spread_deg"] == pytest.approx(expected_spread(N, 1e-4, 0.01, 11)[1], abs=1e-9)
+        assert_spread(a, expected_spread(N, 1e-4, 0.01, 11))
 
 
 # --- reply payloads --------------------------------------------------------------------------
@@ -1019,26 +830,26 @@ def test_quaternion_sign_flips_do_not_change_the_mean() -> None:
 
 def test_payload_of_ok_and_error_results() -> None:
     cell = Cell()
-    p1 = cell.ok(cell.teach(still(WORLD, P1_C, R_P1))).payload()
+    p1 = cell.ok(cell.teach(still(WORLD, P1_C, R_P1))).model_dump(mode="json")
     assert p1["ok"] is True and p1["command"] == "teach" and "error" not in p1
     assert isinstance(p1["message"], str) and p1["message"]
     assert {"point", "samples", "spread_mm", "spread_deg"} <= p1.keys()
     assert (p1["point"], p1["samples"]) == (1, N)
     assert "quality" not in p1
     cell.ok(cell.teach(still(WORLD, P2_C, R_P2)))
-    p3 = cell.ok(cell.teach(still(WORLD, P3_C, R_P3))).payload()
+    p3 = cell.ok(cell.teach(still(WORLD, P3_C, R_P3))).model_dump(mode="json")
     assert p3["ok"] is True and p3["point"] == 3
     assert set(p3["quality"]) == {"p1_p2_m", "p1_p3_m", "angle_deg"}
     assert (p3["home_done"], p3["zero_done"], p3["teach_point_order"]) == (True, False, 3)
-    zero = cell.ok(cell.zero(still(WORLD, P2_C, R_P2))).payload()
+    zero = cell.ok(cell.zero(still(WORLD, P2_C, R_P2))).model_dump(mode="json")
     assert zero["command"] == "zero" and zero["zero_done"] is True
     assert set(zero["p0"]) == {"x", "y", "z"} and set(zero["r0"]) == {"x", "y", "z", "w"}
     busy_cell = Cell()
     busy_cell.th.start_teach(0.0)
     busy = busy_cell.th.start_zero(0.0)
     assert busy is not None
-    err = busy.payload()
+    err = busy.model_dump(mode="json")
     assert err == {"ok": False, "command": "zero", "error": "busy", "message": err["message"]}
-    assert err["message"].endswith("reset")
+    assert err["message"].endswith("cancel it")
     for payload in (p1, p3, zero, err):
         assert json.loads(json.dumps(payload)) == payload  # plain JSON types only

@@ -97,7 +97,7 @@ def test_sigkill_during_saves_leaves_the_old_or_the_new_file(tmp_path: Path) -> 
 
             loaded = load_calibration(path, TRACKER)
             assert loaded.zero is not None
-            n = loaded.zero.samples
+            n = loaded.zero.samples - 1
             assert n in (last_saved, last_saved + 1), (n, last_saved)
             assert loaded == make_calibration(n)
             new_on_disk += n == last_saved + 1
@@ -113,10 +113,12 @@ def test_sigkill_during_saves_leaves_the_old_or_the_new_file(tmp_path: Path) -> 
     assert server.returncode == 0
 
     # The parent saves over whatever the last kill left; stale temp files go away.
+    before = load_calibration(path, TRACKER)
     report = save_calibration(path, make_calibration(next_n))
     assert report.moved_aside is None
     assert load_calibration(path, TRACKER) == make_calibration(next_n)
-    assert os.listdir(path.parent) == ["vive1.json"]
+    assert sorted(os.listdir(path.parent)) == ["vive1.json", "vive1.json.bak"]
+    assert load_calibration(path.with_name("vive1.json.bak"), TRACKER) == before
     assert kills == KILLS
     # Kills landed inside saves (a temp file or the not-yet-reported file left behind).
     assert temp_left + new_on_disk > 0

@@ -143,7 +143,9 @@ def test_saving_over_a_valid_file_replaces_it(tmp_path: Path) -> None:
     report = save_calibration(path, make_calibration(2))
     assert report.moved_aside is None and report.moved_aside_reason is None
     assert load_calibration(path, TRACKER) == make_calibration(2)
-    assert os.listdir(tmp_path) == ["vive1.json"]
+    assert sorted(os.listdir(tmp_path)) == ["vive1.json", "vive1.json.bak"]
+    assert report.backup == tmp_path / "vive1.json.bak"
+    assert load_calibration(report.backup, TRACKER) == make_calibration(1)
 
 
 def test_a_file_of_exactly_the_size_limit_loads(tmp_path: Path) -> None:
@@ -207,7 +209,7 @@ INVALID_CASES: list[tuple[str, bytes, list[str]]] = [
         ["format 'tracker-homing/other'", "expected 'tracker-homing/calibration'"],
     ),
     ("no format", _doc_with(_set("format", None)), ["format None"]),
-    ("wrong version", _doc_with(_set("version", 2)), ["version 2", "reads version 1"]),
+    ("wrong version", _doc_with(_set("version", 3)), ["version 3", "reads versions 1 and 2"]),
     ("bool version", _doc_with(_set("version", True)), ["version True"]),
     ("wrong tracker", _doc_with(_set("tracker", "vive2")), ["tracker 'vive2'", "not 'vive1'"]),
     (

@@ -28,7 +28,7 @@ def test_defaults_are_the_embedded_ones(monkeypatch: pytest.MonkeyPatch) -> None
     settings = load_settings()
     assert settings.trackers == ["vive1"]
     assert settings.prefix == "tracker"
-    assert settings.calibration_path == "calibration/{id}.json"
+    assert settings.calibration_path == "calibration/{prefix}/{id}.json"
     params = settings.homing_params()
     assert (params.avg_samples, params.zero_after_home) == (100, False)
     assert (params.min_point_distance_m, params.min_axis_angle_deg) == (0.02, 5.0)

@@ -1,27 +1,33 @@
-"""A calibration folder that cannot be written: the command fails with ``save_failed``.
+"""A calibration folder that cannot be written.
 
-The service starts on a valid calibration (homed and zeroed), streams at a fixed pose,
-then a ``zero`` or the ``teach`` of P3 completes its averaging and cannot save. The reply
-is an error ``save_failed`` whose message names the file and the OS reason; the status
-flags, the calibration in force and the homed poses stay as they were, and the old file
-is byte for byte the same with no temporary file beside it. Three real failures:
+At start, ``serve`` proves that it can create and replace a file in the folder and exits 2,
+naming the folder, when it cannot (found before three physical placements, not at P3).
+When the folder goes bad while the service runs, a ``zero`` or the ``teach`` of P3 completes
+its averaging and cannot save: the service started on a valid calibration (homed and
+zeroed) and streams at a fixed pose; the reply is an error ``save_failed`` whose message
+names the file and the OS reason; the status flags, the calibration in force and the homed
+poses stay as they were, and the old file is byte for byte the same with no temporary file
+beside it. Three real failures, each made after the service started:
 
-- permission denied (always runs): a folder mode 0555, the service running as uid/gid
-  65534 when the tests run as root (root's capabilities ignore file modes); afterwards
-  the folder is made writable and the same command succeeds (the state was intact);
-- read-only file system: a read-only bind mount of the folder, the service inside a
-  private mount namespace (``unshare``);
-- no space left on device: a full 64 KiB tmpfs over the folder in such a namespace (the
-  test reads the file through ``/proc/PID/root``).
+- permission denied (always runs): the folder's mode set to 0555, the service running
+  without CAP_DAC_* when the tests run as root (root's capabilities ignore file modes);
+  afterwards the folder is made writable and the same command succeeds (the state was
+  intact);
+- read-only file system: a bind mount of the folder, in the service's private mount
+  namespace (``unshare``), remounted read-only from outside (``nsenter``);
+- no space left on device: a 64 KiB tmpfs over the folder in such a namespace, filled by
+  the test through ``/proc/PID/root``.
 
 The last two are skipped, with the reason, where ``unshare`` cannot mount.
 """
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import shlex
+import shutil
 import stat
 import subprocess
 import sys
@@ -162,12 +168,12 @@ def test_permission_denied(which: str, writable_again: Path) -> None:
     folder = writable_again / "calibration"
     path = folder / "vive1.json"
     save_calibration(path, make_calibration(1))
-    folder.chmod(0o555)
     # DROP_DAC_CAPS execs its first argument: the service's own command line
     prefix = [sys.executable, "-c", DROP_DAC_CAPS] if root else []
     service = WrappedService(folder, SERVE_ARGS, prefix=prefix)
     with service, open_session("client", connect=[service.endpoint]) as session:
         get_json_when_ready(session, "tracker/vive1/status")
+        folder.chmod(0o555)
         scenario = Failing(service, session, path)
         try:
             run_failing_save(scenario, which, "permission denied")
@@ -220,14 +226,30 @@ def _namespace_prefix() -> list[str]:
     return list(prefix)
 
 
+def _in_namespace_of(service: WrappedService, *command: str) -> None:
+    """Runs ``command`` in the service's mount (and user, if any) namespace."""
+    exe = shutil.which("nsenter")
+    if exe is None:
+        pytest.skip("nsenter is not installed (util-linux)")
+    assert service.proc is not None
+    user = ["--user", "--preserve-credentials"] if "--user" in service.prefix else []
+    subprocess.run(
+        [exe, "--target", str(service.proc.pid), "--mount", *user, *command],
+        check=True,
+        capture_output=True,
+        timeout=30,
+    )
+
+
 def test_read_only_file_system(tmp_path: Path) -> None:
     folder = tmp_path / "ro"
     path = folder / "vive1.json"
     save_calibration(path, make_calibration(1))
-    script = 'mount --bind "$1" "$1" && mount -o remount,bind,ro "$1" && shift && exec "$@"'
+    script = 'mount --bind "$1" "$1" && shift && exec "$@"'
     service = WrappedService(folder, SERVE_ARGS, prefix=_namespace_prefix(), script=script)
     with service, open_session("client", connect=[service.endpoint]) as session:
         get_json_when_ready(session, "tracker/vive1/status")
+        _in_namespace_of(service, "mount", "-o", "remount,bind,ro", str(folder))
         scenario = Failing(service, session, service.view(path))
         try:
             run_failing_save(scenario, "zero", "read-only file system")
@@ -243,11 +265,12 @@ def test_no_space_left_on_device(tmp_path: Path) -> None:
     folder.mkdir()
     script = (
         f'mount -t tmpfs -o size=64k tmpfs "$1" && cp {shlex.quote(str(old))} "$1/vive1.json" && '
-        '{ head -c 1048576 /dev/zero > "$1/filler" 2>/dev/null; true; } && shift && exec "$@"'
+        'shift && exec "$@"'
     )
     service = WrappedService(folder, SERVE_ARGS, prefix=_namespace_prefix(), script=script)
     with service, open_session("client", connect=[service.endpoint]) as session:
         get_json_when_ready(session, "tracker/vive1/status")
+        _fill(service.view(folder / "filler"))
         file = service.view(folder / "vive1.json")
         assert stat.S_ISREG(file.stat().st_mode) and file.read_bytes() == old.read_bytes()
         scenario = Failing(service, session, file)
@@ -256,3 +279,57 @@ def test_no_space_left_on_device(tmp_path: Path) -> None:
         finally:
             scenario.close()
     assert os.listdir(folder) == []  # the tmpfs went away with the namespace
+
+
+def _fill(path: Path) -> None:
+    """Writes ``path`` until its file system is full."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        while True:
+            os.write(fd, b"\0" * 4096)
+    except OSError as exc:
+        assert exc.errno == errno.ENOSPC, exc
+    finally:
+        os.close(fd)
+
+
+# --- at start -----------------------------------------------------------------------------
+
+
+def _refused_at_start(service: WrappedService, reason: str) -> None:
+    """``serve`` exits 2 within its start-up, naming the folder and the reason, no traceback."""
+    process = service.launch()
+    code = process.wait_exit(30.0)
+    log = process.log()
+    assert code == 2, log
+    assert f"cannot save calibrations in {service.folder}" in log and reason in log, log
+    assert "Traceback" not in log and " under " not in log, log
+
+
+def test_an_unwritable_folder_is_refused_at_start(writable_again: Path) -> None:
+    root = os.geteuid() == 0
+    if root and not can_drop_dac_caps():
+        pytest.skip("running as root without CAP_SETPCAP: cannot give up CAP_DAC_OVERRIDE")
+    folder = writable_again / "calibration"
+    folder.mkdir()
+    folder.chmod(0o555)
+    prefix = [sys.executable, "-c", DROP_DAC_CAPS] if root else []
+    _refused_at_start(WrappedService(folder, SERVE_ARGS, prefix=prefix), "permission denied")
+
+
+def test_a_read_only_or_full_folder_is_refused_at_start(tmp_path: Path) -> None:
+    prefix = _namespace_prefix()
+    read_only = tmp_path / "ro"
+    read_only.mkdir()
+    script = 'mount --bind "$1" "$1" && mount -o remount,bind,ro "$1" && shift && exec "$@"'
+    service = WrappedService(read_only, SERVE_ARGS, prefix=prefix, script=script)
+    _refused_at_start(service, "read-only file system")
+    full = tmp_path / "full"
+    full.mkdir()
+    script = (
+        'mount -t tmpfs -o size=64k tmpfs "$1" && '
+        '{ head -c 1048576 /dev/zero > "$1/filler" 2>/dev/null; true; } && shift && exec "$@"'
+    )
+    _refused_at_start(
+        WrappedService(full, SERVE_ARGS, prefix=prefix, script=script), "no space left on device"
+    )

@@ -61,8 +61,11 @@ def test_reset_teach_teach_teach_matches_ground_truth(tmp_path: Path) -> None:
             assert code == 0, (reply, err)
             assert reply["ok"] is True and reply["point"] == point and reply["samples"] == N
             # RMS distance of N noisy positions to their mean: sqrt(3) sigma_p (0.52 mm).
-            assert 0.7 < reply["spread_mm"] / (math.sqrt(3) * NOISE_MM) < 1.3, reply
-            assert 0.7 < reply["spread_deg"] / (math.sqrt(3) * NOISE_DEG) < 1.3, reply
+            assert 0.7 < reply["rms_mm"] / (math.sqrt(3) * NOISE_MM) < 1.3, reply
+            assert 0.7 < reply["rms_deg"] / (math.sqrt(3) * NOISE_DEG) < 1.3, reply
+            # The peak: at least the RMS, and below 6 sigma (a chi-3 draw beyond it: p < 1e-7).
+            assert reply["rms_mm"] <= reply["spread_mm"] < 6.0 * NOISE_MM, reply
+            assert reply["rms_deg"] <= reply["spread_deg"] < 6.0 * NOISE_DEG, reply
             replies.append(reply)
         p1_p2, p1_p3 = (float(np.linalg.norm(TEACH_POINTS[i])) for i in (1, 2))
         quality = replies[2]["quality"]

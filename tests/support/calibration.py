@@ -30,16 +30,17 @@ import signal
 import sys
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
+from typing import Literal
 
 from tracker_homing.contract.calibration import (
     Calibration,
-    FrameQualityModel,
     Homing,
     Window,
     ZeroOffset,
 )
+from tracker_homing.contract.keys import DEFAULT_PREFIX
 from tracker_homing.contract.params import HomingParams
-from tracker_homing.contract.payloads import Quaternion, Vector3
+from tracker_homing.contract.payloads import FrameQuality, Quaternion, Vector3
 from tracker_homing.io.calibration_store import CalibrationError, save_calibration
 
 TRACKER = "vive1"
@@ -69,6 +70,8 @@ def make_homing() -> Homing:
             samples=100,
             spread_mm=0.25,
             spread_deg=0.03,
+            rms_mm=0.200,
+            rms_deg=0.024,
         ),
         p2=Window(
             position=_point(0.5, 0.0),
@@ -76,6 +79,8 @@ def make_homing() -> Homing:
             samples=100,
             spread_mm=0.31,
             spread_deg=0.04,
+            rms_mm=0.248,
+            rms_deg=0.032,
         ),
         p3=Window(
             position=_point(0.2, 0.3),
@@ -83,9 +88,11 @@ def make_homing() -> Homing:
             samples=100,
             spread_mm=0.28,
             spread_deg=0.05,
+            rms_mm=0.224,
+            rms_deg=0.040,
         ),
         r_bc=[list(row) for row in R_BC],
-        quality=FrameQualityModel(
+        quality=FrameQuality(
             p1_p2_m=0.5,
             p1_p3_m=math.hypot(0.2, 0.3),
             angle_deg=math.degrees(math.atan2(0.3, 0.2)),
@@ -93,29 +100,37 @@ def make_homing() -> Homing:
     )
 
 
-def make_zero(n: int) -> ZeroOffset:
-    """Zero offset number ``n``: ``samples = n``, p0 = (n mm, 0, 0), R0 = 90° about z."""
+def make_zero(n: int, frame: Literal["raw", "homed"] = "homed") -> ZeroOffset:
+    """Zero offset number ``n``: ``samples = n + 1``, p0 = (n mm, 0, 0), R0 = 90° about z."""
     half = math.sqrt(0.5)
     return ZeroOffset(
-        frame="homed",
+        frame=frame,
         position=Vector3(x=n * 1e-3, y=0.0, z=0.0),
         orientation=Quaternion(x=0.0, y=0.0, z=half, w=half),
-        samples=n,
+        samples=n + 1,
         spread_mm=0.2,
         spread_deg=0.02,
+        rms_mm=0.15,
+        rms_deg=0.015,
     )
 
 
 def make_calibration(
-    n: int = 1, *, tracker: str = TRACKER, homing: bool = True, zero: bool = True
+    n: int = 1,
+    *,
+    tracker: str = TRACKER,
+    prefix: str = DEFAULT_PREFIX,
+    homing: bool = True,
+    zero: bool = True,
 ) -> Calibration:
     """A valid calibration; its zero offset (when present) and ``saved_at`` depend on ``n``."""
     return Calibration(
+        prefix=prefix,
         tracker=tracker,
         saved_at=BASE_TIME + timedelta(seconds=n),
         parameters=HomingParams(avg_samples=50, zero_after_home=False),
         homing=make_homing() if homing else None,
-        zero=make_zero(n) if zero else None,
+        zero=make_zero(n, "homed" if homing else "raw") if zero else None,
     )
 
 

@@ -77,6 +77,17 @@ class LoggedProcess:
         with self._cond:
             return "\n".join(self.lines)
 
+    def wait_exit(self, timeout_s: float) -> int | None:
+        """The exit code once the process has exited and its last line is read; None when it
+        is still running after ``timeout_s``."""
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+        with self._cond:
+            self._cond.wait_for(lambda: self._eof, timeout=5)
+        return self.proc.returncode
+
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> int:
         """Sends ``sig`` (SIGKILL after ``timeout_s``), waits for the exit and the last line."""
         if self.proc.poll() is None:

@@ -586,8 +586,9 @@ class KillLoop:
                 0.01,
                 "stale temporary files removed by a later save",
             )
-        assert os.listdir(self.folder) == ["vive1.json"]
+        assert sorted(os.listdir(self.folder)) == ["vive1.json", "vive1.json.bak"]
         self.file_index()
+        kill_index_of(load_calibration(self.folder / "vive1.json.bak", "vive1"))
 
     def close(self) -> None:
         """Stop the driver; undeclare."""

@@ -78,9 +78,14 @@ class ServiceProcess:
 
     def start(self, timeout_s: float = 20.0) -> ServiceProcess:
         """Starts the process and waits for its ready line."""
-        self.process = LoggedProcess(self.command_line(), env={**os.environ, **(self.env or {})})
+        self.launch()
         self.wait_for_log(READY_LINE, timeout_s)
         return self
+
+    def launch(self) -> LoggedProcess:
+        """Starts the process without waiting for it to be ready."""
+        self.process = LoggedProcess(self.command_line(), env={**os.environ, **(self.env or {})})
+        return self.process
 
     def wait_for_log(self, text: str, timeout_s: float = 10.0, start: int = 0) -> str:
         """The first stderr line from index ``start`` on that contains ``text``."""

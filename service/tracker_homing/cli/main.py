@@ -27,7 +27,10 @@ _SERVE_OPTIONS: list[tuple[str, dict[str, Any]]] = [
     ("--prefix", {"help": "key prefix (default tracker)"}),
     ("--mode", {"choices": ("peer", "client", "router"), "help": "Zenoh mode (default peer)"}),
     ("--zenoh-config", {"type": Path, "metavar": "FILE", "help": "Zenoh JSON5 config file"}),
-    ("--calibration-path", {"metavar": "TEMPLATE", "help": "default calibration/{id}.json"}),
+    (
+        "--calibration-path",
+        {"metavar": "TEMPLATE", "help": "default calibration/{prefix}/{id}.json"},
+    ),
     ("--avg-samples", {"type": int, "metavar": "N", "help": "samples per teach/zero (100)"}),
     ("--min-point-distance-m", {"type": float, "metavar": "M", "help": "default 0.02"}),
     ("--min-axis-angle-deg", {"type": float, "metavar": "DEG", "help": "default 5"}),

@@ -1,73 +1,74 @@
-"""The calibration file model (SPEC 6): one JSON document per tracker.
+"""The calibration file model (contract §6): one JSON document per tracker.
 
-Points are stored in F_b as averaged, so the frame can be recomputed and audited.
+Points are stored in F_b as averaged, so the frame can be recomputed and audited. Version 2
+records the key prefix the file belongs to and both spread figures of each window (the
+peak, which the ``moved`` rule checks, and the RMS); version 1 files are read and upgraded
+(:func:`upgrade_document`).
 """
 
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Final, Literal
+from typing import Any, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .keys import TRACKER_ID_PATTERN
 from .params import HomingParams
-from .payloads import Matrix3, Quaternion, Vector3
+from .payloads import FrameQuality, Matrix3, Quaternion, Vector3
 
 CALIBRATION_FORMAT: Final = "tracker-homing/calibration"
-CALIBRATION_VERSION: Final = 1
+CALIBRATION_VERSION: Final = 2
+READABLE_VERSIONS: Final = (1, 2)
+
+_MODEL = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Window(BaseModel):
     """An averaged teach/zero window: mean pose and its spread."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = _MODEL
 
     position: Vector3 = Field(description="mean position [m]")
     orientation: Quaternion = Field(description="chordal L2 mean orientation")
     samples: int = Field(ge=1)
-    spread_mm: float = Field(ge=0.0, description="RMS distance to the mean [mm]")
-    spread_deg: float = Field(ge=0.0, description="RMS angle to the mean [deg]")
-
-
-class FrameQualityModel(BaseModel):
-    """|P1P2|, |P1P3| [m] and the angle between P1→P2 and P1→P3 [deg]."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    p1_p2_m: float
-    p1_p3_m: float
-    angle_deg: float
+    spread_mm: float = Field(ge=0.0, description="largest distance to the mean [mm]")
+    spread_deg: float = Field(ge=0.0, description="largest angle to the mean [deg]")
+    rms_mm: float = Field(ge=0.0, description="RMS distance to the mean [mm]")
+    rms_deg: float = Field(ge=0.0, description="RMS angle to the mean [deg]")
 
 
 class Homing(BaseModel):
     """The taught frame F_c: P1, P2, P3 in F_b and ``R_bc``."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = _MODEL
 
     p1: Window
     p2: Window
     p3: Window
     r_bc: Matrix3 = Field(description="R_bc, columns = F_c axes in F_b, row-major")
-    quality: FrameQualityModel
+    quality: FrameQuality
 
 
 class ZeroOffset(BaseModel):
     """Zero offset (p0, R0), taken on the homed pose (``frame='homed'``) or the raw one."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = _MODEL
 
     frame: Literal["raw", "homed"]
     position: Vector3 = Field(description="p0 [m]")
     orientation: Quaternion = Field(description="R0")
-    samples: int = Field(ge=0, description="0 when set by zero_after_home from P1")
-    spread_mm: float = Field(ge=0.0)
-    spread_deg: float = Field(ge=0.0)
+    samples: int = Field(ge=1, description="samples averaged (P1's with zero_after_home)")
+    spread_mm: float = Field(ge=0.0, description="largest distance to the mean [mm]")
+    spread_deg: float = Field(ge=0.0, description="largest angle to the mean [deg]")
+    rms_mm: float = Field(ge=0.0, description="RMS distance to the mean [mm]")
+    rms_deg: float = Field(ge=0.0, description="RMS angle to the mean [deg]")
 
 
 class CalibrationState(BaseModel):
     """Homing and zeroing in force; either may be absent."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = _MODEL
 
     homing: Homing | None = None
     zero: ZeroOffset | None = None
@@ -77,9 +78,37 @@ class Calibration(CalibrationState):
     """The calibration file of one tracker."""
 
     format: Literal["tracker-homing/calibration"] = CALIBRATION_FORMAT
-    version: Literal[1] = CALIBRATION_VERSION
-    tracker: str
+    version: Literal[2] = CALIBRATION_VERSION
+    prefix: str = Field(description="the key prefix of the service that wrote it")
+    tracker: str = Field(pattern=f"^{TRACKER_ID_PATTERN}$")
     saved_at: datetime | None = Field(
         description="when the file was written; null for a state in memory never saved"
     )
     parameters: HomingParams = Field(description="parameters in force when saved (for audit)")
+
+
+def upgrade_document(doc: dict[str, Any], prefix: str) -> dict[str, Any]:
+    """A version-1 document as version 2 (unchanged when it is not version 1).
+
+    Version 1 had no ``prefix`` (the file is taken to belong to ``prefix``, the one it is
+    loaded for) and one spread figure per window, the RMS: it becomes ``rms_*`` and, the peak
+    being unknown, also ``spread_*``.
+    """
+    if doc.get("version") != 1 or isinstance(doc.get("version"), bool):
+        return doc
+
+    def window(w: Any) -> Any:
+        if not isinstance(w, dict) or "rms_mm" in w or "rms_deg" in w:
+            return w
+        return {**w, "rms_mm": w.get("spread_mm"), "rms_deg": w.get("spread_deg")}
+
+    upgraded = {**doc, "version": 2, "prefix": prefix}
+    homing = doc.get("homing")
+    if isinstance(homing, dict):
+        upgraded["homing"] = {
+            **homing,
+            **{p: window(homing.get(p)) for p in ("p1", "p2", "p3") if p in homing},
+        }
+    if isinstance(doc.get("zero"), dict):
+        upgraded["zero"] = window(doc["zero"])
+    return upgraded

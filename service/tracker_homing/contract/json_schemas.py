@@ -89,8 +89,8 @@ SCHEMAS: tuple[SchemaSpec, ...] = (
         Calibration,
         "serialization",
         "Calibration",
-        "The file calibration/{id}.json, and the reply to get on {prefix}/{id}/calibration "
-        "(saved_at null for a state in memory never saved).",
+        "The file calibration/{prefix}/{id}.json, and the reply to get on "
+        "{prefix}/{id}/calibration (saved_at null for a state in memory never saved).",
     ),
 )
 

@@ -9,10 +9,12 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+DEFAULT_PREFIX = "tracker"
+DEFAULT_TRACKER = "vive1"
 TRACKER_ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 _TRACKER_ID = re.compile(TRACKER_ID_PATTERN)
 _PREFIX = re.compile(r"[A-Za-z0-9_-]{1,64}(/[A-Za-z0-9_-]{1,64}){0,7}")
-COMMANDS = ("teach", "zero", "reset", "load")
+COMMANDS = ("teach", "zero", "reset", "load", "cancel", "verify")
 
 
 def check_tracker_id(tracker_id: str) -> str:

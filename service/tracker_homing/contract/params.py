@@ -7,7 +7,12 @@ the service spin, overflow or accept nonsense.
 
 from __future__ import annotations
 
+from typing import Final
+
 from pydantic import BaseModel, ConfigDict, Field
+
+MAX_WINDOW: Final = 100_000
+"""Most samples one teach, zero or verify window may average (``avg_samples``, ``?samples=``)."""
 
 
 class HomingParams(BaseModel):
@@ -16,7 +21,7 @@ class HomingParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     avg_samples: int = Field(
-        100, ge=1, le=100_000, description="samples averaged per teach, zero and verify"
+        100, ge=1, le=MAX_WINDOW, description="samples averaged per teach, zero and verify"
     )
     zero_after_home: bool = Field(False, description="zero the orientation at P1 after homing")
     min_point_distance_m: float = Field(

@@ -19,6 +19,7 @@ frame quality).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -60,6 +61,7 @@ TeachPointOrder = Annotated[
 ]
 ErrorCode = Literal[
     "busy",
+    "not_homed",
     "too_close",
     "collinear",
     "moved",
@@ -79,7 +81,7 @@ _CLOSED = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class Vector3(BaseModel):
-    """A position [m]."""
+    """A position [m] (or a deviation, where the field says so)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -87,9 +89,23 @@ class Vector3(BaseModel):
     y: float
     z: float
 
+    @classmethod
+    def of(cls, v: Iterable[float]) -> Vector3:
+        """From ``(x, y, z)`` (a tuple or a numpy array)."""
+        x, y, z = (float(c) for c in v)
+        return cls(x=x, y=y, z=z)
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        """``(x, y, z)``."""
+        return (self.x, self.y, self.z)
+
 
 class Quaternion(BaseModel):
-    """A unit quaternion, Hamilton convention (ROS field order x, y, z, w)."""
+    """A unit quaternion, Hamilton convention (ROS field order x, y, z, w).
+
+    The core computes with ``(w, x, y, z)`` tuples; :meth:`of_wxyz` and :meth:`wxyz` are the
+    one place where the two orders meet.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
@@ -97,6 +113,15 @@ class Quaternion(BaseModel):
     y: float
     z: float
     w: float
+
+    @classmethod
+    def of_wxyz(cls, q: Sequence[float]) -> Quaternion:
+        """From a ``(w, x, y, z)`` tuple."""
+        return cls(w=float(q[0]), x=float(q[1]), y=float(q[2]), z=float(q[3]))
+
+    def wxyz(self) -> tuple[float, float, float, float]:
+        """``(w, x, y, z)``."""
+        return (self.w, self.x, self.y, self.z)
 
 
 # --- raw sample (in) ----------------------------------------------------------------------
@@ -205,13 +230,15 @@ class _Flags(BaseModel):
 
 
 class _Window(BaseModel):
-    """The averaged window: samples used and their spread."""
+    """The averaged window: samples used and their spread (the peak is the ``moved`` rule)."""
 
     model_config = _CLOSED
 
     samples: int = Field(ge=1, description="samples averaged")
-    spread_mm: float = Field(ge=0.0, description="RMS distance of the positions to their mean")
-    spread_deg: float = Field(ge=0.0, description="RMS angle of the orientations to their mean")
+    spread_mm: float = Field(ge=0.0, description="largest distance of a position to the mean")
+    spread_deg: float = Field(ge=0.0, description="largest angle of an orientation to the mean")
+    rms_mm: float = Field(ge=0.0, description="RMS distance of the positions to their mean")
+    rms_deg: float = Field(ge=0.0, description="RMS angle of the orientations to their mean")
 
 
 class _TeachWindow(_Window):
@@ -254,6 +281,32 @@ class LoadResult(_Ok, _Flags):
     command: Literal["load"]
 
 
+class CancelResult(_Ok, _Flags):
+    """``cancel`` ended the averaging in progress, or found none (a no-op)."""
+
+    command: Literal["cancel"]
+    cancelled: str | None = Field(
+        description="what was cancelled ('teach P2', 'zero', 'verify P1'), null when nothing was"
+    )
+
+
+class VerifyResult(_Ok, _Window, _Flags):
+    """``verify`` averaged a window at a taught (or a given) point and compared it.
+
+    Deviations are measured − stored (or − expected), in mm; ``deviation_c_mm`` is along the
+    F_c axes. It never changes homing, zero or the file.
+    """
+
+    command: Literal["verify"]
+    point: Literal[1, 2, 3] | None = Field(description="the taught point compared; null: expected")
+    expected_c: Vector3 = Field(description="where the tracker should be, in F_c [m]")
+    measured_c: Vector3 = Field(description="where the window's mean is, in F_c [m]")
+    deviation_mm: float = Field(ge=0.0, description="|measured − expected| [mm]")
+    deviation_c_mm: Vector3 = Field(description="measured − expected along the F_c axes [mm]")
+    tolerance_mm: float = Field(gt=0.0, description="verify_tolerance_mm in force")
+    within_tolerance: bool
+
+
 class CommandFailure(BaseModel):
     """A command that failed (without the ``tracker`` field, as recorded in ``status``)."""
 
@@ -261,7 +314,8 @@ class CommandFailure(BaseModel):
 
     ok: Literal[False]
     command: str = Field(
-        description="the command (teach, zero, reset, load), or what was asked when the key "
+        description="the command (teach, zero, reset, load, cancel, verify), or what was asked "
+        "when the key "
         "itself was refused (an unknown command's name, 'cmd/teach', 'status', ...)"
     )
     error: ErrorCode
@@ -290,6 +344,14 @@ class ResetReply(ResetResult, _Replied):
 
 class LoadReply(LoadResult, _Replied):
     """Ok reply: calibration loaded."""
+
+
+class CancelReply(CancelResult, _Replied):
+    """Ok reply: cancelled (or nothing to cancel)."""
+
+
+class VerifyReply(VerifyResult, _Replied):
+    """Ok reply: a point verified."""
 
 
 class CommandError(CommandFailure):
@@ -325,6 +387,14 @@ class RecordedLoad(LoadResult, _At):
     """``status.last_result`` after a load."""
 
 
+class RecordedCancel(CancelResult, _At):
+    """``status.last_result`` after a cancel."""
+
+
+class RecordedVerify(VerifyResult, _At):
+    """``status.verify``: the last verify that completed."""
+
+
 class RecordedFailure(CommandFailure, _At):
     """``status.last_error``: the last command that failed."""
 
@@ -345,20 +415,35 @@ CommandReply = Annotated[
     | Annotated[TeachHomedReply, Tag("teach-homed")]
     | Annotated[ZeroReply, Tag("zero")]
     | Annotated[ResetReply, Tag("reset")]
-    | Annotated[LoadReply, Tag("load")],
+    | Annotated[LoadReply, Tag("load")]
+    | Annotated[CancelReply, Tag("cancel")]
+    | Annotated[VerifyReply, Tag("verify")],
     Discriminator(_result_tag),
 ]
-"""The ok reply to ``get`` on ``cmd/<name>``: one of five shapes (exactly one matches)."""
+"""The ok reply to ``get`` on ``cmd/<name>``: one of seven shapes (exactly one matches)."""
 
 RecordedResult = Annotated[
     Annotated[RecordedTeachPoint, Tag("teach-point")]
     | Annotated[RecordedTeachHomed, Tag("teach-homed")]
     | Annotated[RecordedZero, Tag("zero")]
     | Annotated[RecordedReset, Tag("reset")]
-    | Annotated[RecordedLoad, Tag("load")],
+    | Annotated[RecordedLoad, Tag("load")]
+    | Annotated[RecordedCancel, Tag("cancel")],
     Discriminator(_result_tag),
 ]
-"""``status.last_result``: an ok reply without ``tracker``, with ``at``."""
+"""``status.last_result``: an ok reply without ``tracker``, with ``at`` (verify: ``verify``)."""
+
+CommandResult = (
+    TeachPointResult
+    | TeachHomedResult
+    | ZeroResult
+    | ResetResult
+    | LoadResult
+    | CancelResult
+    | VerifyResult
+    | CommandFailure
+)
+"""What a command produces: one ok result or a failure (the reply without ``tracker``)."""
 
 
 # --- status (out) -------------------------------------------------------------------------
@@ -369,8 +454,10 @@ class PendingCommand(BaseModel):
 
     model_config = _CLOSED
 
-    command: Literal["teach", "zero"]
-    point: int | None = Field(ge=1, le=3, description="the point a teach averages; null for zero")
+    command: Literal["teach", "zero", "verify"]
+    point: int | None = Field(
+        ge=1, le=3, description="the point a teach or verify averages; null for zero (or expected)"
+    )
     collected: int = Field(ge=0, description="samples collected so far")
     target: int = Field(ge=1, description="samples to average")
     source: Literal["query", "put"] = Field(description="a get waits for the reply, or a put")
@@ -399,6 +486,27 @@ class MavlinkOutStats(BaseModel):
     reset_counter: int = Field(ge=0, description="the message's reset_counter (bumped on a jump)")
     max_rate_hz: float = Field(gt=0.0, description="[Hz]")
     frame: Literal["enu-to-ned", "none"]
+
+
+class ServiceInfo(BaseModel):
+    """Which service process serves the tracker (to name it when two would serve one id)."""
+
+    model_config = _CLOSED
+
+    zid: str = Field(description="the service's Zenoh session id")
+    host: str = Field(description="the host name it runs on")
+    pid: int = Field(ge=1, description="its process id")
+    started_at: datetime = Field(description="when it started (UTC)")
+
+
+class PutCounters(BaseModel):
+    """Commands sent as a put (no reply): executed, ignored falling edges, refused payloads."""
+
+    model_config = _CLOSED
+
+    executed: int = Field(ge=0, description="puts with an empty payload, JSON true or 1")
+    falling_edge: int = Field(ge=0, description="puts with JSON false, 0 or null: ignored")
+    invalid: int = Field(ge=0, description="puts with any other payload: not executed")
 
 
 _STATUS_OPTIONAL = ("mavlink_unrouted", "mavlink_out")
@@ -437,10 +545,13 @@ class Status(BaseModel):
         ge=0.0, description="[s] without samples before tracking was last regained"
     )
     samples: SampleCounters
+    puts: PutCounters
     last_error: RecordedFailure | None
     last_result: RecordedResult | None
+    verify: RecordedVerify | None = Field(description="the last verify that completed")
     parameters: HomingParams
     calibration_path: str
+    service: ServiceInfo
     version: str = Field(description="the service's package version")
     mavlink_unrouted: dict[str, Annotated[int, Field(ge=0)]] | None = Field(
         None,

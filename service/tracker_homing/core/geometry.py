@@ -8,10 +8,11 @@ homing).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
+from ..contract.payloads import FrameQuality
 from .rotations import (
     IDENTITY_QUAT,
     FloatArray,
@@ -23,21 +24,12 @@ from .rotations import (
 )
 
 
-@dataclass(frozen=True)
-class FrameQuality:
-    """How well three points define a frame: |P1P2|, |P1P3| [m] and the angle between them."""
-
-    p1_p2_m: float
-    p1_p3_m: float
-    angle_deg: float
-
-
 class FrameRejected(Exception):
     """The points do not define a frame; ``code`` is ``too_close`` or ``collinear``."""
 
-    def __init__(self, code: str, message: str) -> None:
+    def __init__(self, code: Literal["too_close", "collinear"], message: str) -> None:
         super().__init__(message)
-        self.code = code
+        self.code: Literal["too_close", "collinear"] = code
         self.message = message
 
 

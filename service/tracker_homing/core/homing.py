@@ -1,77 +1,75 @@
-"""The TrackerHoming state machine (SPEC 4): sans-I/O, one instance per tracker.
+"""The TrackerHoming state machine (contract §4): sans-I/O, one instance per tracker.
 
-It takes accepted raw samples and commands and returns the block's outputs and
-each command's result. Time is injected (``now``, seconds on any monotonic
-clock); nothing here reads a clock, a file or a socket.
+It takes accepted raw samples and commands and returns the block's outputs and each
+command's result (a contract model: the reply without ``tracker``). Time is injected
+(``now``, seconds on any monotonic clock); nothing here reads a clock, a file or a socket.
 
-A completed homing (P3) or zeroing is returned as a :class:`Proposal`: the
-caller persists ``proposal.state`` and then calls :meth:`TrackerHoming.accept`,
-or :meth:`TrackerHoming.refuse` when saving failed, so that the state in memory
-never gets ahead of the file.
+The machine is always in one :class:`Phase`: idle, averaging a window (teach Pn, zero or
+verify), or holding a proposal. A completed homing (P3) or zeroing is returned as a
+:class:`Proposal`: the caller persists ``proposal.state`` and then calls :meth:`accept`, or
+:meth:`refuse` when saving failed, so that the state in memory never gets ahead of the file.
+While a proposal is pending, every other entry point raises :class:`ProposalPending`: the
+caller must resolve it first (in the same critical section).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass
+from enum import Enum
+from typing import Literal, TypedDict
 
 import numpy as np
 
-from ..contract.calibration import (
-    CalibrationState,
-    FrameQualityModel,
-    Homing,
-    Window,
-    ZeroOffset,
+from ..contract.calibration import CalibrationState, Homing, Window, ZeroOffset
+from ..contract.params import MAX_WINDOW, HomingParams
+from ..contract.payloads import (
+    CancelResult,
+    CommandFailure,
+    CommandResult,
+    ErrorCode,
+    LoadResult,
+    Quaternion,
+    ResetResult,
+    TeachHomedResult,
+    TeachPointResult,
+    Vector3,
+    VerifyResult,
+    ZeroResult,
 )
-from ..contract.params import HomingParams
-from ..contract.payloads import Quaternion, Vector3
+from .averaging import WindowMean, average
 from .geometry import FrameRejected, PoseTransform, check_distance, frame_from_points, frame_quality
 from .rotations import (
     FloatArray,
     Mat3,
     Quat,
     Vec3,
-    chordal_mean,
     matrix_to_quat,
     matrix_to_zyx_deg,
     quat_normalize,
     quat_to_matrix,
-    quats_to_matrices,
-    rms_angle_deg,
-    rms_distance,
-    rotation_error,
 )
-from .samples import MAX_ABS_POSITION_M, Sample
+from .samples import Sample
+from .validation import check_state
 
-AveragingCommand = Literal["teach", "zero"]
-MAX_WINDOW = 100_000
-_FRAME_TOLERANCE = 1e-6
-
-
-@dataclass(frozen=True)
-class CommandResult:
-    """The outcome of a command: ok with details, or an error ``code`` and a sentence."""
-
-    command: str
-    ok: bool
-    message: str
-    code: str | None = None
-    details: dict[str, Any] = field(default_factory=dict)
-
-    def payload(self) -> dict[str, Any]:
-        """The reply JSON of SPEC 5."""
-        head: dict[str, Any] = {"ok": self.ok, "command": self.command}
-        if not self.ok:
-            head["error"] = self.code
-        head["message"] = self.message
-        return {**head, **self.details}
+AveragingCommand = Literal["teach", "zero", "verify"]
 
 
-def error(command: str, code: str, message: str) -> CommandResult:
+class Phase(Enum):
+    """Where the machine is: every entry point checks it in :meth:`TrackerHoming._enter`."""
+
+    IDLE = "idle"
+    AVERAGING = "averaging"
+    PROPOSAL = "proposal"
+
+
+class ProposalPending(RuntimeError):
+    """An entry point was called while a proposal waits for accept() or refuse()."""
+
+
+def failure(command: str, code: ErrorCode, message: str) -> CommandFailure:
     """An error result."""
-    return CommandResult(command=command, ok=False, message=message, code=code)
+    return CommandFailure(ok=False, command=command, error=code, message=message)
 
 
 @dataclass(frozen=True)
@@ -79,7 +77,7 @@ class Proposal:
     """A completed homing or zeroing that takes effect once saved."""
 
     state: CalibrationState
-    result: CommandResult
+    result: TeachHomedResult | ZeroResult
 
 
 @dataclass(frozen=True)
@@ -92,7 +90,32 @@ class Pending:
     target: int
 
 
-class HomedPose:
+@dataclass(frozen=True)
+class VerifyTarget:
+    """What a verify compares with: taught point ``point`` (1-3), or ``expected_c`` in F_c [m]."""
+
+    point: Literal[1, 2, 3] | None = None
+    expected_c: Vec3 | None = None
+
+
+class _Flags(TypedDict):
+    home_done: bool
+    zero_done: bool
+    teach_point_order: int
+
+
+class _Spread(TypedDict):
+    spread_mm: float
+    spread_deg: float
+    rms_mm: float
+    rms_deg: float
+
+
+class _WindowFields(_Spread):
+    samples: int
+
+
+class OutputPose:
     """The block's outputs for one accepted sample (positions [m], angles [deg])."""
 
     __slots__ = (
@@ -137,85 +160,46 @@ class HomedPose:
 
 
 class _Averaging:
-    """Samples collected for one teach or zero, in F_b."""
+    """Samples collected for one window, in F_b."""
 
-    __slots__ = ("command", "deadline", "point", "positions", "quats", "target")
+    __slots__ = ("command", "deadline", "point", "positions", "quats", "target", "verify")
 
-    def __init__(self, command: AveragingCommand, point: int | None, target: int, deadline: float):
+    def __init__(
+        self,
+        command: AveragingCommand,
+        target: int,
+        deadline: float,
+        point: int | None,
+        verify: VerifyTarget | None,
+    ) -> None:
         self.command: AveragingCommand = command
-        self.point = point
         self.target = target
         self.deadline = deadline
+        self.point = point
+        self.verify = verify
         self.positions: list[Vec3] = []
         self.quats: list[Quat] = []
 
-
-@dataclass(frozen=True)
-class _Mean:
-    position: FloatArray
-    rotation: FloatArray
-    window: Window
-
-
-def _vector(p: FloatArray) -> Vector3:
-    return Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-
-
-def _quaternion(r: FloatArray) -> Quaternion:
-    w, x, y, z = matrix_to_quat(r)
-    return Quaternion(x=x, y=y, z=z, w=w)
-
-
-def vector_array(v: Vector3) -> FloatArray:
-    """A :class:`Vector3` as a numpy array [m]."""
-    return np.array([v.x, v.y, v.z])
-
-
-def quaternion_matrix(q: Quaternion) -> FloatArray:
-    """The rotation matrix of a stored (possibly slightly unnormalised) quaternion."""
-    return np.array(quat_to_matrix(quat_normalize((q.w, q.x, q.y, q.z))))
+    def what(self) -> str:
+        """``teach P2``, ``zero``, ``verify P1`` or ``verify`` (of an expected point)."""
+        return self.command if self.point is None else f"{self.command} P{self.point}"
 
 
 def _transform_for(state: CalibrationState) -> PoseTransform:
     homing, zero = state.homing, state.zero
     r_bc = None if homing is None else np.array(homing.r_bc)
-    p1 = None if homing is None else vector_array(homing.p1.position)
-    p0 = None if zero is None else vector_array(zero.position)
-    r0 = None if zero is None else quaternion_matrix(zero.orientation)
+    p1 = None if homing is None else np.array(homing.p1.position.as_tuple())
+    p0 = None if zero is None else np.array(zero.position.as_tuple())
+    r0 = None if zero is None else np.array(quat_to_matrix(zero.orientation.wxyz()))
     return PoseTransform(r_bc=r_bc, p1=p1, p0=p0, r0=r0)
 
 
-def check_state(state: CalibrationState) -> str | None:
-    """Why a stored state is inconsistent (a sentence), or None when it is sound."""
-    homing, zero = state.homing, state.zero
-    positions = [w.position for w in (homing.p1, homing.p2, homing.p3)] if homing else []
-    positions += [zero.position] if zero else []
-    for p in positions:
-        if not all(math.isfinite(v) and abs(v) <= MAX_ABS_POSITION_M for v in (p.x, p.y, p.z)):
-            return f"a position is not finite or beyond ±{MAX_ABS_POSITION_M:g} m"
-    if homing is not None:
-        r_bc = np.array(homing.r_bc, dtype=float)
-        if r_bc.shape != (3, 3) or not np.all(np.isfinite(r_bc)):
-            return "r_bc is not a finite 3x3 matrix"
-        if rotation_error(r_bc) > _FRAME_TOLERANCE:
-            return "r_bc is not a rotation"
-        points = [vector_array(w.position) for w in (homing.p1, homing.p2, homing.p3)]
-        recomputed = frame_from_points(*points)
-        if not np.allclose(recomputed, r_bc, atol=_FRAME_TOLERANCE):
-            return "r_bc does not match the frame recomputed from p1, p2 and p3"
-    if zero is not None:
-        if zero.frame == "homed" and homing is None:
-            return "the zero offset was taken on a homed pose but there is no homing"
-        if zero.frame == "raw" and homing is not None:
-            return "the zero offset was taken on the raw pose but a homing is present"
-        q = zero.orientation
-        if abs(math.sqrt(q.w**2 + q.x**2 + q.y**2 + q.z**2) - 1.0) > 1e-6:
-            return "the zero orientation is not a unit quaternion"
-    return None
+def _quaternion(r: FloatArray) -> Quaternion:
+    return Quaternion.of_wxyz(matrix_to_quat(r))
 
 
 class TrackerHoming:
-    """Homing and zeroing of one tracker (SPEC 1-4)."""
+    """Homing, zeroing and verifying of one tracker (contract §1-4)."""
 
     def __init__(self, params: HomingParams) -> None:
         self.params = params
@@ -227,6 +211,12 @@ class TrackerHoming:
         self._accepted = 0
 
     # --- outputs ---------------------------------------------------------------------
+
+    @property
+    def phase(self) -> Phase:
+        if self._proposal is not None:
+            return Phase.PROPOSAL
+        return Phase.IDLE if self._averaging is None else Phase.AVERAGING
 
     @property
     def state(self) -> CalibrationState:
@@ -243,7 +233,7 @@ class TrackerHoming:
 
     @property
     def teach_point_order(self) -> int:
-        """0 none, 1 P1 stored, 2 P2 stored, 3 homed (SPEC 4)."""
+        """0 none, 1 P1 stored, 2 P2 stored, 3 homed (contract §4)."""
         if self._sequence:
             return len(self._sequence)
         return 3 if self.home_done else 0
@@ -267,14 +257,16 @@ class TrackerHoming:
 
     # --- samples -----------------------------------------------------------------------
 
-    def feed(self, sample: Sample, now: float) -> tuple[HomedPose, CommandResult | Proposal | None]:
+    def feed(
+        self, sample: Sample, now: float
+    ) -> tuple[OutputPose, CommandResult | Proposal | None]:
         """The output pose of one accepted sample, and a finished command if this ended one.
 
         ``stamp``/``seq`` echo the sample's, or fall back to ``now`` and the count of
         accepted samples.
         """
         if self._proposal is not None:
-            raise RuntimeError("accept() or refuse() the pending proposal before feeding")
+            raise ProposalPending("accept() or refuse() the pending proposal before feeding")
         self._accepted += 1
         position, quat = self._transform.apply(sample.position, sample.orientation)
         quat = quat_normalize(quat)
@@ -291,7 +283,7 @@ class TrackerHoming:
                     finished = self._complete(avg)
         state = self._state
         home_done = state.homing is not None
-        pose = HomedPose(  # positional: this runs once per sample
+        pose = OutputPose(  # positional: this runs once per sample
             self._accepted if sample.seq is None else sample.seq,  # seq
             now if sample.stamp is None else sample.stamp,  # stamp
             "homed" if home_done else "raw",  # frame
@@ -306,8 +298,9 @@ class TrackerHoming:
         )
         return pose, finished
 
-    def tick(self, now: float) -> CommandResult | None:
+    def tick(self, now: float) -> CommandFailure | None:
         """Fails the averaging in progress once its deadline has passed."""
+        self._enter("tick")
         avg = self._averaging
         if avg is not None and now > avg.deadline:
             return self._timeout(avg)
@@ -317,255 +310,300 @@ class TrackerHoming:
 
     def start_teach(
         self, now: float, samples: int | None = None, timeout_s: float | None = None
-    ) -> CommandResult | None:
+    ) -> CommandFailure | None:
         """Starts averaging the next point; None when started, else the refusal."""
-        point = len(self._sequence) + 1
-        return self._start("teach", point, now, samples, timeout_s)
+        return self._start("teach", now, samples, timeout_s, point=len(self._sequence) + 1)
 
     def start_zero(
         self, now: float, samples: int | None = None, timeout_s: float | None = None
-    ) -> CommandResult | None:
+    ) -> CommandFailure | None:
         """Starts averaging the zero offset; None when started, else the refusal."""
-        return self._start("zero", None, now, samples, timeout_s)
+        return self._start("zero", now, samples, timeout_s)
 
-    def reset(self) -> tuple[CommandResult | None, CommandResult]:
-        """Forgets homing and zeroing in memory: (the cancelled command's result, reset's)."""
-        cancelled = self.cancel("cancelled", "cancelled by reset")
-        self._sequence = []
-        self._set_state(CalibrationState())
-        return cancelled, CommandResult(
-            command="reset",
-            ok=True,
-            message="homing and zeroing cleared in memory; the calibration file is unchanged",
-            details=self._flags(),
-        )
-
-    def busy(self, command: str) -> CommandResult | None:
-        """The ``busy`` refusal of ``command`` while an averaging runs, else None."""
-        if self._averaging is None:
-            return None
-        return error(
-            command,
-            "busy",
-            f"{self._what(self._averaging)} is still averaging; wait for it or reset",
-        )
-
-    def load(self, state: CalibrationState) -> CommandResult:
-        """Replaces homing and zeroing with a stored state (the file's)."""
-        busy = self.busy("load")
+    def start_verify(
+        self,
+        now: float,
+        target: VerifyTarget,
+        samples: int | None = None,
+        timeout_s: float | None = None,
+    ) -> CommandFailure | None:
+        """Starts averaging a window to compare with a taught point or an expected one."""
+        busy = self._enter("verify", idle=True)
         if busy is not None:
             return busy
-        problem = check_state(state)
-        if problem is not None:
-            return error("load", "invalid_file", f"the calibration is inconsistent: {problem}")
+        if self._state.homing is None:
+            return failure("verify", "not_homed", "verify needs a homing; teach P1, P2, P3 first")
+        if (target.point is None) == (target.expected_c is None):
+            return failure("verify", "bad_request", "verify needs a point (1, 2, 3) or expected")
+        if target.expected_c is not None and not all(map(math.isfinite, target.expected_c)):
+            return failure("verify", "bad_request", "expected must be finite numbers [m]")
+        return self._start("verify", now, samples, timeout_s, point=target.point, verify=target)
+
+    def reset(self) -> tuple[CommandFailure | None, ResetResult]:
+        """Forgets homing and zeroing in memory: (the cancelled averaging's result, reset's)."""
+        self._enter("reset")
+        ended = self._end_averaging("cancelled", "was cancelled by reset")
         self._sequence = []
-        self._set_state(CalibrationState(homing=state.homing, zero=state.zero))
-        return CommandResult(
-            command="load", ok=True, message="calibration loaded", details=self._flags()
+        self._set_state(CalibrationState())
+        return ended, ResetResult(
+            ok=True,
+            command="reset",
+            message="homing and zeroing cleared in memory; the calibration file is unchanged",
+            **self._flags(),
         )
 
-    def cancel(self, code: str, message: str) -> CommandResult | None:
-        """Ends the averaging in progress with an error (reset, shutdown)."""
+    def cancel(self) -> tuple[CommandFailure | None, CancelResult]:
+        """Ends the averaging in progress (its holder gets ``cancelled``); a no-op when idle."""
+        self._enter("cancel")
         avg = self._averaging
-        if avg is None:
-            return None
-        self._averaging = None
-        return error(avg.command, code, f"{self._what(avg)} {message}")
+        what = None if avg is None else avg.what()
+        ended = self._end_averaging("cancelled", "was cancelled")
+        message = f"{what} cancelled" if what else "nothing to cancel"
+        return ended, CancelResult(
+            ok=True, command="cancel", message=message, cancelled=what, **self._flags()
+        )
 
-    def accept(self, proposal: Proposal) -> CommandResult:
+    def abort(self, code: ErrorCode, message: str) -> CommandFailure | None:
+        """Ends the averaging in progress with an error (e.g. the service is stopping)."""
+        self._enter("abort")
+        return self._end_averaging(code, message)
+
+    def busy(self, command: str) -> CommandFailure | None:
+        """The ``busy`` refusal of ``command`` while a window is averaging, else None."""
+        return self._enter(command, idle=True)
+
+    def load(
+        self, state: CalibrationState, params: HomingParams | None = None
+    ) -> LoadResult | CommandFailure:
+        """Replaces homing and zeroing with a stored state (the file's, saved with ``params``;
+        default: the parameters in force)."""
+        busy = self._enter("load", idle=True)
+        if busy is not None:
+            return busy
+        problem = check_state(state, params or self.params)
+        if problem is not None:
+            return failure("load", "invalid_file", f"the calibration is inconsistent: {problem}")
+        self._sequence = []
+        self._set_state(CalibrationState(homing=state.homing, zero=state.zero))
+        return LoadResult(ok=True, command="load", message="calibration loaded", **self._flags())
+
+    def accept(self, proposal: Proposal) -> TeachHomedResult | ZeroResult:
         """Applies a proposal once it has been saved."""
-        self._check_proposal(proposal)
+        self._resolve(proposal)
         if proposal.result.command == "teach":
             self._sequence = []
         self._set_state(proposal.state)
         return proposal.result
 
-    def refuse(self, proposal: Proposal, code: str, message: str) -> CommandResult:
+    def refuse(self, proposal: Proposal, code: ErrorCode, message: str) -> CommandFailure:
         """Drops a proposal that could not be saved; the state stays as it was."""
-        self._check_proposal(proposal)
-        return error(proposal.result.command, code, message)
+        self._resolve(proposal)
+        return failure(proposal.result.command, code, message)
 
     # --- internals ---------------------------------------------------------------------
+
+    def _enter(self, command: str, *, idle: bool = False) -> CommandFailure | None:
+        """The one phase check of every entry point: a pending proposal is a caller's bug;
+        ``idle`` entry points are refused ``busy`` while a window averages."""
+        if self._proposal is not None:
+            raise ProposalPending(f"{command}: accept() or refuse() the pending proposal first")
+        avg = self._averaging
+        if idle and avg is not None:
+            return failure(
+                command, "busy", f"{avg.what()} is still averaging; wait for it or cancel it"
+            )
+        return None
 
     def _start(
         self,
         command: AveragingCommand,
-        point: int | None,
         now: float,
         samples: int | None,
         timeout_s: float | None,
-    ) -> CommandResult | None:
-        busy = self.busy(command)
+        *,
+        point: int | None = None,
+        verify: VerifyTarget | None = None,
+    ) -> CommandFailure | None:
+        busy = self._enter(command, idle=True)
         if busy is not None:
             return busy
         target = self.params.avg_samples if samples is None else samples
         if not 1 <= target <= MAX_WINDOW:
-            return error(command, "bad_request", f"samples must be 1 … {MAX_WINDOW}, not {target}")
+            return failure(
+                command, "bad_request", f"samples must be 1 … {MAX_WINDOW}, not {target}"
+            )
         timeout = self.params.avg_timeout_s if timeout_s is None else timeout_s
-        if not (math.isfinite(timeout) and timeout > 0.0):
-            return error(command, "bad_request", f"timeout must be > 0 s, not {timeout}")
-        self._averaging = _Averaging(command, point, target, now + timeout)
+        if not (math.isfinite(timeout) and 0.0 < timeout <= 3600.0):
+            return failure(
+                command, "bad_request", f"timeout must be > 0 and ≤ 3600 s, not {timeout}"
+            )
+        self._averaging = _Averaging(command, target, now + timeout, point, verify)
         return None
 
-    @staticmethod
-    def _what(avg: _Averaging) -> str:
-        return f"teach P{avg.point}" if avg.command == "teach" else "zero"
-
-    def _timeout(self, avg: _Averaging) -> CommandResult:
+    def _end_averaging(self, code: ErrorCode, message: str) -> CommandFailure | None:
+        avg = self._averaging
+        if avg is None:
+            return None
         self._averaging = None
-        return error(
+        return failure(avg.command, code, f"{avg.what()} {message}")
+
+    def _timeout(self, avg: _Averaging) -> CommandFailure:
+        self._averaging = None
+        return failure(
             avg.command,
             "timeout",
-            f"{self._what(avg)} collected {len(avg.positions)} of {avg.target} samples before its "
+            f"{avg.what()} collected {len(avg.positions)} of {avg.target} samples before its "
             "timeout; is the tracker streaming?",
         )
 
-    def _mean(self, avg: _Averaging) -> _Mean:
-        positions = np.array(avg.positions)
-        rotations = quats_to_matrices(np.array(avg.quats))
-        p_mean = positions.mean(axis=0)
-        r_mean = chordal_mean(rotations)
-        window = Window(
-            position=_vector(p_mean),
-            orientation=_quaternion(r_mean),
-            samples=len(avg.positions),
-            spread_mm=rms_distance(positions, p_mean) * 1000.0,
-            spread_deg=rms_angle_deg(rotations, r_mean),
-        )
-        return _Mean(p_mean, r_mean, window)
-
     def _complete(self, avg: _Averaging) -> CommandResult | Proposal:
         self._averaging = None
-        mean = self._mean(avg)
+        mean = average(avg.positions, avg.quats)
         window = mean.window
-        if window.spread_mm > self.params.max_spread_mm:
-            return error(
+        limits = self.params
+        if window.spread_mm > limits.max_spread_mm:
+            return failure(
                 avg.command,
                 "moved",
-                f"the tracker moved during {self._what(avg)}: positions spread "
-                f"{window.spread_mm:.2f} mm RMS (limit {self.params.max_spread_mm} mm); "
-                "hold it still and try again",
+                f"the tracker moved during {avg.what()}: a position lay {window.spread_mm:.2f} mm "
+                f"from the window's mean (limit {limits.max_spread_mm:g} mm, RMS "
+                f"{window.rms_mm:.2f} mm); hold it still and try again",
             )
-        if window.spread_deg > self.params.max_spread_deg:
-            return error(
+        if window.spread_deg > limits.max_spread_deg:
+            return failure(
                 avg.command,
                 "moved",
-                f"the tracker turned during {self._what(avg)}: orientations spread "
-                f"{window.spread_deg:.2f} deg RMS (limit {self.params.max_spread_deg} deg); "
-                "hold it still and try again",
+                f"the tracker turned during {avg.what()}: an orientation lay "
+                f"{window.spread_deg:.2f} deg from the window's mean (limit "
+                f"{limits.max_spread_deg:g} deg, RMS {window.rms_deg:.2f} deg); hold it still and "
+                "try again",
             )
+        if avg.command == "zero":
+            return self._zeroed(mean)
+        if avg.command == "verify":
+            assert avg.verify is not None
+            return self._verified(avg.verify, mean)
         try:
-            if avg.command == "zero":
-                return self._zeroed(mean)
             return self._taught(avg.point or 1, mean)
         except FrameRejected as rejected:
-            return error("teach", rejected.code, rejected.message)
+            return failure("teach", rejected.code, rejected.message)
 
-    def _window_details(self, window: Window) -> dict[str, Any]:
-        return {
-            "samples": window.samples,
-            "spread_mm": window.spread_mm,
-            "spread_deg": window.spread_deg,
-            "position_b": window.position.model_dump(),
-            "orientation_b": window.orientation.model_dump(),
-        }
-
-    def _taught(self, point: int, mean: _Mean) -> CommandResult | Proposal:
+    def _taught(self, point: int, mean: WindowMean) -> TeachPointResult | Proposal:
         window = mean.window
         if point == 2:
-            p1 = vector_array(self._sequence[0].position)
+            p1 = np.array(self._sequence[0].position.as_tuple())
             check_distance(p1, mean.position, "P2", self.params.min_point_distance_m)
         if point < 3:
             self._sequence.append(window)
-            return CommandResult(
-                command="teach",
+            return TeachPointResult(
                 ok=True,
+                command="teach",
                 message=f"P{point} stored; teach P{point + 1} next",
-                details={"point": point, **self._window_details(window), **self._flags()},
+                point=1 if point == 1 else 2,
+                **_window_fields(window),
+                position_b=window.position,
+                orientation_b=window.orientation,
+                **self._flags(),
             )
         p1_w, p2_w = self._sequence
-        p1, p2 = vector_array(p1_w.position), vector_array(p2_w.position)
+        p1, p2 = np.array(p1_w.position.as_tuple()), np.array(p2_w.position.as_tuple())
+        params = self.params
         quality = frame_quality(
-            p1,
-            p2,
-            mean.position,
-            self.params.min_point_distance_m,
-            self.params.min_axis_angle_deg,
+            p1, p2, mean.position, params.min_point_distance_m, params.min_axis_angle_deg
         )
         r_bc = frame_from_points(p1, p2, mean.position)
-        homing = Homing(
-            p1=p1_w,
-            p2=p2_w,
-            p3=window,
-            r_bc=r_bc.tolist(),
-            quality=FrameQualityModel(
-                p1_p2_m=quality.p1_p2_m, p1_p3_m=quality.p1_p3_m, angle_deg=quality.angle_deg
-            ),
-        )
+        homing = Homing(p1=p1_w, p2=p2_w, p3=window, r_bc=r_bc.tolist(), quality=quality)
         zero = None
-        if self.params.zero_after_home:
-            r0 = r_bc.T @ quaternion_matrix(p1_w.orientation)
+        if params.zero_after_home:
+            r0 = r_bc.T @ np.array(quat_to_matrix(p1_w.orientation.wxyz()))
             zero = ZeroOffset(
                 frame="homed",
                 position=Vector3(x=0.0, y=0.0, z=0.0),
                 orientation=_quaternion(r0),
-                samples=p1_w.samples,
-                spread_mm=p1_w.spread_mm,
-                spread_deg=p1_w.spread_deg,
+                **_window_fields(p1_w),
             )
-        state = CalibrationState(homing=homing, zero=zero)
-        result = CommandResult(
-            command="teach",
+        result = TeachHomedResult(
             ok=True,
+            command="teach",
             message="P3 stored; homing done" + (" and zeroed at P1" if zero else ""),
-            details={
-                "point": 3,
-                **self._window_details(window),
-                "quality": homing.quality.model_dump(),
-                "home_done": True,
-                "zero_done": zero is not None,
-                "teach_point_order": 3,
-            },
+            point=3,
+            **_window_fields(window),
+            position_b=window.position,
+            orientation_b=window.orientation,
+            quality=quality,
+            home_done=True,
+            zero_done=zero is not None,
+            teach_point_order=3,
         )
-        self._proposal = Proposal(state, result)
+        self._proposal = Proposal(CalibrationState(homing=homing, zero=zero), result)
         return self._proposal
 
-    def _zeroed(self, mean: _Mean) -> Proposal:
+    def _zeroed(self, mean: WindowMean) -> Proposal:
         homing = self._state.homing
         if homing is None:
             p0, r0 = mean.position, mean.rotation
         else:
             r_bc = np.array(homing.r_bc)
-            p0 = r_bc.T @ (mean.position - vector_array(homing.p1.position))
+            p0 = r_bc.T @ (mean.position - np.array(homing.p1.position.as_tuple()))
             r0 = r_bc.T @ mean.rotation
         window = mean.window
         zero = ZeroOffset(
             frame="raw" if homing is None else "homed",
-            position=_vector(p0),
+            position=Vector3.of(p0),
             orientation=_quaternion(r0),
-            samples=window.samples,
-            spread_mm=window.spread_mm,
-            spread_deg=window.spread_deg,
+            **_window_fields(window),
         )
-        result = CommandResult(
-            command="zero",
+        result = ZeroResult(
             ok=True,
+            command="zero",
             message="zeroed " + ("on the homed pose" if homing else "on the raw pose"),
-            details={
-                "samples": window.samples,
-                "spread_mm": window.spread_mm,
-                "spread_deg": window.spread_deg,
-                "p0": zero.position.model_dump(),
-                "r0": zero.orientation.model_dump(),
-                "home_done": homing is not None,
-                "zero_done": True,
-                "teach_point_order": self.teach_point_order,
-            },
+            **_window_fields(window),
+            p0=zero.position,
+            r0=zero.orientation,
+            home_done=homing is not None,
+            zero_done=True,
+            teach_point_order=self.teach_point_order,
         )
         self._proposal = Proposal(CalibrationState(homing=homing, zero=zero), result)
         return self._proposal
 
-    def _check_proposal(self, proposal: Proposal) -> None:
+    def _verified(self, target: VerifyTarget, mean: WindowMean) -> VerifyResult:
+        homing = self._state.homing
+        assert homing is not None  # verify starts only when homed and load/reset cancel it
+        r_bc = np.array(homing.r_bc)
+        p1 = np.array(homing.p1.position.as_tuple())
+        measured_c = r_bc.T @ (mean.position - p1)
+        if target.point is not None:
+            stored = (homing.p1, homing.p2, homing.p3)[target.point - 1]
+            expected_c = r_bc.T @ (np.array(stored.position.as_tuple()) - p1)
+        else:
+            assert target.expected_c is not None
+            expected_c = np.array(target.expected_c)
+        deviation_c_mm = (measured_c - expected_c) * 1000.0
+        deviation_mm = float(np.linalg.norm(deviation_c_mm))
+        tolerance = self.params.verify_tolerance_mm
+        within = deviation_mm <= tolerance
+        verdict = f"{'within' if within else 'outside'} the {tolerance:g} mm tolerance"
+        if target.point is not None:
+            message = f"P{target.point} is {deviation_mm:.2f} mm from where it was taught"
+        else:
+            message = f"the tracker is {deviation_mm:.2f} mm from the expected point"
+        return VerifyResult(
+            ok=True,
+            command="verify",
+            message=f"{message} ({verdict})",
+            point=target.point,
+            expected_c=Vector3.of(expected_c),
+            measured_c=Vector3.of(measured_c),
+            deviation_mm=deviation_mm,
+            deviation_c_mm=Vector3.of(deviation_c_mm),
+            tolerance_mm=tolerance,
+            within_tolerance=within,
+            **_window_fields(mean.window),
+            **self._flags(),
+        )
+
+    def _resolve(self, proposal: Proposal) -> None:
         if proposal is not self._proposal:
             raise RuntimeError("not the pending proposal")
         self._proposal = None
@@ -574,9 +612,22 @@ class TrackerHoming:
         self._state = state
         self._transform = _transform_for(state)
 
-    def _flags(self) -> dict[str, Any]:
+    def _flags(self) -> _Flags:
         return {
             "home_done": self.home_done,
             "zero_done": self.zero_done,
             "teach_point_order": self.teach_point_order,
         }
+
+
+def _spread(window: Window) -> _Spread:
+    return {
+        "spread_mm": window.spread_mm,
+        "spread_deg": window.spread_deg,
+        "rms_mm": window.rms_mm,
+        "rms_deg": window.rms_deg,
+    }
+
+
+def _window_fields(window: Window) -> _WindowFields:
+    return {"samples": window.samples, **_spread(window)}

@@ -8,7 +8,6 @@ coordinates beyond ±1e9 m are refused (``bad_position``): they could overflow l
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Any
 
@@ -18,11 +17,11 @@ from .rotations import Quat, Vec3, matrix_to_quat
 
 MAX_PAYLOAD_BYTES = 65_536
 NORM_TOLERANCE = 1e-3
-MAX_ABS_POSITION_M = 1e9
+MAX_ABS_POSITION_M = 1e7
 """Largest accepted |coordinate| of a raw position [m]; larger ones are ``bad_position``.
 
-Finite but huge coordinates (e.g. 1e308) would overflow to infinity in the homing
-transform and the zero offset, so they are refused at the input."""
+10,000 km holds every real cell and even Earth-centred coordinates, while keeping every sum
+and zero offset far from overflow and within float64 resolution of a micrometre."""
 
 # Reject reasons, counted by the service in `status`.
 TOO_LARGE = "too_large"
@@ -174,27 +173,16 @@ def _common_sample(doc: dict[str, Any]) -> Sample | None:
     return Sample((x, y, z), (w / norm, qx / norm, qy / norm, qz / norm), stamp, seq)
 
 
-def _invalid_json_reason(payload: bytes) -> str:
-    """Why orjson refused ``payload``: ``non_finite`` when NaN, Infinity or a number that
-    overflows a double made it so (Python's json takes those), else ``not_json``."""
-    non_finite = False
-
-    def constant(_name: str) -> float:
-        nonlocal non_finite
-        non_finite = True
-        return 0.0
-
-    def number(text: str) -> float:
-        nonlocal non_finite
-        value = float(text)
-        non_finite = non_finite or not math.isfinite(value)
-        return value
-
-    try:
-        json.loads(payload, parse_constant=constant, parse_float=number, parse_int=number)
-    except (ValueError, RecursionError):
-        return NOT_JSON
-    return NON_FINITE if non_finite else NOT_JSON
+def _invalid_json_reason(payload: bytes, error: orjson.JSONDecodeError) -> str:
+    """Why orjson refused ``payload``: ``non_finite`` for NaN, Infinity or a number that
+    overflows a double, else ``not_json``. O(1): it reads orjson's error and the bytes where
+    parsing stopped, never parses again."""
+    if error.msg.startswith("number is infinity"):
+        return NON_FINITE
+    value_expected = error.msg.endswith("expected a JSON value") or error.msg.startswith("no digit")
+    if value_expected and payload[error.pos : error.pos + 3] in (b"NaN", b"Inf"):
+        return NON_FINITE
+    return NOT_JSON
 
 
 def parse_raw(payload: bytes, max_bytes: int = MAX_PAYLOAD_BYTES) -> Sample | str:
@@ -203,8 +191,8 @@ def parse_raw(payload: bytes, max_bytes: int = MAX_PAYLOAD_BYTES) -> Sample | st
         return TOO_LARGE
     try:
         doc = orjson.loads(payload)
-    except orjson.JSONDecodeError:
-        return _invalid_json_reason(payload)
+    except orjson.JSONDecodeError as error:
+        return _invalid_json_reason(payload, error)
     if type(doc) is not dict:
         return NOT_OBJECT
     common = _common_sample(doc)

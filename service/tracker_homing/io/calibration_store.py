@@ -1,10 +1,14 @@
-"""Atomic load/save of the calibration file (SPEC 6).
+"""Atomic load/save of the calibration file (contract §6).
 
-A save writes a temporary file in the target's folder, fsyncs it, renames it onto
-the target and fsyncs the folder, so a crash at any moment leaves the old or the
-new file. A target that is not a valid calibration is never overwritten: it is
-kept under ``<name>.invalid-<UTC time>`` first. Every failure is a
-:class:`CalibrationError` whose message names the file and what is wrong.
+A save writes a temporary file in the target's folder, fsyncs it, keeps the previous file
+as ``<name>.bak`` (one generation), renames the temporary file onto the target and fsyncs
+the folder, so a crash at any moment leaves the old or the new file. A target that is not a
+valid calibration is never overwritten: it is kept under ``<name>.invalid-<UTC time>``
+first. Loading is strict (no duplicate keys, no numbers as strings or booleans as counts, no
+NaN or Infinity) and then runs the one validator that teach and zero obey
+(:func:`tracker_homing.core.validation.check_state`); a save runs it too, so the store never
+writes a file it would refuse to read. Every failure is a :class:`CalibrationError` whose
+message names the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -22,20 +26,24 @@ from typing import Any, Literal
 
 from pydantic import ValidationError
 
-from ..contract.calibration import CALIBRATION_FORMAT, CALIBRATION_VERSION, Calibration
-from ..contract.keys import check_tracker_id
-from ..contract.payloads import Quaternion
+from ..contract.calibration import (
+    CALIBRATION_FORMAT,
+    READABLE_VERSIONS,
+    Calibration,
+    upgrade_document,
+)
+from ..contract.keys import DEFAULT_PREFIX, check_prefix, check_tracker_id
+from ..core.validation import check_state
 
 CalibrationErrorCode = Literal["no_file", "invalid_file", "save_failed"]
 
 MAX_FILE_BYTES = 1024 * 1024
 """Larger files are refused as invalid (a calibration is a few kB)."""
 
-ROTATION_TOLERANCE = 1e-3
-"""Max deviation of ``|q|`` from 1 and of ``R Rᵀ`` from I accepted in a file."""
-
+BACKUP_SUFFIX = ".bak"
 _TEMP_SUFFIX = ".tmp"
-_HEAD_FIELDS = ("format", "version", "tracker", "saved_at", "parameters")
+_MAX_PID = 2**22  # Linux's pid_max limit
+_HEAD_FIELDS = ("format", "version", "prefix", "tracker", "saved_at", "parameters")
 
 
 class CalibrationError(Exception):
@@ -61,27 +69,35 @@ class SaveReport:
     """Where an invalid previous file was kept, or None."""
     moved_aside_reason: str | None = None
     """Why that file was invalid (the load error message)."""
+    backup: Path | None = None
+    """Where the previous file was kept (``<name>.bak``), or None when there was none."""
     stale_temps_removed: int = 0
     """Temporary files of crashed earlier saves that were removed."""
+    housekeeping_error: str | None = None
+    """Why removing stale temporary files failed (the save itself succeeded)."""
 
 
-def calibration_path(template: str, tracker_id: str) -> Path:
-    """The calibration file of ``tracker_id``: ``template`` with ``{id}`` substituted."""
-    return Path(template.replace("{id}", check_tracker_id(tracker_id)))
+def calibration_path(template: str, tracker_id: str, prefix: str = DEFAULT_PREFIX) -> Path:
+    """The calibration file of ``tracker_id``: ``template`` with ``{prefix}`` and ``{id}``."""
+    path = template.replace("{prefix}", check_prefix(prefix))
+    return Path(path.replace("{id}", check_tracker_id(tracker_id)))
 
 
-def load_calibration(path: str | os.PathLike[str], tracker_id: str) -> Calibration:
-    """Read and validate the calibration file of ``tracker_id``.
+def load_calibration(
+    path: str | os.PathLike[str], tracker_id: str, prefix: str = DEFAULT_PREFIX
+) -> Calibration:
+    """Read and validate the calibration file of ``tracker_id`` under ``prefix``.
 
-    Raises CalibrationError ``no_file`` when it does not exist and ``invalid_file`` when
-    it cannot be read, is not JSON, fails the model or the rotation checks, has the wrong
-    format/version, or belongs to another tracker.
+    Raises CalibrationError ``no_file`` when it does not exist and ``invalid_file`` when it
+    cannot be read, is not strict JSON (duplicate keys, NaN), fails the model (strict types)
+    or the validator, has the wrong format/version, or belongs to another prefix or tracker.
+    A version-1 file is read as version 2 (see :func:`upgrade_document`).
     """
     check_tracker_id(tracker_id)
     file = Path(path)
     text = _read_text(file)
     try:
-        doc = json.loads(text, parse_constant=_reject_constant)
+        doc = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
         where = f"line {exc.lineno}, column {exc.colno}"
         raise _invalid(file, f"is not JSON at {where}: {exc.msg}") from None
@@ -92,16 +108,45 @@ def load_calibration(path: str | os.PathLike[str], tracker_id: str) -> Calibrati
     problem = _check_document(doc)
     if problem is not None:
         raise _invalid(file, problem)
+    owner_prefix = doc.get("prefix", prefix)
+    if owner_prefix != prefix:
+        raise _invalid(file, f"belongs to prefix {owner_prefix!r}, not {prefix!r}")
+    if doc.get("tracker") != tracker_id:
+        raise _invalid(file, f"belongs to tracker {doc.get('tracker')!r}, not {tracker_id!r}")
+    upgraded = upgrade_document(doc, prefix)
     try:
-        calibration = Calibration.model_validate(doc)
+        calibration = Calibration.model_validate_json(json.dumps(upgraded), strict=True)
     except ValidationError as exc:
         raise _invalid(file, _describe_validation(exc)) from None
-    problem = _check_rotations(calibration)
+    problem = check_state(calibration, calibration.parameters)
     if problem is not None:
-        raise _invalid(file, problem)
-    if calibration.tracker != tracker_id:
-        raise _invalid(file, f"belongs to tracker {calibration.tracker!r}, not {tracker_id!r}")
+        raise _invalid(file, f"is not one teach and zero could have made: {problem}")
     return calibration
+
+
+def check_writable(folder: Path) -> None:
+    """Proves that a calibration can be saved in ``folder``: creates it if needed, writes,
+    fsyncs, renames and removes a probe file. Raises CalibrationError ``save_failed``."""
+    probe = folder / f".write-probe.{os.getpid()}.{secrets.token_hex(4)}{_TEMP_SUFFIX}"
+    step = "creating it"
+    try:
+        _make_folder(folder)
+        step = "writing a file in it"
+        _write_synced(probe, b"{}\n")
+        step = "renaming a file in it"
+        renamed = probe.with_name(probe.name + ".renamed")
+        os.replace(probe, renamed)
+        probe = renamed
+        step = "syncing it"
+        _fsync_dir(folder)
+    except OSError as exc:
+        raise CalibrationError(
+            "save_failed",
+            f"cannot save calibrations in {folder}: {_os_reason(exc)} (while {step})",
+            folder,
+        ) from exc
+    finally:
+        _unlink_quietly(probe)
 
 
 def save_calibration(
@@ -118,7 +163,14 @@ def save_calibration(
     check_tracker_id(calibration.tracker)
     dumped = calibration.model_dump(mode="json")
     doc = {k: dumped[k] for k in _HEAD_FIELDS} | dumped  # identification first, for people
-    problem = _check_document(doc) or _check_rotations(calibration)
+    problem = _check_document(doc)
+    if problem is None:
+        state_problem = check_state(calibration, calibration.parameters)
+        problem = (
+            None
+            if state_problem is None
+            else f"is not one teach and zero could have made: {state_problem}"
+        )
     if problem is not None:
         raise CalibrationError(
             "save_failed", f"refusing to save calibration file {target}: it {problem}", target
@@ -127,6 +179,7 @@ def save_calibration(
     folder = target.parent
     temp = folder / f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}{_TEMP_SUFFIX}"
     aside: _Aside | None = None
+    backup: Path | None = None
     replaced = False
     step = "creating its folder"
     try:
@@ -134,7 +187,10 @@ def save_calibration(
         step = "writing the temporary file"
         _write_synced(temp, data)
         step = "keeping the invalid previous file"
-        aside = _move_aside_if_invalid(target, calibration.tracker, now)
+        aside = _move_aside_if_invalid(target, calibration.tracker, calibration.prefix, now)
+        if aside is None:
+            step = "keeping the previous file as a backup"
+            backup = _keep_backup(target, folder)
         step = "renaming the temporary file onto it"
         os.replace(temp, target)
         replaced = True
@@ -150,11 +206,14 @@ def save_calibration(
             f"cannot save calibration file {target}: {_os_reason(exc)} (while {step})",
             target,
         ) from exc
+    removed, housekeeping_error = _remove_stale_temps(folder, target.name)
     return SaveReport(
         path=target,
         moved_aside=aside.path if aside else None,
         moved_aside_reason=aside.reason if aside else None,
-        stale_temps_removed=_remove_stale_temps(folder, target.name),
+        backup=backup,
+        stale_temps_removed=removed,
+        housekeeping_error=housekeeping_error,
     )
 
 
@@ -196,6 +255,15 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not allowed")
 
 
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    doc: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in doc:
+            raise ValueError(f"the key {key[:40]!r} appears twice in one object")
+        doc[key] = value
+    return doc
+
+
 def _check_document(doc: object) -> str | None:
     """Shape checks with clearer messages than the model's: object, format, version, finite."""
     if not isinstance(doc, dict):
@@ -204,8 +272,9 @@ def _check_document(doc: object) -> str | None:
     if fmt != CALIBRATION_FORMAT:
         return f"has format {fmt!r}, expected {CALIBRATION_FORMAT!r}"
     version = doc.get("version")
-    if version != CALIBRATION_VERSION or isinstance(version, bool):
-        return f"has version {version!r}, this service reads version {CALIBRATION_VERSION}"
+    if version not in READABLE_VERSIONS or isinstance(version, bool):
+        readable = " and ".join(str(v) for v in READABLE_VERSIONS)
+        return f"has version {version!r}, this service reads versions {readable}"
     where = _first_non_finite(doc, "")
     if where is not None:
         return f"has a number that is not finite at {where}"
@@ -238,40 +307,6 @@ def _describe_validation(exc: ValidationError) -> str:
         parts.append(f"field {loc.lstrip('.') or '(document)'}: {error['msg']}{shown}")
     more = f" (and {len(errors) - 3} more)" if len(errors) > 3 else ""
     return "fails validation: " + "; ".join(parts) + more
-
-
-def _check_rotations(calibration: Calibration) -> str | None:
-    """Unit quaternions and a proper 3x3 rotation ``r_bc`` (within ROTATION_TOLERANCE)."""
-    quats: list[tuple[str, Quaternion]] = []
-    homing = calibration.homing
-    if homing is not None:
-        quats += [
-            ("homing.p1.orientation", homing.p1.orientation),
-            ("homing.p2.orientation", homing.p2.orientation),
-            ("homing.p3.orientation", homing.p3.orientation),
-        ]
-        r = homing.r_bc
-        if len(r) != 3 or any(len(row) != 3 for row in r):
-            return "has homing.r_bc that is not a 3x3 matrix"
-        for i in range(3):
-            for j in range(3):
-                dot = sum(r[i][k] * r[j][k] for k in range(3))
-                if abs(dot - (1.0 if i == j else 0.0)) > ROTATION_TOLERANCE:
-                    return "has homing.r_bc that is not a rotation matrix (not orthonormal)"
-        det = (
-            r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
-            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
-            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0])
-        )
-        if det < 0.0:
-            return "has homing.r_bc that is a reflection, not a rotation (det < 0)"
-    if calibration.zero is not None:
-        quats.append(("zero.orientation", calibration.zero.orientation))
-    for name, q in quats:
-        norm = math.sqrt(q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z)
-        if abs(norm - 1.0) > ROTATION_TOLERANCE:
-            return f"has {name} that is not a unit quaternion (norm {norm:.6g})"
-    return None
 
 
 # --- saving ----------------------------------------------------------------------------
@@ -311,10 +346,33 @@ def _write_synced(temp: Path, data: bytes) -> None:
         os.close(fd)
 
 
-def _move_aside_if_invalid(target: Path, tracker_id: str, now: datetime | None) -> _Aside | None:
+def _keep_backup(target: Path, folder: Path) -> Path | None:
+    """Keep the current (valid) target as ``<name>.bak``, replacing the older backup
+    atomically: a hard link to a temporary name, renamed onto the backup."""
+    if not os.path.lexists(target):
+        return None
+    backup = target.with_name(target.name + BACKUP_SUFFIX)
+    temp = folder / f".{backup.name}.{os.getpid()}.{secrets.token_hex(4)}{_TEMP_SUFFIX}"
+    try:
+        os.link(target, temp, follow_symlinks=False)
+    except OSError as exc:
+        if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV):
+            raise
+        _write_synced(temp, target.read_bytes())  # no hard links here: copy
+    try:
+        os.replace(temp, backup)
+    except OSError:
+        _unlink_quietly(temp)
+        raise
+    return backup
+
+
+def _move_aside_if_invalid(
+    target: Path, tracker_id: str, prefix: str, now: datetime | None
+) -> _Aside | None:
     """Keep an existing invalid target under a unique ``.invalid-<UTC time>`` name."""
     try:
-        load_calibration(target, tracker_id)
+        load_calibration(target, tracker_id, prefix)
         return None
     except CalibrationError as exc:
         if exc.code == "no_file":
@@ -351,26 +409,31 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _remove_stale_temps(folder: Path, name: str) -> int:
-    """Remove temporary files of ``name`` left by saves of processes no longer running."""
-    prefix = f".{name}."
+def _remove_stale_temps(folder: Path, name: str) -> tuple[int, str | None]:
+    """Remove temporary files of ``name`` (and of its backup) left by saves of processes no
+    longer running: (how many, why it failed or None). Never raises: housekeeping must not
+    fail a save that succeeded."""
+    prefixes = (f".{name}{BACKUP_SUFFIX}.", f".{name}.")  # the longer one first
     removed = 0
     try:
-        entries = os.listdir(folder)
-    except OSError:
-        return 0
-    for entry in entries:
-        if not (entry.startswith(prefix) and entry.endswith(_TEMP_SUFFIX)):
-            continue
-        fields = entry[len(prefix) : -len(_TEMP_SUFFIX)].split(".")
-        if len(fields) != 2 or not fields[0].isdigit():
-            continue
-        pid = int(fields[0])
-        if pid <= 0 or pid == os.getpid() or _process_alive(pid):
-            continue
-        if _unlink_quietly(folder / entry):
-            removed += 1
-    return removed
+        for entry in os.listdir(folder):
+            if not (entry.startswith(prefixes) and entry.endswith(_TEMP_SUFFIX)):
+                continue
+            head = next(p for p in prefixes if entry.startswith(p))
+            fields = entry[len(head) : -len(_TEMP_SUFFIX)].split(".")
+            pid_text = fields[0]
+            if len(fields) != 2 or not (pid_text.isascii() and pid_text.isdigit()):
+                continue
+            if len(pid_text) > 10 or not 0 < int(pid_text) <= _MAX_PID:
+                continue
+            pid = int(pid_text)
+            if pid == os.getpid() or _process_alive(pid):
+                continue
+            if _unlink_quietly(folder / entry):
+                removed += 1
+    except Exception as exc:  # housekeeping: report, never fail the save
+        return removed, f"{type(exc).__name__}: {exc}"
+    return removed, None
 
 
 def _process_alive(pid: int) -> bool:
@@ -378,7 +441,7 @@ def _process_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
+    except OSError:  # EPERM: alive but not ours; anything else: keep the file
         return True
     return True
 

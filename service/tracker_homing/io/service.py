@@ -4,47 +4,56 @@ The command, status and calibration queryables are declared once on
 ``{prefix}/*/...`` so that a query for a tracker this process does not serve
 gets an ``unknown_tracker`` error reply instead of silence. Queries with
 wildcards are answered for every matching tracker (status, calibration) and
-never run a command.
+never run a command. One service serves a given ``{prefix}/{id}``: at start it
+refuses to serve a tracker whose ``alive`` token another service holds, and when
+two start at once the later one (by start time, then Zenoh id) gives way.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import re
 import signal
+import socket
 import sys
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from datetime import datetime, timezone
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
 import orjson
 import zenoh
 
-from ..contract.keys import COMMANDS, is_tracker_id, split_key
-from ..core.homing import CommandResult, error
+from .. import __version__
+from ..contract.keys import TrackerKeys, is_tracker_id, split_key
+from ..contract.payloads import ServiceInfo
+from ..core.homing import failure
+from ..core.requests import command_name, parse_get, parse_put, query_parameters
 from ..core.samples import Sample
+from ..core.tracker import TrackerCore
+from .calibration_store import CalibrationError, calibration_path, check_writable
 from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
 from .settings import ServiceSettings
-from .tracker_server import JSON, TrackerServer
+from .tracker_server import JSON, TrackerServer, reply
 from .zenoh_config import service_config
 
 log = logging.getLogger("tracker_homing")
-_FALSY_TRIGGERS = (False, 0)
+EXIT_OK, EXIT_USAGE = 0, 2
+_PEER_QUERY_S = 1.0  # how long start-up waits for another service's token or status
+_DROP_WAIT_US = 50  # a DROP put waits at most this long for a congested link
+_OVERSIZE_COUNTED = 64  # payloads up to this many times max_payload_bytes are counted
+
+
+class ServiceError(Exception):
+    """The service cannot start: a sentence for the operator (exit 2)."""
 
 
 def _is_concrete(key: str) -> bool:
     return not any(c in key for c in "*$")
-
-
-def _reply_error(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:
-    try:
-        query.reply_err(orjson.dumps({"tracker": tracker, **result.payload()}), encoding=JSON)
-    finally:
-        query.drop()
 
 
 def _guarded(handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
@@ -55,72 +64,73 @@ def _guarded(handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], 
             handler(query)
         except Exception as exc:
             log.exception("query %s failed", query.selector, extra={"tracker": "-"})
-            _reply_error(query, None, error("query", "internal", f"internal error: {exc}"))
+            reply(query, None, failure("query", "internal", f"internal error: {exc}"))
 
     return callback
-
-
-def query_parameters(text: str) -> dict[str, str]:
-    """``key=value`` pairs of selector parameters, split on ``;`` (Zenoh) or ``&`` (URLs)."""
-    pairs = (part.partition("=") for part in re.split(r"[;&]", text) if part)
-    return {key: value for key, _, value in pairs}
-
-
-def is_trigger(payload: bytes) -> bool:
-    """A put payload triggers a command unless it is JSON ``false`` or ``0`` (a falling edge)."""
-    try:
-        value = orjson.loads(payload)
-    except orjson.JSONDecodeError:
-        return True
-    return not (type(value) in (bool, int, float) and value in _FALSY_TRIGGERS)
 
 
 class HomingService:
     """The trackers of one process and their shared Zenoh entities."""
 
-    def __init__(self, session: zenoh.Session, settings: ServiceSettings) -> None:
+    def __init__(self, settings: ServiceSettings, info: ServiceInfo) -> None:
         self.settings = settings
         self.prefix = settings.prefix
+        self.info = info
         self._stop = threading.Event()
         self._unrouted: Counter[str] = Counter()
         self._tracker_map = parse_tracker_map(settings.mavlink_trackers)
         out_tracker = settings.mavlink_out_tracker or settings.trackers[0]
         for tracker in {out_tracker, *self._tracker_map.values()}:
             if tracker not in settings.trackers:
-                raise ValueError(
+                raise ServiceError(
                     f"MAVLink option names tracker {tracker!r}, which this service does not "
                     f"serve (it serves {', '.join(settings.trackers)})"
                 )
         self._out_tracker = out_tracker
-        self._mavlink_out = (
-            MavlinkSender(
+        self._mavlink_out: MavlinkSender | None = None
+        self._mavlink_in: MavlinkReceiver | None = None
+        self._queryables: list[zenoh.Queryable[None]] = []
+        self._command_puts: zenoh.Subscriber[None] | None = None
+        self._ticker: threading.Thread | None = None
+        self.trackers: dict[str, TrackerServer] = {}
+
+    # --- life ---------------------------------------------------------------------------
+
+    def start(self, session: zenoh.Session) -> None:
+        """Opens MAVLink, loads every calibration and declares the Zenoh entities."""
+        settings = self.settings
+        if settings.mavlink_out:
+            self._mavlink_out = MavlinkSender(
                 settings.mavlink_out,
                 frame=settings.mavlink_out_frame,
                 max_rate_hz=settings.mavlink_out_rate,
             )
-            if settings.mavlink_out
-            else None
-        )
         congestion = (
             zenoh.CongestionControl.BLOCK
             if settings.homed_congestion == "block"
             else zenoh.CongestionControl.DROP
         )
         params = settings.homing_params()
-        self.trackers = {
-            tracker: TrackerServer(
-                session,
+        for tracker in settings.trackers:
+            path = calibration_path(settings.calibration_path, tracker, self.prefix)
+            core = TrackerCore(
                 self.prefix,
                 tracker,
                 params,
-                settings.calibration_path,
                 loss_timeout_s=settings.loss_timeout_s,
+                calibration_path=str(path),
+                service=self.info,
+                version=__version__,
+            )
+            server = TrackerServer(
+                core,
+                path,
                 max_payload_bytes=settings.max_payload_bytes,
                 homed_congestion=congestion,
-                mavlink_out=self._mavlink_out if tracker == out_tracker else None,
+                mavlink_out=self._mavlink_out if tracker == self._out_tracker else None,
             )
-            for tracker in settings.trackers
-        }
+            self.trackers[tracker] = server
+            server.start(session)
         p = self.prefix
         self._queryables = [
             session.declare_queryable(f"{p}/*/cmd/*", _guarded(self._on_command_query)),
@@ -135,59 +145,75 @@ class HomingService:
             log.info(
                 "MAVLink out to %s: %s homed, frame %s, at most %g Hz",
                 settings.mavlink_out,
-                out_tracker,
+                self._out_tracker,
                 settings.mavlink_out_frame,
                 settings.mavlink_out_rate,
                 extra={"tracker": "-"},
             )
-        log.info(
-            "serving %s under %s/",
-            ", ".join(self.trackers),
-            self.prefix,
-            extra={"tracker": "-"},
-        )
+
+    def close(self) -> None:
+        """Stops timers and MAVLink, answers held queries with ``shutting_down``."""
+        self._stop.set()
+        if self._mavlink_in is not None:
+            self._mavlink_in.stop()
+        for server in self.trackers.values():
+            server.close()
+        for queryable in self._queryables:
+            queryable.undeclare()
+        if self._command_puts is not None:
+            self._command_puts.undeclare()
+        if self._ticker is not None:
+            self._ticker.join(timeout=1.0)
+        if self._mavlink_out is not None:
+            self._mavlink_out.close()
+            log.info(
+                "MAVLink out: %(sent)d sent, %(dropped)d dropped by the rate limit, "
+                "%(errors)d errors",
+                self._mavlink_out.stats(),
+                extra={"tracker": "-"},
+            )
 
     # --- routing ------------------------------------------------------------------------
 
-    def _route(self, query: zenoh.Query) -> tuple[str, list[str]] | None:
-        """``(tracker, rest)`` of a concrete query key, or None after replying an error."""
-        key = str(query.key_expr)
-        parts = split_key(self.prefix, key)
+    def _route(self, query: zenoh.Query) -> tuple[TrackerServer, list[str]] | None:
+        """``(server, rest)`` of a concrete query key, or None after replying an error."""
+        parts = split_key(self.prefix, str(query.key_expr))
         assert parts is not None
         tracker, rest = parts
         command = rest[-1] if rest else "query"  # the command, or status / calibration
         if not is_tracker_id(tracker):
-            _reply_error(
+            reply(
                 query,
                 None,
-                error(
+                failure(
                     command,
                     "bad_request",
                     f"invalid tracker id {tracker[:80]!r}: use 1 to 64 of A-Z a-z 0-9 _ -",
                 ),
             )
             return None
-        if tracker not in self.trackers:
+        server = self.trackers.get(tracker)
+        if server is None:
             served = ", ".join(self.trackers)
-            _reply_error(
+            reply(
                 query,
                 tracker,
-                error(
+                failure(
                     command,
                     "unknown_tracker",
                     f"this service does not serve tracker {tracker!r} (it serves {served})",
                 ),
             )
             return None
-        return tracker, rest
+        return server, rest
 
     def _on_command_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
         if not _is_concrete(key):
-            _reply_error(
+            reply(
                 query,
                 None,
-                error(
+                failure(
                     key.rsplit("/", 1)[-1],
                     "bad_request",
                     f"commands need a concrete key such as {self.prefix}/vive1/cmd/teach, "
@@ -198,16 +224,24 @@ class HomingService:
         routed = self._route(query)
         if routed is None:
             return
-        tracker, rest = routed
-        name = rest[-1]
-        if name not in COMMANDS:
-            _reply_error(
+        server, rest = routed
+        name = command_name(rest[-1])
+        if name is None:
+            reply(
                 query,
-                tracker,
-                error(name, "bad_request", f"unknown command {name!r}; use {', '.join(COMMANDS)}"),
+                server.tracker,
+                failure(
+                    rest[-1][:80],
+                    "bad_request",
+                    f"unknown command {rest[-1][:80]!r}; use teach, zero, reset, load, cancel "
+                    "or verify",
+                ),
             )
             return
-        self.trackers[tracker].command(name, query_parameters(str(query.parameters)), query)
+        payload = query.payload
+        body = None if payload is None else payload.to_bytes()[: self.settings.max_payload_bytes]
+        request = parse_get(name, query_parameters(str(query.parameters)), body)
+        server.command(request, query)
 
     def _on_command_put(self, sample: zenoh.Sample) -> None:
         try:
@@ -216,11 +250,19 @@ class HomingService:
                 return
             tracker, rest = parts
             server = self.trackers.get(tracker)
-            name = rest[-1]
-            if server is None or name not in COMMANDS:
+            name = command_name(rest[-1]) if rest else None
+            if server is None or name is None:
                 return
-            if is_trigger(sample.payload.to_bytes()):
-                server.command(name, {}, None)
+            payload = sample.payload
+            if len(payload) > self.settings.max_payload_bytes:
+                server.count_put("invalid")
+                return
+            parsed = parse_put(name, payload.to_bytes())
+            if isinstance(parsed, str):
+                server.count_put(parsed)
+                return
+            server.count_put("executed")
+            server.command(parsed, None)
         except Exception:
             log.exception("command put failed", extra={"tracker": "-"})
 
@@ -228,46 +270,35 @@ class HomingService:
         key = str(query.key_expr)
         if _is_concrete(key):
             routed = self._route(query)
-            return None if routed is None else [self.trackers[routed[0]]]
+            return None if routed is None else [routed[0]]
         wanted = zenoh.KeyExpr(key)
         matches = [
             server
-            for tracker, server in self.trackers.items()
-            if wanted.intersects(zenoh.KeyExpr(f"{self.prefix}/{tracker}/{leaf}"))
+            for server in self.trackers.values()
+            if wanted.intersects(zenoh.KeyExpr(f"{server.keys.base}/{leaf}"))
         ]
         if not matches:
             query.drop()
         return matches
 
     def _reply_each(
-        self, query: zenoh.Query, leaf: str, document: Callable[[TrackerServer], dict[str, Any]]
+        self, query: zenoh.Query, leaf: str, document: Callable[[TrackerServer], bytes]
     ) -> None:
         servers = self._matching(query, leaf)
         if not servers:
             return
         try:
             for server in servers:
-                query.reply(
-                    f"{self.prefix}/{server.tracker}/{leaf}",
-                    orjson.dumps(document(server)),
-                    encoding=JSON,
-                )
+                query.reply(f"{server.keys.base}/{leaf}", document(server), encoding=JSON)
         finally:
             query.drop()
 
     def _on_status_query(self, query: zenoh.Query) -> None:
-        self._reply_each(query, "status", self._status_with_service)
+        unrouted = None if self._mavlink_in is None else dict(self._unrouted)
+        self._reply_each(query, "status", lambda server: server.status(unrouted))
 
     def _on_calibration_query(self, query: zenoh.Query) -> None:
         self._reply_each(query, "calibration", TrackerServer.calibration)
-
-    def _status_with_service(self, server: TrackerServer) -> dict[str, Any]:
-        doc = server.status()
-        if self._mavlink_in is not None:
-            doc["mavlink_unrouted"] = dict(self._unrouted)
-        if self._mavlink_out is not None and server.tracker == self._out_tracker:
-            doc["mavlink_out"] = self._mavlink_out.stats()
-        return doc
 
     # --- timers and MAVLink -------------------------------------------------------------
 
@@ -300,7 +331,7 @@ class HomingService:
             if server is None:
                 self._unrouted[reason] += 1
             else:
-                server.count_reject(f"mavlink_{reason}")
+                server.reject(f"mavlink_{reason}")
 
         receiver = MavlinkReceiver(
             endpoint,
@@ -322,27 +353,67 @@ class HomingService:
         )
         return receiver
 
-    # --- shutdown -----------------------------------------------------------------------
 
-    def close(self) -> None:
-        """Stops timers and MAVLink, answers held queries with ``shutting_down``."""
-        self._stop.set()
-        if self._mavlink_in is not None:
-            self._mavlink_in.stop()
-        for server in self.trackers.values():
-            server.close()
-        for queryable in self._queryables:
-            queryable.undeclare()
-        self._command_puts.undeclare()
-        self._ticker.join(timeout=1.0)
-        if self._mavlink_out is not None:
-            self._mavlink_out.close()
-            log.info(
-                "MAVLink out: %(sent)d sent, %(dropped)d dropped by the rate limit, "
-                "%(errors)d errors",
-                self._mavlink_out.stats(),
-                extra={"tracker": "-"},
+# --- one service per tracker ----------------------------------------------------------
+
+
+def _describe(info: dict[str, Any] | None) -> str:
+    if not isinstance(info, dict):
+        return "a service that did not say who it is"
+    return f"Zenoh id {info.get('zid')} on host {info.get('host')} (pid {info.get('pid')})"
+
+
+def _other_services(
+    session: zenoh.Session, keys: TrackerKeys, mine: str | None
+) -> list[dict[str, Any] | None]:
+    """The ``service`` records of other services answering ``status`` for ``keys``."""
+    found: list[dict[str, Any] | None] = []
+    for answer in session.get(
+        keys.status, timeout=_PEER_QUERY_S, consolidation=zenoh.ConsolidationMode.NONE
+    ):
+        if answer.ok is None:
+            continue
+        try:
+            info = orjson.loads(answer.ok.payload.to_bytes()).get("service")
+        except (orjson.JSONDecodeError, AttributeError):
+            info = None
+        if not isinstance(info, dict) or info.get("zid") != mine:
+            found.append(info)
+    return found
+
+
+def refuse_if_served(session: zenoh.Session, prefix: str, trackers: list[str]) -> None:
+    """Raises :class:`ServiceError` when another service holds an ``alive`` token of ours."""
+    for tracker in trackers:
+        keys = TrackerKeys(prefix, tracker)
+        tokens = [r for r in session.liveliness().get(keys.alive, timeout=_PEER_QUERY_S) if r.ok]
+        if tokens:
+            others = _other_services(session, keys, None)
+            who = _describe(others[0]) if others else "a service that does not answer status"
+            raise ServiceError(
+                f"{keys.base} is already served by {who}; stop it first, or serve another "
+                "tracker id or --prefix"
             )
+
+
+def give_way_if_second(session: zenoh.Session, service: HomingService) -> None:
+    """After declaring: when another service started at the same moment for one of our
+    trackers, the later one (by start time, then Zenoh id) raises :class:`ServiceError`."""
+    me = service.info
+    for tracker in service.trackers:
+        keys = TrackerKeys(service.prefix, tracker)
+        for other in _other_services(session, keys, me.zid):
+            if not isinstance(other, dict):
+                continue
+            try:
+                theirs = (datetime.fromisoformat(str(other["started_at"])), str(other["zid"]))
+            except (KeyError, ValueError):
+                continue
+            if theirs < (me.started_at, me.zid):
+                raise ServiceError(f"{keys.base} is already served by {_describe(other)}")
+
+
+# --- process --------------------------------------------------------------------------
 
 
 class _TrackerField(logging.Filter):
@@ -362,8 +433,38 @@ def configure_logging(level: int = logging.INFO) -> None:
     root.setLevel(level)
 
 
+def check_calibration_folders(settings: ServiceSettings) -> None:
+    """Raises :class:`ServiceError` unless every tracker's calibration folder is writable."""
+    folders = {
+        calibration_path(settings.calibration_path, t, settings.prefix).parent
+        for t in settings.trackers
+    }
+    for folder in sorted(folders):
+        try:
+            check_writable(Path(folder))
+        except CalibrationError as exc:
+            raise ServiceError(
+                f"{exc.message}; fix the folder's permissions or choose another --calibration-path"
+            ) from None
+
+
+def _session_config(settings: ServiceSettings) -> zenoh.Config:
+    config = service_config(settings.mode, settings.listen, settings.connect, settings.zenoh_config)
+    # A payload of up to 64 times the limit reaches the service and is counted as too_large
+    # without being copied; a larger one (a hostile 256 MB put) is dropped by Zenoh before it
+    # is reassembled in memory. A DROP put gives up on a congested link (a subscriber that
+    # stopped reading) within 50 µs.
+    config.insert_json5(
+        "transport/link/rx/max_message_size", str(_OVERSIZE_COUNTED * settings.max_payload_bytes)
+    )
+    config.insert_json5(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(_DROP_WAIT_US)
+    )
+    return config
+
+
 def run_service(settings: ServiceSettings) -> int:
-    """Serves until SIGINT/SIGTERM; returns the exit code."""
+    """Serves until SIGINT/SIGTERM; returns the exit code (2: cannot start)."""
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -372,15 +473,20 @@ def run_service(settings: ServiceSettings) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    config = service_config(settings.mode, settings.listen, settings.connect, settings.zenoh_config)
+    try:
+        check_calibration_folders(settings)
+    except ServiceError as exc:
+        log.error("cannot serve: %s", exc, extra={"tracker": "-"})
+        return EXIT_USAGE
+    config = _session_config(settings)
     opened: list[zenoh.Session] = []
-    failure: list[Exception] = []
+    failures: list[Exception] = []
 
     def open_session() -> None:
         try:
             opened.append(zenoh.open(config))
         except Exception as exc:
-            failure.append(exc)
+            failures.append(exc)
         finally:
             ready.set()
 
@@ -389,18 +495,39 @@ def run_service(settings: ServiceSettings) -> int:
     threading.Thread(target=open_session, name="open", daemon=True).start()
     while not ready.wait(0.1) and not stop.is_set():
         pass
-    if failure:
-        log.error("cannot open the Zenoh session: %s", failure[0], extra={"tracker": "-"})
-        return 1
+    if failures:
+        log.error("cannot open the Zenoh session: %s", failures[0], extra={"tracker": "-"})
+        return EXIT_USAGE
     if not opened:
         log.info("stopped before the Zenoh session opened", extra={"tracker": "-"})
         logging.shutdown()
-        os._exit(0)  # the opening thread is blocked inside zenoh; do not wait for it
+        os._exit(EXIT_OK)  # the opening thread is blocked inside zenoh; do not wait for it
     with opened[0] as session:
-        service = HomingService(session, settings)
+        info = ServiceInfo(
+            zid=str(session.info.zid()),
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            started_at=datetime.now(timezone.utc),
+        )
+        service = HomingService(settings, info)
+        try:
+            refuse_if_served(session, settings.prefix, settings.trackers)
+            service.start(session)
+            give_way_if_second(session, service)
+        except (ServiceError, ValueError) as exc:
+            log.error("cannot serve: %s", exc, extra={"tracker": "-"})
+            service.close()
+            return EXIT_USAGE
+        log.info(
+            "serving %s under %s/ (Zenoh id %s)",
+            ", ".join(service.trackers),
+            settings.prefix,
+            info.zid,
+            extra={"tracker": "-"},
+        )
         try:
             stop.wait()
         finally:
             service.close()
     log.info("stopped", extra={"tracker": "-"})
-    return 0
+    return EXIT_OK

@@ -33,7 +33,7 @@ class ServiceSettings(BaseSettings):
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     zenoh_config: Path | None = None
-    calibration_path: str = "calibration/{id}.json"
+    calibration_path: str = "calibration/{prefix}/{id}.json"
     avg_samples: int = Field(100, ge=1, le=100_000)
     zero_after_home: bool = False
     min_point_distance_m: float = Field(0.02, gt=0.0)

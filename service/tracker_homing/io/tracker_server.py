@@ -1,94 +1,39 @@
-"""One tracker served over Zenoh: the adapter between its key space and the homing core.
+"""One tracker served over Zenoh: the thin adapter around a :class:`TrackerCore`.
 
-Every entry point (raw sample, command, timer tick, status query) takes the
-tracker's lock, so the core sees one event at a time whichever Zenoh thread
-delivers it. A ``teach``/``zero`` query is held and replied to when its
-averaging ends (deferred reply), from the thread that fed the last sample.
+Every entry point (raw sample, command, timer tick) takes the tracker's lock, so the core
+sees one event at a time whichever thread delivers it; nothing that can block on a peer
+runs under that lock. Homed poses are published in order after the lock is released (an
+outbox drained by whichever thread holds the publishing turn); status changes go out on a
+DROP publisher; replies to held queries (``teach``/``zero``/``verify`` answer when their
+window ends) are sent by the tracker's reply thread, so a querier that stopped reading
+delays only its own tracker's replies, never a sample. A calibration save runs under the
+lock (the core holds a proposal meanwhile); whatever it raises, the proposal is resolved.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
-from collections import Counter
-from datetime import datetime, timezone
-from typing import Any
+from collections.abc import Callable
+from pathlib import Path
 
 import orjson
 import zenoh
 
-from .. import __version__
 from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
-from ..contract.params import HomingParams
-from ..core.homing import CommandResult, HomedPose, Proposal, TrackerHoming, error
-from ..core.samples import Sample, parse_raw
-from .calibration_store import (
-    CalibrationError,
-    calibration_path,
-    load_calibration,
-    save_calibration,
-)
+from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
+from ..core.requests import PutKind, Request
+from ..core.samples import TOO_LARGE, Sample, parse_raw
+from ..core.tracker import Effects, LoadFailure, TrackerCore
+from .calibration_store import CalibrationError, load_calibration, save_calibration
 from .mavlink_udp import MavlinkSender
 
 JSON = zenoh.Encoding.APPLICATION_JSON
-AVERAGING_PARAMETERS = {"samples", "timeout"}
-
-
-def encode_pose(tracker: str, pose: HomedPose) -> bytes:
-    """The homed-pose JSON of SPEC 5."""
-    w, x, y, z = pose.orientation
-    px, py, pz = pose.position
-    return orjson.dumps(
-        {
-            "tracker": tracker,
-            "seq": pose.seq,
-            "stamp": pose.stamp,
-            "frame": pose.frame,
-            "position": {"x": px, "y": py, "z": pz},
-            "orientation": {"x": x, "y": y, "z": z, "w": w},
-            "rotmat": pose.rotmat,
-            "zyx_deg": pose.zyx_deg,
-            "home_done": pose.home_done,
-            "zero_done": pose.zero_done,
-            "teach_point_order": pose.teach_point_order,
-            "waiting_for_avg": pose.waiting_for_avg,
-        }
-    )
-
-
-def _utc_now() -> datetime:
-    return datetime.now(timezone.utc)
-
-
-def parse_averaging_parameters(
-    command: str, parameters: dict[str, str]
-) -> tuple[int | None, float | None] | CommandResult:
-    """``samples``/``timeout`` query parameters, or a ``bad_request`` result."""
-    allowed = AVERAGING_PARAMETERS if command in ("teach", "zero") else set()
-    unknown = sorted(set(parameters) - allowed)
-    if unknown:
-        accepted = ", ".join(sorted(allowed)) or "none"
-        return error(
-            command,
-            "bad_request",
-            f"unknown parameter(s) {', '.join(unknown)} for {command}; accepted: {accepted}",
-        )
-    samples: int | None = None
-    timeout: float | None = None
-    try:
-        if "samples" in parameters:
-            samples = int(parameters["samples"])
-        if "timeout" in parameters:
-            timeout = float(parameters["timeout"])
-    except ValueError:
-        return error(
-            command,
-            "bad_request",
-            f"samples must be a whole number and timeout a number of seconds, got {parameters!r}",
-        )
-    return samples, timeout
+_LOG_EVERY_S = 60.0  # a failure on the sample path is logged once per this period
+_MAVLINK_FIELDS = ("mavlink_unrouted", "mavlink_out")  # in status only where MAVLink is used
 
 
 class TrackerServer:
@@ -96,327 +41,273 @@ class TrackerServer:
 
     def __init__(
         self,
-        session: zenoh.Session,
-        prefix: str,
-        tracker: str,
-        params: HomingParams,
-        calibration_template: str,
+        core: TrackerCore,
+        path: Path,
         *,
-        loss_timeout_s: float,
         max_payload_bytes: int,
         homed_congestion: zenoh.CongestionControl,
         mavlink_out: MavlinkSender | None = None,
+        on_calibration_changed: Callable[[TrackerCore], None] | None = None,
     ) -> None:
-        self.tracker = tracker
-        self.keys = TrackerKeys(prefix, tracker)
-        self.params = params
-        self.path = calibration_path(calibration_template, tracker)
-        self.loss_timeout_s = loss_timeout_s
+        self.core = core
+        self.tracker = core.tracker
+        self.keys = TrackerKeys(core.prefix, core.tracker)
+        self.path = path
         self.max_payload_bytes = max_payload_bytes
-        self.log = logging.LoggerAdapter(logging.getLogger("tracker_homing"), {"tracker": tracker})
-        self._core = TrackerHoming(params)
-        self._lock = threading.Lock()
-        self._rejected: Counter[str] = Counter()
-        self._last_sample_at: float | None = None
-        self._tracking = "never"
-        self._lost_count = 0
-        self._last_lost_at: str | None = None
-        self._last_gap_s: float | None = None
-        self._last_error: dict[str, Any] | None = None
-        self._last_result: dict[str, Any] | None = None
-        self._pending_query: zenoh.Query | None = None
-        self._pending_source = "put"
-        self._in_force: Calibration | None = None
-        self._status_signature: tuple[Any, ...] | None = None
+        self.log = logging.LoggerAdapter(
+            logging.getLogger("tracker_homing"), {"tracker": self.tracker}
+        )
+        self._homed_congestion = homed_congestion
         self._mavlink_out = mavlink_out
+        self._on_calibration_changed = on_calibration_changed
+        self._lock = threading.Lock()
+        self._outbox: list[bytes] = []
+        self._publishing = False
+        self._replies: queue.SimpleQueue[tuple[zenoh.Query, CommandResult] | None] = (
+            queue.SimpleQueue()
+        )
+        self._reply_thread: threading.Thread | None = None
+        self._failures = 0
+        self._failure_logged_at = -_LOG_EVERY_S
+        self._homed: zenoh.Publisher | None = None
+        self._status: zenoh.Publisher | None = None
+        self._raw: zenoh.Subscriber[None] | None = None
+        self._token: zenoh.LivelinessToken | None = None
         self._closed = False
+
+    # --- life ---------------------------------------------------------------------------
+
+    def start(self, session: zenoh.Session) -> None:
+        """Loads the calibration file, then declares the tracker's Zenoh entities."""
+        self._reply_thread = threading.Thread(
+            target=self._reply_loop, name=f"reply-{self.tracker}", daemon=True
+        )
+        self._reply_thread.start()
         self._load_at_start()
         self._homed = session.declare_publisher(
-            self.keys.homed, encoding=JSON, congestion_control=homed_congestion
+            self.keys.homed, encoding=JSON, congestion_control=self._homed_congestion
         )
         self._status = session.declare_publisher(
-            self.keys.status, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK
+            self.keys.status, encoding=JSON, congestion_control=zenoh.CongestionControl.DROP
         )
         self._raw = session.declare_subscriber(
             self.keys.raw, zenoh.handlers.Callback(self._on_raw, indirect=False)
         )
         self._token = session.liveliness().declare_token(self.keys.alive)
-        with self._lock:
-            self._publish_status_if_changed()
+        self._publish_status_if_changed()
 
-    # --- samples --------------------------------------------------------------------
+    def close(self) -> None:
+        """Answers a held query with ``shutting_down`` and undeclares everything."""
+        with self._lock:
+            self._closed = True
+            effects = self.core.close(time.time())
+            self._apply(effects)
+        self._replies.put(None)
+        if self._reply_thread is not None:
+            self._reply_thread.join(timeout=2.0)
+        if self._raw is not None:
+            self._raw.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
+        if self._homed is not None:
+            self._homed.undeclare()
+        if self._status is not None:
+            self._status.undeclare()
+
+    # --- samples ------------------------------------------------------------------------
 
     def _on_raw(self, sample: zenoh.Sample) -> None:
         try:
-            self.ingest(parse_raw(sample.payload.to_bytes(), self.max_payload_bytes))
+            payload = sample.payload
+            if len(payload) > self.max_payload_bytes:  # refused before it is copied
+                self.ingest(TOO_LARGE)
+            else:
+                self.ingest(parse_raw(payload.to_bytes(), self.max_payload_bytes))
         except Exception:
-            self.log.exception("raw sample handling failed")
+            self._sample_path_failed()
 
     def ingest(self, parsed: Sample | str) -> None:
         """Feeds one parsed raw sample (or counts its reject reason)."""
-        now = time.monotonic()
+        now, wall = time.monotonic(), time.time()
         with self._lock:
             if self._closed:
                 return
             if isinstance(parsed, str):
-                self._rejected[parsed] += 1
+                self.core.reject(parsed)
                 return
-            if parsed.stamp is None:
-                parsed.stamp = time.time()
-            previous, self._last_sample_at = self._last_sample_at, now
-            pose, finished = self._core.feed(parsed, now)
-            self._homed.put(encode_pose(self.tracker, pose))
-            if self._mavlink_out is not None and pose.home_done:
+            pose, payload, effects = self.core.sample(parsed, now, wall)
+            self._outbox.append(payload)
+            turn = not self._publishing
+            self._publishing = True
+            if self._mavlink_out is not None and pose.home_done:  # UDP: never blocks long
                 self._mavlink_out.offer(pose.position, pose.orientation, pose.stamp)
-            # Only the tracking state or a finished command can change the status signature
-            # here; skipping the check otherwise keeps it off the per-sample path.
-            status_may_change = self._tracking != "ok" or finished is not None
-            if self._tracking != "ok":
-                if self._tracking == "lost" and previous is not None:
-                    self._last_gap_s = now - previous
-                    self.log.info("tracking regained after %.3f s without samples", now - previous)
-                self._tracking = "ok"
-            if finished is not None:
-                self._finish(finished)
-            if status_may_change:
-                self._publish_status_if_changed()
+            if effects is not None:  # after the pose: a new frame starts with the next one
+                self._apply(effects)
+        if turn:
+            self._drain_outbox()
+        if effects is not None:
+            self._publish_status_if_changed()
 
-    def count_reject(self, reason: str) -> None:
+    def reject(self, reason: str) -> None:
         """Counts a sample dropped before parsing (e.g. a bad MAVLink datagram)."""
         with self._lock:
-            self._rejected[reason] += 1
+            self.core.reject(reason)
+
+    def _drain_outbox(self) -> None:
+        """Publishes queued poses in order until the outbox is empty (one thread at a time)."""
+        homed = self._homed
+        while True:
+            with self._lock:
+                batch, self._outbox = self._outbox, []
+                if not batch:
+                    self._publishing = False
+                    return
+            if homed is not None:
+                for payload in batch:
+                    homed.put(payload)
+
+    def _sample_path_failed(self) -> None:
+        """Logs a failure of the sample path once per minute, with a count, never per sample."""
+        self._failures += 1
+        now = time.monotonic()
+        if now - self._failure_logged_at >= _LOG_EVERY_S:
+            self._failure_logged_at = now
+            self.log.exception("raw sample handling failed (%d times so far)", self._failures)
+
+    # --- commands and timers ------------------------------------------------------------
+
+    def command(self, request: Request | CommandFailure, query: zenoh.Query | None) -> None:
+        """Runs a command; its reply (to ``query``, if any) goes out when it is done."""
+        now, wall = time.monotonic(), time.time()
+        with self._lock:
+            if isinstance(request, Request) and request.name == "load":
+                effects = self.core.load(self._read_file(), query, wall)
+            else:
+                effects = self.core.command(request, query, now, wall)
+            self._apply(effects)
+        self._publish_status_if_changed()
+
+    def count_put(self, kind: PutKind) -> None:
+        """Counts a put on a command key (executed, falling edge or invalid)."""
+        with self._lock:
+            self.core.count_put(kind)
 
     def tick(self, now: float) -> None:
         """Timer: fails an averaging past its deadline and marks the tracker lost."""
         with self._lock:
             if self._closed:
                 return
-            result = self._core.tick(now)
-            if result is not None:
-                self._complete(result, self._take_pending_query())
-            last = self._last_sample_at
-            if self._tracking == "ok" and last is not None and now - last > self.loss_timeout_s:
-                self._tracking = "lost"
-                self._lost_count += 1
-                self._last_lost_at = _utc_now().isoformat()
-                self.log.warning("tracking lost: no sample for %.3f s", now - last)
-            self._publish_status_if_changed()
+            effects = self.core.tick(now, time.time())
+            if effects is not None:
+                self._apply(effects)
+        self._publish_status_if_changed()
 
-    # --- commands ---------------------------------------------------------------------
+    # --- documents ----------------------------------------------------------------------
 
-    def command(self, name: str, parameters: dict[str, str], query: zenoh.Query | None) -> None:
-        """Runs a command; replies to ``query`` (when given) once it is done."""
+    def status(self, mavlink_unrouted: dict[str, int] | None = None) -> bytes:
+        """The status JSON (contract §5), with the MAVLink figures where there are any."""
         with self._lock:
-            if self._closed:
-                self._complete(error(name, "shutting_down", "the service is stopping"), query)
+            doc = self.core.status(time.monotonic())
+        return self._status_json(doc, mavlink_unrouted)
+
+    def calibration(self) -> bytes:
+        """The calibration in force, in the file's schema (``saved_at`` null if never saved)."""
+        with self._lock:
+            calibration = self.core.calibration()
+        return calibration.model_dump_json().encode()
+
+    def _publish_status_if_changed(self) -> None:
+        with self._lock:
+            if not self.core.status_changed():
                 return
-            parsed = parse_averaging_parameters(name, parameters)
-            if isinstance(parsed, CommandResult):
-                self._complete(parsed, query)
-            elif name in ("teach", "zero"):
-                self._start_averaging(name, parsed, query)
-            elif name == "reset":
-                cancelled, result = self._core.reset()
-                if cancelled is not None:
-                    self._complete(cancelled, self._take_pending_query())
-                self._in_force = None
-                self._bump_mavlink_reset()
-                self._complete(result, query)
-            else:
-                self._complete(self._load(), query)
-            self._publish_status_if_changed()
+            doc = self.core.status(time.monotonic())
+        if self._status is not None:
+            self._status.put(self._status_json(doc, None))
 
-    def _start_averaging(
-        self, name: str, parsed: tuple[int | None, float | None], query: zenoh.Query | None
-    ) -> None:
-        samples, timeout = parsed
-        now = time.monotonic()
-        if name == "teach":
-            refusal = self._core.start_teach(now, samples, timeout)
-        else:
-            refusal = self._core.start_zero(now, samples, timeout)
-        if refusal is not None:
-            self._complete(refusal, query)
-            return
-        self._pending_query = query
-        self._pending_source = "query" if query is not None else "put"
-        pending = self._core.pending
-        assert pending is not None
-        what = f"teach P{pending.point}" if name == "teach" else "zero"
-        self.log.info("%s started: averaging %d samples", what, pending.target)
+    def _status_json(self, doc: Status, mavlink_unrouted: dict[str, int] | None) -> bytes:
+        out = None if self._mavlink_out is None else MavlinkOutStats(**self._mavlink_out.stats())
+        doc = doc.model_copy(update={"mavlink_unrouted": mavlink_unrouted, "mavlink_out": out})
+        absent = {
+            name for name in ("mavlink_unrouted", "mavlink_out") if getattr(doc, name) is None
+        }
+        return doc.model_dump_json(exclude=absent).encode()
 
-    def _load(self) -> CommandResult:
-        busy = self._core.busy("load")
-        if busy is not None:
-            return busy
+    # --- effects ------------------------------------------------------------------------
+
+    def _apply(self, effects: Effects) -> None:
+        """Carries out what the core asked for (under the lock): save, log, queue replies."""
+        if effects.save is not None:
+            effects = self._save(effects.save, effects)
+        for level, message in effects.logs:
+            getattr(self.log, level)("%s", message)
+        if effects.calibration_changed:
+            if self._mavlink_out is not None:
+                self._mavlink_out.bump_reset_counter()
+            if self._on_calibration_changed is not None:
+                self._on_calibration_changed(self.core)
+        for holder, result in effects.replies:
+            if isinstance(holder, zenoh.Query):
+                self._replies.put((holder, result))
+
+    def _save(self, calibration: Calibration, effects: Effects) -> Effects:
+        """Writes the proposal's file and resolves the proposal whatever happens."""
+        error: str | None = None
         try:
-            calibration = load_calibration(self.path, self.tracker)
+            report = save_calibration(self.path, calibration)
         except CalibrationError as exc:
-            return error("load", exc.code, exc.message)
-        result = self._core.load(calibration)
-        if result.ok:
-            self._in_force = calibration
-            self._bump_mavlink_reset()
-        return result
+            error = exc.message
+        except Exception as exc:  # a bug or an unexpected OS state: never leave it pending
+            self.log.exception("calibration save failed unexpectedly")
+            error = f"cannot save calibration file {self.path}: {type(exc).__name__}: {exc}"
+        else:
+            if report.moved_aside is not None:
+                effects.logs.append(
+                    (
+                        "warning",
+                        f"the invalid calibration file was kept as {report.moved_aside} "
+                        f"({report.moved_aside_reason})",
+                    )
+                )
+            if report.housekeeping_error is not None:
+                effects.logs.append(
+                    ("warning", f"stale temporary files not cleaned: {report.housekeeping_error}")
+                )
+        resolved = self.core.saved(error, time.time())
+        effects.save = None
+        effects.replies.extend(resolved.replies)
+        effects.logs.extend(resolved.logs)
+        effects.calibration_changed |= resolved.calibration_changed
+        return effects
+
+    def _read_file(self) -> Calibration | LoadFailure:
+        try:
+            return load_calibration(self.path, self.tracker, self.core.prefix)
+        except CalibrationError as exc:
+            return LoadFailure("no_file" if exc.code == "no_file" else "invalid_file", exc.message)
 
     def _load_at_start(self) -> None:
         if not self.path.exists():
             self.log.info("no calibration file %s yet: serving the raw pose", self.path)
             return
-        result = self._load()
-        if result.ok:
-            self.log.info("calibration loaded from %s", self.path)
-        else:
-            self._record(result)
-            self.log.error("calibration %s not loaded: %s", self.path, result.message)
-
-    def _finish(self, finished: CommandResult | Proposal) -> None:
-        result = self._save(finished) if isinstance(finished, Proposal) else finished
-        self._complete(result, self._take_pending_query())
-
-    def _save(self, proposal: Proposal) -> CommandResult:
-        calibration = Calibration(
-            tracker=self.tracker,
-            saved_at=_utc_now(),
-            parameters=self.params,
-            homing=proposal.state.homing,
-            zero=proposal.state.zero,
-        )
-        try:
-            report = save_calibration(self.path, calibration)
-        except CalibrationError as exc:
-            self.log.error("calibration not saved: %s", exc.message)
-            return self._core.refuse(
-                proposal, "save_failed", f"{exc.message}; nothing changed, the old file is kept"
-            )
-        if report.moved_aside is not None:
-            self.log.warning(
-                "the invalid calibration file was kept as %s (%s)",
-                report.moved_aside,
-                report.moved_aside_reason,
-            )
-        self.log.info("calibration saved to %s", self.path)
-        self._in_force = calibration
-        self._bump_mavlink_reset()
-        return self._core.accept(proposal)
-
-    def _take_pending_query(self) -> zenoh.Query | None:
-        query, self._pending_query = self._pending_query, None
-        return query
-
-    def _complete(self, result: CommandResult, query: zenoh.Query | None) -> None:
-        self._record(result)
-        payload = orjson.dumps({"tracker": self.tracker, **result.payload()})
-        if result.ok:
-            self.log.info("%s ok: %s", result.command, result.message)
-        else:
-            self.log.warning("%s failed (%s): %s", result.command, result.code, result.message)
-        if query is None:
-            return
-        try:
-            if result.ok:
-                query.reply(query.key_expr, payload, encoding=JSON)
-            else:
-                query.reply_err(payload, encoding=JSON)
-        finally:
-            query.drop()
-
-    def _record(self, result: CommandResult) -> None:
-        entry = {**result.payload(), "at": _utc_now().isoformat()}
-        if result.ok:
-            self._last_result = entry
-        else:
-            self._last_error = entry
-
-    def _bump_mavlink_reset(self) -> None:
-        if self._mavlink_out is not None:
-            self._mavlink_out.bump_reset_counter()
-
-    # --- status and calibration --------------------------------------------------------
-
-    def status(self) -> dict[str, Any]:
-        """The status document (SPEC 5): flags, pending command, counters, last error."""
         with self._lock:
-            return self._status_doc(time.monotonic())
+            self._apply(self.core.load_at_start(self._read_file(), time.time()))
 
-    def _status_doc(self, now: float) -> dict[str, Any]:
-        core = self._core
-        pending = core.pending
-        last = self._last_sample_at
-        return {
-            "tracker": self.tracker,
-            "frame": "homed" if core.home_done else "raw",
-            "home_done": core.home_done,
-            "zero_done": core.zero_done,
-            "teach_point_order": core.teach_point_order,
-            "waiting_for_avg": core.waiting_for_avg,
-            "pending": None
-            if pending is None
-            else {
-                "command": pending.command,
-                "point": pending.point,
-                "collected": pending.collected,
-                "target": pending.target,
-                "source": self._pending_source,
-            },
-            "tracking": self._tracking,
-            "last_sample_age_s": None if last is None else now - last,
-            "loss_timeout_s": self.loss_timeout_s,
-            "lost_count": self._lost_count,
-            "last_lost_at": self._last_lost_at,
-            "last_gap_s": self._last_gap_s,
-            "samples": {
-                "accepted": core.accepted,
-                "rejected": sum(self._rejected.values()),
-                "rejected_by_reason": dict(sorted(self._rejected.items())),
-            },
-            "last_error": self._last_error,
-            "last_result": self._last_result,
-            "parameters": self.params.model_dump(),
-            "calibration_path": str(self.path),
-            "version": __version__,
-        }
+    def _reply_loop(self) -> None:
+        while (item := self._replies.get()) is not None:
+            query, result = item
+            try:
+                reply(query, self.tracker, result)
+            except Exception:
+                self.log.exception("reply to %s failed", query.selector)
 
-    def calibration(self) -> dict[str, Any]:
-        """The calibration in force, in the file's schema (``saved_at`` null if never saved)."""
-        with self._lock:
-            if self._in_force is not None:
-                return self._in_force.model_dump(mode="json")
-            state = self._core.state
-            return Calibration(
-                tracker=self.tracker,
-                saved_at=None,
-                parameters=self.params,
-                homing=state.homing,
-                zero=state.zero,
-            ).model_dump(mode="json")
 
-    def _publish_status_if_changed(self) -> None:
-        core = self._core
-        pending = core.pending
-        signature = (
-            core.home_done,
-            core.zero_done,
-            core.teach_point_order,
-            None if pending is None else (pending.command, pending.point),
-            self._tracking,
-            None if self._last_error is None else self._last_error["at"],
-            None if self._last_result is None else self._last_result["at"],
-        )
-        if signature != self._status_signature:
-            self._status_signature = signature
-            self._status.put(orjson.dumps(self._status_doc(time.monotonic())))
-
-    # --- shutdown ---------------------------------------------------------------------
-
-    def close(self) -> None:
-        """Answers a held query with ``shutting_down`` and undeclares everything."""
-        with self._lock:
-            self._closed = True
-            cancelled = self._core.cancel("shutting_down", "cancelled: the service is stopping")
-            if cancelled is not None:
-                self._complete(cancelled, self._take_pending_query())
-        self._raw.undeclare()
-        self._token.undeclare()
-        self._homed.undeclare()
-        self._status.undeclare()
+def reply(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:
+    """Replies ``result`` (ok: ``reply``, failure: ``reply_err``) with ``tracker``, then drops."""
+    payload = orjson.dumps({"tracker": tracker, **result.model_dump(mode="json")})
+    try:
+        if result.ok:
+            query.reply(query.key_expr, payload, encoding=JSON)
+        else:
+            query.reply_err(payload, encoding=JSON)
+    finally:
+        query.drop()

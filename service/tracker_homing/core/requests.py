@@ -1,0 +1,153 @@
+"""Commands as they arrive over the key space (contract §5), parsed into requests.
+
+A ``get`` on ``{prefix}/{id}/cmd/<name>`` carries selector parameters (``samples``,
+``timeout``, for verify ``point``) and, for verify, may carry a JSON payload
+``{"point": N}`` or ``{"expected": {"x", "y", "z"}}``. A ``put`` on the same key runs the
+command without a reply when its payload is a trigger: empty, JSON ``true`` or ``1``; JSON
+``false``, ``0`` or ``null`` is the falling edge of a PLC-style boolean and is ignored;
+anything else is invalid and never executed. A verify put may carry the point or expected
+payload itself.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import orjson
+
+from ..contract.keys import COMMANDS
+from ..contract.payloads import CommandFailure
+from .homing import VerifyTarget, failure
+
+CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify"]
+PutKind = Literal["executed", "falling_edge", "invalid"]
+
+_PARAMETERS: dict[str, frozenset[str]] = {
+    "teach": frozenset({"samples", "timeout"}),
+    "zero": frozenset({"samples", "timeout"}),
+    "verify": frozenset({"samples", "timeout", "point"}),
+}
+_MAX_REQUEST_PAYLOAD = 4096
+
+
+@dataclass(frozen=True)
+class Request:
+    """A parsed command: its name and, for teach/zero/verify, the window overrides."""
+
+    name: CommandName
+    samples: int | None = None
+    timeout_s: float | None = None
+    verify: VerifyTarget | None = None
+
+
+def query_parameters(text: str) -> dict[str, str]:
+    """``key=value`` pairs of selector parameters, split on ``;`` (Zenoh) or ``&`` (URLs)."""
+    pairs = (part.partition("=") for part in re.split(r"[;&]", text) if part)
+    return {key: value for key, _, value in pairs}
+
+
+def command_name(name: str) -> CommandName | None:
+    """``name`` when it is a command of the contract, else None."""
+    return name if name in COMMANDS else None  # type: ignore[return-value]
+
+
+def parse_get(
+    name: CommandName, parameters: dict[str, str], payload: bytes | None
+) -> Request | CommandFailure:
+    """The request of a ``get`` on ``cmd/<name>``, or a ``bad_request`` failure."""
+    allowed = _PARAMETERS.get(name, frozenset())
+    unknown = sorted(set(parameters) - allowed)
+    if unknown:
+        accepted = ", ".join(sorted(allowed)) or "none"
+        return failure(
+            name,
+            "bad_request",
+            f"unknown parameter(s) {', '.join(unknown)[:200]} for {name}; accepted: {accepted}",
+        )
+    try:
+        samples = int(parameters["samples"]) if "samples" in parameters else None
+        timeout = float(parameters["timeout"]) if "timeout" in parameters else None
+    except ValueError:
+        return failure(
+            name,
+            "bad_request",
+            "samples must be a whole number and timeout a number of seconds, got "
+            f"{str(parameters)[:200]}",
+        )
+    if name != "verify":
+        return Request(name, samples, timeout)
+    target = _verify_target(parameters.get("point"), payload)
+    if isinstance(target, CommandFailure):
+        return target
+    return Request(name, samples, timeout, target)
+
+
+def classify_put(payload: bytes) -> PutKind:
+    """Whether a put's payload triggers its command (contract §5 trigger values)."""
+    if not payload.strip():
+        return "executed"
+    try:
+        value = orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        return "invalid"
+    if value is True or (type(value) is int and value == 1):
+        return "executed"
+    if value is False or value is None or (type(value) is int and value == 0):
+        return "falling_edge"
+    return "invalid"
+
+
+def parse_put(name: CommandName, payload: bytes) -> Request | PutKind:
+    """The request a put runs, or why it runs nothing (``falling_edge`` or ``invalid``).
+
+    A verify put may carry ``{"point": N}`` or ``{"expected": {...}}`` instead of a trigger.
+    """
+    if name == "verify" and payload.lstrip().startswith(b"{"):
+        target = _verify_target(None, payload)
+        return "invalid" if isinstance(target, CommandFailure) else Request(name, verify=target)
+    kind = classify_put(payload)
+    if kind != "executed":
+        return kind
+    if name == "verify":
+        return Request(name, verify=VerifyTarget())
+    return Request(name)
+
+
+def _verify_target(point_text: str | None, payload: bytes | None) -> VerifyTarget | CommandFailure:
+    """The point (parameter or payload) or the expected position (payload) of a verify."""
+    doc: Any = None
+    if payload and payload.strip():
+        if len(payload) > _MAX_REQUEST_PAYLOAD:
+            return _bad_verify(f"the payload is larger than {_MAX_REQUEST_PAYLOAD} bytes")
+        try:
+            doc = orjson.loads(payload)
+        except orjson.JSONDecodeError:
+            return _bad_verify("the payload is not JSON")
+        if type(doc) is not dict or not set(doc) <= {"point", "expected"}:
+            return _bad_verify('the payload must be {"point": N} or {"expected": {x, y, z}}')
+    point: Any = doc.get("point") if doc else None
+    if point_text is not None:
+        if point is not None:
+            return _bad_verify("give the point once, as a parameter or in the payload")
+        point = int(point_text) if point_text.strip().isdigit() else point_text
+    expected = doc.get("expected") if doc else None
+    if (point is None) == (expected is None):
+        return _bad_verify("give a point (1, 2 or 3) or an expected position, not both")
+    if point is not None:
+        if type(point) is not int or point not in (1, 2, 3):
+            return _bad_verify(f"point must be 1, 2 or 3, not {str(point)[:40]!r}")
+        return VerifyTarget(point=point)  # type: ignore[arg-type]
+    if type(expected) is not dict or set(expected) != {"x", "y", "z"}:
+        return _bad_verify('expected must be {"x": .., "y": .., "z": ..} in metres')
+    values = [expected[k] for k in ("x", "y", "z")]
+    if not all(type(v) in (int, float) and math.isfinite(v) for v in values):
+        return _bad_verify("expected must hold finite numbers [m]")
+    x, y, z = (float(v) for v in values)
+    return VerifyTarget(expected_c=(x, y, z))
+
+
+def _bad_verify(why: str) -> CommandFailure:
+    return failure("verify", "bad_request", f"verify: {why}")

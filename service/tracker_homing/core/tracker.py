@@ -1,0 +1,400 @@
+"""One served tracker, sans-I/O: the logic between the key space and the homing core.
+
+:class:`TrackerCore` takes parsed samples, requests, timer ticks, loaded files and the
+outcome of saves, each with the time (``now`` monotonic, ``wall`` UNIX seconds), and returns
+what the adapter must do as :class:`Effects`: replies to held queries (opaque *holders*), a
+calibration to save, log lines, and whether the status or the calibration changed. It also
+builds the status and calibration documents. The adapter (``io/tracker_server.py``) only
+moves bytes: it owns the Zenoh entities, the file store and the lock.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from typing import Any, Literal
+
+from pydantic import TypeAdapter
+
+from ..contract.calibration import Calibration
+from ..contract.params import HomingParams
+from ..contract.payloads import (
+    CommandFailure,
+    CommandResult,
+    PendingCommand,
+    PutCounters,
+    RecordedFailure,
+    RecordedResult,
+    RecordedVerify,
+    SampleCounters,
+    ServiceInfo,
+    Status,
+    VerifyResult,
+)
+from .homing import OutputPose, Proposal, ProposalPending, TrackerHoming, failure
+from .pose_json import encode_pose
+from .requests import PutKind, Request
+from .samples import Sample
+from .tracking import TrackingMonitor
+
+LogLevel = Literal["info", "warning", "error"]
+Holder = object
+"""What a reply goes to: the adapter's held query (None for a put: no reply)."""
+
+
+@dataclass
+class Effects:
+    """What the adapter must do after one event, in order."""
+
+    replies: list[tuple[Holder | None, CommandResult]] = field(default_factory=list)
+    save: Calibration | None = None
+    """A completed homing or zeroing to write; report the outcome with :meth:`saved`."""
+    logs: list[tuple[LogLevel, str]] = field(default_factory=list)
+    calibration_changed: bool = False
+    """Homing or zeroing in force changed (MAVLink reset_counter, ROS 2 /tf_static)."""
+
+
+@dataclass(frozen=True)
+class LoadFailure:
+    """A calibration file that could not be loaded: ``no_file`` or ``invalid_file``."""
+
+    code: Literal["no_file", "invalid_file"]
+    message: str
+
+
+_RECORDED: TypeAdapter[Any] = TypeAdapter(RecordedResult)
+
+
+def _utc(wall: float) -> datetime:
+    return datetime.fromtimestamp(wall, timezone.utc)
+
+
+class TrackerCore:
+    """The service logic of one tracker (contract §4-6), one event at a time."""
+
+    def __init__(
+        self,
+        prefix: str,
+        tracker: str,
+        params: HomingParams,
+        *,
+        loss_timeout_s: float,
+        calibration_path: str,
+        service: ServiceInfo,
+        version: str,
+    ) -> None:
+        self.prefix = prefix
+        self.tracker = tracker
+        self.params = params
+        self.calibration_path = calibration_path
+        self.service = service
+        self.version = version
+        self.homing = TrackerHoming(params)
+        self.tracking = TrackingMonitor(loss_timeout_s)
+        self._rejected: Counter[str] = Counter()
+        self._puts: Counter[PutKind] = Counter()
+        self._holder: Holder | None = None
+        self._source: Literal["query", "put"] = "put"
+        self._proposal: Proposal | None = None
+        self._in_force: Calibration | None = None
+        self._last_error: RecordedFailure | None = None
+        self._last_result: Any = None
+        self._last_verify: RecordedVerify | None = None
+        self._signature: tuple[Any, ...] | None = None
+        self._closed = False
+
+    # --- samples (the hot path) ------------------------------------------------------
+
+    def sample(
+        self, sample: Sample, now: float, wall: float
+    ) -> tuple[OutputPose, bytes, Effects | None]:
+        """The output pose of one accepted sample, its ``homed`` JSON, and effects if any.
+
+        A sample without a stamp gets ``wall`` (its receive time).
+        """
+        if sample.stamp is None:
+            sample.stamp = wall
+        tracking = self.tracking
+        effects: Effects | None = None
+        if tracking.state == "ok":
+            tracking.last_sample_at = now
+        else:
+            gap = tracking.sample(now)
+            effects = Effects()
+            if gap is not None:
+                effects.logs.append(
+                    ("info", f"tracking regained after {gap:.3f} s without samples")
+                )
+        pose, finished = self.homing.feed(sample, now)
+        payload = encode_pose(self.tracker, pose)
+        if finished is not None:
+            effects = effects or Effects()
+            if isinstance(finished, Proposal):
+                self._proposal = finished
+                effects.save = self._calibration_of(finished, wall)
+            else:
+                self._finish(finished, self._take_holder(), wall, effects)
+        return pose, payload, effects
+
+    def reject(self, reason: str) -> None:
+        """Counts a sample dropped by reason (not JSON, bad quaternion, a bad datagram, ...)."""
+        self._rejected[reason] += 1
+
+    def saved(self, error: str | None, wall: float) -> Effects:
+        """The outcome of writing :attr:`Effects.save`: None when written, else why not."""
+        proposal, self._proposal = self._proposal, None
+        if proposal is None:
+            raise RuntimeError("saved() without a calibration to save")
+        effects = Effects()
+        result: CommandResult
+        if error is None:
+            result = self.homing.accept(proposal)
+            self._in_force = self._calibration_of(proposal, wall)
+            effects.calibration_changed = True
+            effects.logs.append(("info", f"calibration saved to {self.calibration_path}"))
+        else:
+            effects.logs.append(("error", f"calibration not saved: {error}"))
+            result = self.homing.refuse(
+                proposal, "save_failed", f"{error}; nothing changed, the old file is kept"
+            )
+        self._finish(result, self._take_holder(), wall, effects)
+        return effects
+
+    # --- commands --------------------------------------------------------------------
+
+    def command(
+        self, request: Request | CommandFailure, holder: Holder | None, now: float, wall: float
+    ) -> Effects:
+        """Runs teach, zero, verify, reset or cancel (a refused request is answered as is)."""
+        self._require_no_proposal()
+        effects = Effects()
+        if isinstance(request, CommandFailure):
+            self._finish(request, holder, wall, effects)
+            return effects
+        if self._closed:
+            self._finish(
+                failure(request.name, "shutting_down", "the service is stopping"),
+                holder,
+                wall,
+                effects,
+            )
+            return effects
+        homing = self.homing
+        if request.name in ("teach", "zero", "verify"):
+            if request.name == "teach":
+                refusal = homing.start_teach(now, request.samples, request.timeout_s)
+            elif request.name == "zero":
+                refusal = homing.start_zero(now, request.samples, request.timeout_s)
+            else:
+                assert request.verify is not None
+                refusal = homing.start_verify(
+                    now, request.verify, request.samples, request.timeout_s
+                )
+            if refusal is not None:
+                self._finish(refusal, holder, wall, effects)
+                return effects
+            self._holder = holder
+            self._source = "put" if holder is None else "query"
+            pending = homing.pending
+            assert pending is not None
+            what = request.name if pending.point is None else f"{request.name} P{pending.point}"
+            effects.logs.append(("info", f"{what} started: averaging {pending.target} samples"))
+        elif request.name == "reset":
+            ended, result = homing.reset()
+            if ended is not None:
+                self._finish(ended, self._take_holder(), wall, effects)
+            self._in_force = None
+            effects.calibration_changed = True
+            self._finish(result, holder, wall, effects)
+        elif request.name == "cancel":
+            ended, cancelled = homing.cancel()
+            if ended is not None:
+                self._finish(ended, self._take_holder(), wall, effects)
+            self._finish(cancelled, holder, wall, effects)
+        else:
+            raise ValueError(f"{request.name} is not run by command(); load() reads a file")
+        return effects
+
+    def load(
+        self, loaded: Calibration | LoadFailure, holder: Holder | None, wall: float
+    ) -> Effects:
+        """Replaces homing and zeroing with a file's (``loaded``, read by the adapter)."""
+        self._require_no_proposal()
+        effects = Effects()
+        if self._closed:
+            result: CommandResult = failure("load", "shutting_down", "the service is stopping")
+        elif isinstance(loaded, LoadFailure):
+            result = self.homing.busy("load") or failure("load", loaded.code, loaded.message)
+        else:
+            result = self.homing.load(loaded, loaded.parameters)
+            if result.ok:
+                self._in_force = loaded
+                effects.calibration_changed = True
+        self._finish(result, holder, wall, effects)
+        return effects
+
+    def load_at_start(self, loaded: Calibration | LoadFailure, wall: float) -> Effects:
+        """Takes the file found at start: in force when valid (no ``last_result``: nothing
+        was commanded), else the refusal is logged and recorded in ``last_error``."""
+        effects = Effects()
+        if isinstance(loaded, LoadFailure):
+            result: CommandResult = failure("load", loaded.code, loaded.message)
+        else:
+            result = self.homing.load(loaded, loaded.parameters)
+            if result.ok:
+                self._in_force = loaded
+                effects.calibration_changed = True
+                effects.logs.append(("info", f"calibration loaded from {self.calibration_path}"))
+                return effects
+        self._finish(result, None, wall, effects)
+        effects.logs.append(("error", f"calibration not loaded at start: {result.message}"))
+        return effects
+
+    def count_put(self, kind: PutKind) -> None:
+        """Counts a put on a command key by what it did (executed, falling edge, invalid)."""
+        self._puts[kind] += 1
+
+    def tick(self, now: float, wall: float) -> Effects | None:
+        """Timer: fails an averaging past its deadline and declares a lost tracking."""
+        if self._proposal is not None:
+            return None
+        effects: Effects | None = None
+        timed_out = self.homing.tick(now)
+        if timed_out is not None:
+            effects = Effects()
+            self._finish(timed_out, self._take_holder(), wall, effects)
+        silent = self.tracking.tick(now, wall)
+        if silent is not None:
+            effects = effects or Effects()
+            effects.logs.append(("warning", f"tracking lost: no sample for {silent:.3f} s"))
+        return effects
+
+    def close(self, wall: float) -> Effects:
+        """The service is stopping: the averaging in progress ends with ``shutting_down``."""
+        effects = Effects()
+        self._closed = True
+        if self._proposal is None:
+            ended = self.homing.abort("shutting_down", "was cancelled: the service is stopping")
+            if ended is not None:
+                self._finish(ended, self._take_holder(), wall, effects)
+        return effects
+
+    # --- documents -------------------------------------------------------------------
+
+    def status(self, now: float) -> Status:
+        """The status document (contract §5)."""
+        homing, tracking = self.homing, self.tracking
+        pending = homing.pending
+        return Status(
+            tracker=self.tracker,
+            frame="homed" if homing.home_done else "raw",
+            home_done=homing.home_done,
+            zero_done=homing.zero_done,
+            teach_point_order=homing.teach_point_order,
+            waiting_for_avg=homing.waiting_for_avg,
+            pending=None
+            if pending is None
+            else PendingCommand(
+                command=pending.command,
+                point=pending.point,
+                collected=pending.collected,
+                target=pending.target,
+                source=self._source,
+            ),
+            tracking=tracking.state,
+            last_sample_age_s=tracking.age_s(now),
+            loss_timeout_s=tracking.loss_timeout_s,
+            lost_count=tracking.lost_count,
+            last_lost_at=None if tracking.last_lost_wall is None else _utc(tracking.last_lost_wall),
+            last_gap_s=tracking.last_gap_s,
+            samples=SampleCounters(
+                accepted=homing.accepted,
+                rejected=sum(self._rejected.values()),
+                rejected_by_reason=dict(sorted(self._rejected.items())),
+            ),
+            puts=PutCounters(
+                executed=self._puts["executed"],
+                falling_edge=self._puts["falling_edge"],
+                invalid=self._puts["invalid"],
+            ),
+            last_error=self._last_error,
+            last_result=self._last_result,
+            verify=self._last_verify,
+            parameters=self.params,
+            calibration_path=self.calibration_path,
+            service=self.service,
+            version=self.version,
+        )
+
+    def status_changed(self) -> bool:
+        """True once after each change of flags, pending command, tracking or last results
+        (counters ride along: they do not count as a change)."""
+        homing = self.homing
+        pending = homing.pending
+        signature = (
+            homing.home_done,
+            homing.zero_done,
+            homing.teach_point_order,
+            None if pending is None else (pending.command, pending.point),
+            self.tracking.state,
+            id(self._last_error),
+            id(self._last_result),
+            id(self._last_verify),
+        )
+        if signature == self._signature:
+            return False
+        self._signature = signature
+        return True
+
+    def calibration(self) -> Calibration:
+        """The calibration in force, in the file's schema (``saved_at`` null if never saved)."""
+        if self._in_force is not None:
+            return self._in_force
+        state = self.homing.state
+        return Calibration(
+            prefix=self.prefix,
+            tracker=self.tracker,
+            saved_at=None,
+            parameters=self.params,
+            homing=state.homing,
+            zero=state.zero,
+        )
+
+    # --- internals -------------------------------------------------------------------
+
+    def _calibration_of(self, proposal: Proposal, wall: float) -> Calibration:
+        return Calibration(
+            prefix=self.prefix,
+            tracker=self.tracker,
+            saved_at=_utc(wall),
+            parameters=self.params,
+            homing=proposal.state.homing,
+            zero=proposal.state.zero,
+        )
+
+    def _require_no_proposal(self) -> None:
+        if self._proposal is not None:
+            raise ProposalPending("report the pending save with saved() first")
+
+    def _take_holder(self) -> Holder | None:
+        holder, self._holder = self._holder, None
+        return holder
+
+    def _finish(
+        self, result: CommandResult, holder: Holder | None, wall: float, effects: Effects
+    ) -> None:
+        """Records ``result`` in the status, logs it and queues its reply."""
+        at = {"at": _utc(wall)}
+        if isinstance(result, CommandFailure):
+            self._last_error = RecordedFailure.model_validate({**result.model_dump(), **at})
+            effects.logs.append(
+                ("warning", f"{result.command} failed ({result.error}): {result.message}")
+            )
+        else:
+            if isinstance(result, VerifyResult):
+                self._last_verify = RecordedVerify.model_validate({**result.model_dump(), **at})
+            else:
+                self._last_result = _RECORDED.validate_python({**result.model_dump(), **at})
+            effects.logs.append(("info", f"{result.command} ok: {result.message}"))
+        effects.replies.append((holder, result))

@@ -1,0 +1,125 @@
+"""The one validator of a calibration state (contract §6): could teach and zero have made it?
+
+Loading a file, the ``load`` command and every save run exactly this check, with the
+parameters recorded beside the state, so the service never writes a file it would refuse to
+read, and never reads one that its own teach or zero would have refused: every position
+within the input bounds, P2 and P3 far enough from P1 and P3 off the X axis, each window's
+spread within the limits, ``R_bc`` and the quality figures equal to what the points give,
+unit quaternions, and a zero offset of the kind the state allows.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+
+from ..contract.calibration import CalibrationState, Homing, Window, ZeroOffset
+from ..contract.params import MAX_WINDOW, HomingParams
+from ..contract.payloads import Quaternion, Vector3
+from .geometry import FrameRejected, frame_from_points, frame_quality
+from .rotations import FloatArray, rotation_error
+from .samples import MAX_ABS_POSITION_M
+
+STORED_TOLERANCE = 1e-6
+"""How far a stored rotation may be from one (|q| − 1, RᵀR − I) and a stored derived figure
+(R_bc, the quality figures) from its recomputed value. A saved state meets it to ~1e-15."""
+
+MAX_ABS_ZERO_OFFSET_M = 2.0 * math.sqrt(3.0) * MAX_ABS_POSITION_M
+"""Largest |coordinate| of a zero offset on the homed pose: the distance of two points
+within the input bounds (a raw zero offset is a raw position, within MAX_ABS_POSITION_M)."""
+
+
+def check_state(state: CalibrationState, params: HomingParams) -> str | None:
+    """Why ``state`` is not one teach and zero could have produced with ``params``, or None."""
+    for problem in _problems(state, params):
+        return problem
+    return None
+
+
+def _problems(state: CalibrationState, params: HomingParams) -> Iterator[str]:
+    homing, zero = state.homing, state.zero
+    if homing is not None:
+        yield from _homing_problems(homing, params)
+    if zero is not None:
+        yield from _zero_problems(zero, homing, params)
+
+
+def _homing_problems(homing: Homing, params: HomingParams) -> Iterator[str]:
+    for name, window in (("p1", homing.p1), ("p2", homing.p2), ("p3", homing.p3)):
+        yield from _window_problems(f"homing.{name}", window, params)
+    p1, p2, p3 = (_array(w.position) for w in (homing.p1, homing.p2, homing.p3))
+    try:
+        quality = frame_quality(p1, p2, p3, params.min_point_distance_m, params.min_axis_angle_deg)
+    except FrameRejected as rejected:
+        yield f"the points define no frame ({rejected.code}): {rejected.message}"
+        return
+    r_bc = np.array(homing.r_bc, dtype=np.float64)
+    if r_bc.shape != (3, 3) or not np.all(np.isfinite(r_bc)):
+        yield "homing.r_bc is not a 3x3 matrix of finite numbers"
+        return
+    if np.linalg.det(r_bc) < 0.0:
+        yield "homing.r_bc is a reflection, not a rotation matrix (det < 0)"
+    elif rotation_error(r_bc) > STORED_TOLERANCE:
+        yield "homing.r_bc is not a rotation matrix (not orthonormal)"
+    elif not np.allclose(frame_from_points(p1, p2, p3), r_bc, rtol=0.0, atol=STORED_TOLERANCE):
+        yield "homing.r_bc does not match the frame recomputed from p1, p2 and p3"
+    stored = homing.quality
+    for field, value in (
+        ("p1_p2_m", quality.p1_p2_m),
+        ("p1_p3_m", quality.p1_p3_m),
+        ("angle_deg", quality.angle_deg),
+    ):
+        if not math.isclose(getattr(stored, field), value, rel_tol=0.0, abs_tol=STORED_TOLERANCE):
+            yield f"homing.quality.{field} is not what p1, p2 and p3 give ({value:.9g})"
+
+
+def _zero_problems(zero: ZeroOffset, homing: Homing | None, params: HomingParams) -> Iterator[str]:
+    if zero.frame == "homed" and homing is None:
+        yield "the zero offset was taken on a homed pose but there is no homing"
+        return
+    if zero.frame == "raw" and homing is not None:
+        yield "the zero offset was taken on the raw pose but a homing is present"
+        return
+    bound = MAX_ABS_ZERO_OFFSET_M if zero.frame == "homed" else MAX_ABS_POSITION_M
+    yield from _position_problems("zero.position", zero.position, bound)
+    yield from _unit_problems("zero.orientation", zero.orientation)
+    yield from _spread_problems("zero", zero, params)
+
+
+def _window_problems(name: str, window: Window, params: HomingParams) -> Iterator[str]:
+    yield from _position_problems(f"{name}.position", window.position, MAX_ABS_POSITION_M)
+    yield from _unit_problems(f"{name}.orientation", window.orientation)
+    yield from _spread_problems(name, window, params)
+
+
+def _spread_problems(name: str, window: Window | ZeroOffset, params: HomingParams) -> Iterator[str]:
+    if not 1 <= window.samples <= MAX_WINDOW:
+        yield f"{name}.samples is {window.samples}, not 1 … {MAX_WINDOW}"
+    if window.spread_mm > params.max_spread_mm or window.spread_deg > params.max_spread_deg:
+        yield (
+            f"{name} spread {window.spread_mm:g} mm / {window.spread_deg:g} deg is beyond the "
+            f"limits {params.max_spread_mm:g} mm / {params.max_spread_deg:g} deg: the tracker moved"
+        )
+    tolerance = STORED_TOLERANCE * 1000.0  # the figures are in mm and deg
+    if (
+        window.rms_mm > window.spread_mm + tolerance
+        or window.rms_deg > window.spread_deg + tolerance
+    ):
+        yield f"{name} has an RMS spread larger than its peak spread"
+
+
+def _position_problems(name: str, p: Vector3, bound: float) -> Iterator[str]:
+    if not all(math.isfinite(v) and abs(v) <= bound for v in p.as_tuple()):
+        yield f"{name} is not finite or beyond ±{bound:g} m"
+
+
+def _unit_problems(name: str, q: Quaternion) -> Iterator[str]:
+    norm = math.sqrt(sum(v * v for v in q.wxyz()))
+    if not abs(norm - 1.0) <= STORED_TOLERANCE:
+        yield f"{name} is not a unit quaternion (norm {norm:.9g})"
+
+
+def _array(v: Vector3) -> FloatArray:
+    return np.array(v.as_tuple(), dtype=np.float64)
