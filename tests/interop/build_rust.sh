@@ -5,7 +5,7 @@
 #   ros2_peer=/…/ros2-peer
 # Cargo's output goes to stderr. The target directory lives outside the repository, in
 # ${TRACKER_HOMING_CACHE:-$HOME/.cache/tracker-homing}/cargo-target, so a machine pays for the
-# cold build (several minutes on 2 cores) once; a warm run takes about a second.
+# cold build (about 13 CPU-minutes) once; a warm run takes about a second.
 set -euo pipefail
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 root=$(cd "$here/../.." && pwd)
