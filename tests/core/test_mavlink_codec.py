@@ -8,6 +8,7 @@ expected values are the float32 roundings and rotations agree to 1e-6.
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 import subprocess
@@ -20,6 +21,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.generator.mavcrc import x25crc
 from scipy.spatial.transform import Rotation
 
 from support.strategies import PROPERTY_SETTINGS, FloatArray, QuatTuple, positions, unit_quaternions
@@ -36,11 +38,13 @@ from tracker_homing.core.mavlink_codec import (
     ned_to_enu,
 )
 from tracker_homing.core.rotations import Mat3, quat_to_matrix
+from tracker_homing.core.samples import MAX_ABS_POSITION_M, parse_raw
 
 ROT_TOL = 1e-6  # float32 matrix entries / angles
 T_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 T_FRD = np.diag([1.0, -1.0, -1.0])
 NAN_COV = [math.nan] + [0.0] * 20
+VPE_CRC_EXTRA = mavlink2.MAVLink_vision_position_estimate_message.crc_extra
 
 
 def f32(value: float) -> float:
@@ -191,6 +195,9 @@ def test_mavlink1_with_extensions_carries_the_matrix() -> None:
         ([1.01, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], "not_rotation"),
         ([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0], "not_rotation"),  # det = -1
         ([2.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 2.0], "not_rotation"),
+        # Huge but finite (float32's largest): the orthogonality sums must not overflow.
+        ([3.4e38, 3.4e38, 0.0, 3.4e38, -3.4e38, 0.0, 0.0, 0.0, 1.0], "not_rotation"),
+        ([3.4e38] * 9, "not_rotation"),
     ],
 )
 def test_rexygen_rejects(cov9: list[float], reason: str) -> None:
@@ -211,6 +218,56 @@ def test_non_finite_position(convention: Convention, bad: float) -> None:
     frame = vpe_frame(1, (1.0, bad, 3.0), covariance=cov)
     decoder = MavlinkDecoder(convention)
     assert only_reason(decoder, frame) == "non_finite"
+
+
+@pytest.mark.parametrize("convention", ["rexygen", "standard"])
+@pytest.mark.parametrize("scale", [2.0, -2.0, 3.0e5])
+def test_position_beyond_the_raw_bound(convention: Convention, scale: float) -> None:
+    """The bound of every input path (MAX_ABS_POSITION_M): one coordinate beyond is refused."""
+    metres = min(scale * MAX_ABS_POSITION_M, 3.0e38 / 1000.0)  # still a float32 in mm
+    wire = metres * (1000.0 if convention == "rexygen" else 1.0)
+    cov = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] + [0.0] * 12
+    decoder = MavlinkDecoder(convention)
+    for xyz in ((wire, 0.0, 0.0), (0.0, 0.0, wire)):
+        assert only_reason(decoder, vpe_frame(1, xyz, covariance=cov)) == "bad_position"
+    inside = 0.5 * MAX_ABS_POSITION_M * (1000.0 if convention == "rexygen" else 1.0)
+    assert only_pose(decoder, vpe_frame(1, (0.0, inside, 0.0), covariance=cov))
+
+
+@st.composite
+def wire_poses(draw: st.DrawFn) -> tuple[tuple[float, float, float], list[float]]:
+    """REXYGEN fields as float32: x, y, z [mm] (up to 3x the bound) and a 3x3 matrix
+    near a rotation (perturbed up to 3e-3 per entry: either side of the tolerance)."""
+    limit_mm = 3.0 * MAX_ABS_POSITION_M * 1000.0
+    scale = draw(st.sampled_from([1e3, 1e6, limit_mm]))
+    xyz = tuple(f32(draw(st.floats(-scale, scale))) for _ in range(3))
+    q = draw(unit_quaternions())
+    noise = draw(st.lists(st.floats(-3e-3, 3e-3), min_size=9, max_size=9))
+    matrix = [f32(v + e) for v, e in zip(ref_matrix(q).reshape(9), noise, strict=True)]
+    return (xyz[0], xyz[1], xyz[2]), matrix
+
+
+@PROPERTY_SETTINGS
+@given(pose=wire_poses())
+def test_mavlink_and_zenoh_give_the_same_verdict(
+    pose: tuple[tuple[float, float, float], list[float]],
+) -> None:
+    """A pose decoded from MAVLink and the same numbers as a Zenoh raw sample (JSON with
+    ``rotmat``) are accepted alike, with the same values, or refused for the same reason."""
+    xyz_mm, matrix = pose
+    frame = vpe_frame(1, xyz_mm, covariance=matrix + [0.0] * 12)
+    (result,) = MavlinkDecoder("rexygen").feed(frame)
+    position_m = [v / 1000.0 for v in xyz_mm]
+    doc = {
+        "position": dict(zip("xyz", position_m, strict=True)),
+        "rotmat": [matrix[0:3], matrix[3:6], matrix[6:9]],
+    }
+    raw = parse_raw(json.dumps(doc).encode())
+    if isinstance(raw, str):
+        assert isinstance(result, Rejection) and result.reason == raw
+    else:
+        assert isinstance(result, DecodedPose), result
+        assert result.position == raw.position and result.orientation == raw.orientation
 
 
 # --- standard convention -------------------------------------------------------------------
@@ -296,6 +353,121 @@ def test_other_messages_are_counted_by_id() -> None:
     ]
     assert decoder.counts == {"other_message": 3}
     assert decoder.other_message_ids == {0: 2, 60000: 1}
+
+
+def with_crc(frame: bytearray, crc_extra: int) -> bytes:
+    """``frame`` with its checksum recomputed (pymavlink's x25crc), so only the edit is wrong."""
+    crc = x25crc(bytes(frame[1:-2]))
+    crc.accumulate(bytes([crc_extra]))
+    frame[-2:] = crc.crc.to_bytes(2, "little")
+    return bytes(frame)
+
+
+def signed(frame_msg: Any, key: bytes) -> bytes:
+    """``frame_msg`` packed by a pymavlink link that signs with ``key`` (MAVLink 2 signing)."""
+    mav = mavlink2.MAVLink(None, srcSystem=42, srcComponent=7)
+    mav.signing.secret_key = key
+    mav.signing.link_id = 3
+    mav.signing.timestamp = 123_456_789
+    mav.signing.sign_outgoing = True
+    return bytes(frame_msg.pack(mav))
+
+
+def test_signed_frames_decode_with_the_signature_unchecked() -> None:
+    """No key is configured: a signed frame is read like an unsigned one (as PX4 does)."""
+    cov = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] + [0.0] * 12
+    msg = mavlink2.MAVLink_vision_position_estimate_message(5, 100.0, 200.0, 300.0, 0, 0, 0, cov, 0)
+    frame = signed(msg, bytes(range(32)))
+    assert (
+        frame[2] & mavlink2.MAVLINK_IFLAG_SIGNED
+        and len(frame)
+        == len(vpe_frame(5, (100.0, 200.0, 300.0), covariance=cov, sysid=42))
+        + mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
+    )
+    decoder = MavlinkDecoder("rexygen")
+    assert only_pose(decoder, frame).position == (0.1, 0.2, 0.3)
+    other_key = bytearray(frame)
+    other_key[-6:] = bytes(6)  # a signature no key made: not checked either
+    assert only_pose(decoder, bytes(other_key)).position == (0.1, 0.2, 0.3)
+    corrupt = bytearray(frame)
+    corrupt[12] ^= 0x10  # the payload: the CRC still guards it
+    assert only_reason(decoder, bytes(corrupt)) == "bad_crc"
+    out = decoder.feed(frame + good_rexygen())  # the signature block is framed as such
+    assert [type(o).__name__ for o in out] == ["DecodedPose", "DecodedPose"]
+
+
+@pytest.mark.parametrize("flag", [0x02, 0x04, 0x80, 0x03])
+def test_unknown_incompat_flags_are_bad_frame(flag: int) -> None:
+    """The MAVLink spec: a frame with an incompatibility flag the reader does not know is
+    dropped, even with a good CRC; the good frame after it in the datagram still decodes."""
+    good = bytearray(good_rexygen())
+    flagged = bytearray(good)
+    flagged[2] = flag
+    if flag & mavlink2.MAVLINK_IFLAG_SIGNED:
+        flagged += bytes(mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN)
+        crc_end = len(flagged) - mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
+        body = with_crc(flagged[:crc_end], VPE_CRC_EXTRA) + bytes(flagged[crc_end:])
+    else:
+        body = with_crc(flagged, VPE_CRC_EXTRA)
+    decoder = MavlinkDecoder("rexygen")
+    assert only_reason(decoder, body) == "bad_frame"
+    out = decoder.feed(body + bytes(good))
+    assert len(out) == 2 and isinstance(out[0], DecodedPose) and out[1] == Rejection("bad_frame")
+
+
+@pytest.mark.parametrize(
+    ("cut", "version", "reason"),
+    [
+        # A v2 frame cut to 20 bytes: its header's length runs into the next frame: bad CRC.
+        (20, 2, "bad_crc"),
+        (11, 2, "bad_crc"),
+        # A v1 frame (with extensions) cut to 20 bytes: it would end beyond the datagram.
+        (20, 1, "bad_frame"),
+        (2, 2, "bad_frame"),  # a header cut short
+        (1, 1, "bad_frame"),  # a lone start byte
+    ],
+)
+def test_a_truncated_frame_does_not_hide_the_good_one_after_it(
+    cut: int, version: int, reason: str
+) -> None:
+    good = rexygen_frame(np.array([0.4, 0.5, 0.6]), np.eye(3))
+    truncated = good_rexygen(version)[:cut]
+    decoder = MavlinkDecoder("rexygen")
+    out = decoder.feed(truncated + good)
+    assert len(out) == 2 and out[1] == Rejection(reason), out
+    assert isinstance(out[0], DecodedPose) and out[0].position == (0.4, 0.5, 0.6)
+    out = decoder.feed(good + truncated + good)  # between two good ones: both decode
+    assert [type(o).__name__ for o in out] == ["DecodedPose", "DecodedPose", "Rejection"]
+    assert decoder.counts == {reason: 2}
+
+
+def test_inside_a_broken_frame_only_a_checked_frame_is_taken() -> None:
+    """Re-scanning the bytes of a failed frame takes no frame whose CRC cannot be checked
+    (an unknown message id): random payload bytes never pass for a foreign message."""
+    mav = mavlink2.MAVLink(None, srcSystem=3, srcComponent=4)
+    unknown = bytearray(mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav))
+    unknown[7:10] = (60000).to_bytes(3, "little")  # a message id pymavlink does not know
+    outer = bytearray(good_rexygen())
+    outer[10 : 10 + len(unknown)] = unknown  # inside the payload: the outer CRC breaks
+    decoder = MavlinkDecoder("rexygen")
+    assert decoder.feed(bytes(outer)) == [Rejection("bad_crc")]
+    assert decoder.other_message_ids == {}
+    assert decoder.feed(bytes(unknown)) == [Rejection("other_message", 3, 4, 60000)]
+
+
+def test_hostile_datagrams_of_start_bytes() -> None:
+    """Datagrams that are all start bytes, or headers claiming the longest frames: one
+    rejection each (the re-scanning stops once its budget is spent), nothing decoded."""
+    decoder = MavlinkDecoder("rexygen")
+    for datagram in (
+        b"\xfd" * 65_507,
+        b"\xfe" * 65_507,
+        (b"\xfe\xf0" + b"\x00" * 250) * 259,  # MAVLink 1 headers, bad CRCs
+        (b"\xfd\xff\x01" + b"\x00" * 264) * 245,  # signed MAVLink 2 headers, bad CRCs
+    ):
+        out = decoder.feed(datagram)
+        assert len(out) == 1 and isinstance(out[0], Rejection), out[:3]
+    only_pose(decoder, good_rexygen())
 
 
 def test_several_frames_in_one_datagram() -> None:

@@ -7,7 +7,9 @@ on the first MAVLink 2 byte it sees, ``MAVLINK20`` into ``os.environ`` and swaps
 its module-level dialect). The MAVLink 2 parser reads MAVLink 1 (magic 0xFE)
 and MAVLink 2 (0xFD) frames alike; MAVLink 1 frames are written with pymavlink's
 ``force_mavlink1``. (pymavlink reads ``MAV_IGNORE_CRC`` from the environment at
-import; leave it unset.)
+import; leave it unset.) Frames are cut out of each datagram here (start byte,
+length, signature flag) and decoded by pymavlink one by one, so that a broken
+frame does not take the good frames after it down with it (see :class:`MavlinkDecoder`).
 
 Conventions on input (SPEC 7), chosen per socket:
 
@@ -26,6 +28,18 @@ i.e. a standard-convention sender) or when all nine entries are zero (the
 default). MAVLink 1 frames that do carry the extensions (pymavlink's
 ``force_mavlink1`` packs them) are decoded in full. A MAVLink 2 payload cut
 short is legal (trailing zero bytes are stripped) and zero-filled as the spec says.
+
+A decoded pose then goes through :func:`tracker_homing.core.samples.check_pose`,
+the same value checks as a raw sample on Zenoh (finite, |coordinate| within
+MAX_ABS_POSITION_M, a rotation within NORM_TOLERANCE), with the same reasons.
+
+Signed MAVLink 2 frames are decoded like unsigned ones: no key is configured,
+so the signature is not checked (as PX4 and pymavlink do without a key); the
+input authenticates nothing, protect its port. A MAVLink 2 frame with any other
+incompatibility flag set is dropped (``bad_frame``), as the MAVLink spec requires.
+
+The component's presence is announced by :func:`encode_heartbeat` (``HEARTBEAT``,
+MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE).
 
 Output to an autopilot is the standard meaning (metres, roll/pitch/yaw rad,
 ``covariance[0] = NaN`` and the other 20 entries 0 when no covariance is
@@ -47,26 +61,24 @@ A covariance, when configured, is sent as given (state it in the output frame).
 from __future__ import annotations
 
 import math
+import re
 import struct
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .rotations import (
     Mat3,
     Quat,
     Vec3,
-    matrix_to_quat,
     matrix_to_zyx_deg,
     quat_to_matrix,
-    rotation_error,
     zyx_deg_to_matrix,
 )
-from .samples import NON_FINITE, NOT_ROTATION
+from .samples import BAD_POSITION, NON_FINITE, NOT_ROTATION, check_pose
 
 Convention = Literal["rexygen", "standard"]
 OutFrame = Literal["enu-to-ned", "none"]
@@ -74,7 +86,6 @@ CONVENTIONS: tuple[Convention, ...] = ("rexygen", "standard")
 OUT_FRAMES: tuple[OutFrame, ...] = ("enu-to-ned", "none")
 
 MSG_ID_VISION_POSITION_ESTIMATE = 102
-ROTATION_TOLERANCE = 1e-3
 MM_PER_M = 1000.0
 # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY: the usual component id of a vision source.
 DEFAULT_SYSID = 1
@@ -85,12 +96,26 @@ BAD_FRAME = "bad_frame"  # not a MAVLink frame, truncated, bad length/flags, emp
 BAD_CRC = "bad_crc"
 OTHER_MESSAGE = "other_message"  # a valid frame of another message id
 NO_ROTATION = "no_rotation"  # rexygen convention: the frame carries no rotation matrix
-REJECT_REASONS = (BAD_FRAME, BAD_CRC, OTHER_MESSAGE, NON_FINITE, NOT_ROTATION, NO_ROTATION)
+REJECT_REASONS = (
+    BAD_FRAME,
+    BAD_CRC,
+    OTHER_MESSAGE,
+    NON_FINITE,
+    BAD_POSITION,
+    NOT_ROTATION,
+    NO_ROTATION,
+)
 
 T_ENU_NED: Mat3 = ((0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, -1.0))
 T_FLU_FRD: Mat3 = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
 
-_MAGIC_V1 = 0xFE
+_MAGIC_V1: int = mavlink2.PROTOCOL_MARKER_V1  # 0xFE
+_MAGIC_V2: int = mavlink2.PROTOCOL_MARKER_V2  # 0xFD
+_HEADER_V1: int = mavlink2.HEADER_LEN_V1  # start byte included
+_HEADER_V2: int = mavlink2.HEADER_LEN_V2
+_SIGNED: int = mavlink2.MAVLINK_IFLAG_SIGNED
+_SIGNATURE_LEN: int = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
+_START_BYTE = re.compile(b"[\xfd\xfe]")
 # Payload offsets: usec (8) + x, y, z, roll, pitch, yaw (6 x 4) = 32; covariance[0..8] ends at 68.
 _BASE_PAYLOAD_LEN = 32
 _MATRIX_END = _BASE_PAYLOAD_LEN + 9 * 4
@@ -176,30 +201,28 @@ def decode_vision_position_estimate(
 ) -> tuple[Vec3, Quat, int] | str:
     """``(p_b [m], q_b,tr (w, x, y, z) unit, usec)`` of a pymavlink VISION_POSITION_ESTIMATE.
 
-    Or the reject reason: ``non_finite``, ``not_rotation`` (matrix off SO(3) by
-    more than 1e-3) or ``no_rotation`` (rexygen convention, see module docstring).
+    Or the reject reason: ``no_rotation`` (rexygen convention, see the module
+    docstring), ``non_finite`` for a NaN or infinite angle, or one of
+    :func:`~tracker_homing.core.samples.check_pose` (``non_finite``,
+    ``bad_position``, ``not_rotation``).
     """
     x, y, z = float(msg.x), float(msg.y), float(msg.z)
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        return NON_FINITE
     if convention == "standard":
         roll, pitch, yaw = float(msg.roll), float(msg.pitch), float(msg.yaw)
         if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw)):
             return NON_FINITE
-        quat = matrix_to_quat(rpy_to_matrix(roll, pitch, yaw))
-        return (x, y, z), quat, int(msg.usec)
-    if not _covariance_on_wire(msg):
-        return NO_ROTATION
-    cov = [float(v) for v in msg.covariance[:9]]
-    if math.isnan(cov[0]) or not any(cov):
-        return NO_ROTATION
-    if not all(math.isfinite(v) for v in cov):
-        return NON_FINITE
-    matrix: Mat3 = ((cov[0], cov[1], cov[2]), (cov[3], cov[4], cov[5]), (cov[6], cov[7], cov[8]))
-    if rotation_error(np.array(matrix)) > ROTATION_TOLERANCE:
-        return NOT_ROTATION
-    position = (x / MM_PER_M, y / MM_PER_M, z / MM_PER_M)
-    return position, matrix_to_quat(matrix), int(msg.usec)
+        result = check_pose((x, y, z), rpy_to_matrix(roll, pitch, yaw))
+    else:
+        if not _covariance_on_wire(msg):
+            return NO_ROTATION
+        c = [float(v) for v in msg.covariance[:9]]
+        if math.isnan(c[0]) or not any(c):
+            return NO_ROTATION
+        matrix: Mat3 = ((c[0], c[1], c[2]), (c[3], c[4], c[5]), (c[6], c[7], c[8]))
+        result = check_pose((x / MM_PER_M, y / MM_PER_M, z / MM_PER_M), matrix)
+    if isinstance(result, str):
+        return result
+    return result.position, result.orientation, int(msg.usec)
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,10 +254,37 @@ def _unknown_ids(buf: bytes | bytearray) -> tuple[int, int, int]:
     return buf[5], buf[6], buf[7] | (buf[8] << 8) | (buf[9] << 16)
 
 
+def _frame_end(datagram: bytes, start: int) -> int:
+    """Where the frame whose start byte is at ``start`` ends, by its header; beyond
+    ``len(datagram)`` when the frame (or its header) is cut short."""
+    if start + 3 > len(datagram):
+        return len(datagram) + 1
+    if datagram[start] == _MAGIC_V1:
+        return start + _HEADER_V1 + datagram[start + 1] + 2
+    signature = _SIGNATURE_LEN if datagram[start + 2] & _SIGNED else 0
+    return start + _HEADER_V2 + datagram[start + 1] + 2 + signature
+
+
+def _next_start(datagram: bytes, pos: int) -> int:
+    """Index of the first MAVLink start byte at or after ``pos`` (``len(datagram)`` if none)."""
+    found = _START_BYTE.search(datagram, pos)
+    return len(datagram) if found is None else found.start()
+
+
 class MavlinkDecoder:
     """Datagram bytes in, poses and counted rejections out; never raises on any bytes.
 
-    One UDP datagram may hold several frames; each frame decodes on its own.
+    One UDP datagram holds whole frames, one or several; a frame never spans
+    datagrams. Each frame decodes on its own: bytes that are not a frame are
+    skipped up to the next start byte, and when a frame fails (bad CRC, cut
+    short by the end of the datagram, a foreign incompatibility flag) the search
+    resumes at the byte after its start byte, so a good frame after a broken one
+    is still found. Inside a broken frame's bytes only a frame whose CRC checks
+    is taken (not one of a message id pymavlink does not know: its CRC cannot be
+    checked). Re-scanning is bounded: once the failed frames of a datagram span
+    more bytes than the datagram holds, the rest of it is dropped (a hostile
+    datagram costs no more than a good one of the same size).
+
     A datagram adds at most one framing rejection (``bad_crc`` when a CRC failed,
     else ``bad_frame``) however much garbage it holds. ``counts`` totals the
     rejections by reason, ``other_message_ids`` the foreign frames by message id.
@@ -245,32 +295,56 @@ class MavlinkDecoder:
         self.convention = check_convention(convention)
         self.counts: Counter[str] = Counter()
         self.other_message_ids: Counter[int] = Counter()
-        self._parser = self._new_parser()
+        self._parser = mavlink2.MAVLink(None)  # decodes single frames (CRC, fields)
 
-    @staticmethod
-    def _new_parser() -> Any:
-        parser = mavlink2.MAVLink(None)
-        parser.robust_parsing = True  # bad bytes come back as MAVLink_bad_data, not raised
-        return parser
+    def _frames(self, datagram: bytes) -> tuple[list[Any], str | None]:
+        """The frames pymavlink decodes in ``datagram`` and the framing failure, if any."""
+        frames: list[Any] = []
+        failure: str | None = None
+        budget = len(datagram)  # bytes of failed frames that may be re-scanned
+        rescan_end = 0  # bytes before this lie inside a failed frame
+        pos = 0
+        while pos < len(datagram):
+            start = _next_start(datagram, pos)
+            if start > pos:
+                failure = failure or BAD_FRAME
+            if start == len(datagram):
+                break
+            end = _frame_end(datagram, start)
+            if end > len(datagram) or (
+                datagram[start] == _MAGIC_V2 and datagram[start + 2] & ~_SIGNED  # foreign flag
+            ):
+                failure = failure or BAD_FRAME
+            else:
+                try:
+                    frame = self._parser.decode(bytearray(datagram[start:end]))
+                except mavlink2.MAVError as exc:
+                    failure = BAD_CRC if "CRC" in str(exc) else failure or BAD_FRAME
+                else:
+                    # Inside a failed frame only a CRC-checked frame is taken, and the
+                    # CRC of a message id pymavlink does not know cannot be checked.
+                    if start >= rescan_end or not isinstance(frame, mavlink2.MAVLink_unknown):
+                        frames.append(frame)
+                        pos = end
+                        continue
+                    failure = failure or BAD_FRAME
+            rescan_end = max(rescan_end, min(end, len(datagram)))
+            budget -= min(end, len(datagram)) - start
+            if budget < 0:
+                break
+            pos = start + 1
+        return frames, failure
 
     def feed(self, datagram: bytes) -> list[DecodedPose | Rejection]:
         """Decode one datagram (see the class docstring)."""
         out: list[DecodedPose | Rejection] = []
-        framing: str | None = BAD_FRAME if not datagram else None
         try:
-            frames = self._parser.parse_buffer(datagram) or []
-            if self._parser.buf_len() > 0:  # a truncated frame: drop it with the parser state
-                framing = BAD_FRAME
-                self._parser = self._new_parser()
-        except Exception:  # pymavlink robust mode should not raise; never let it escape
-            frames = []
+            frames, framing = self._frames(datagram)
+        except Exception:  # pymavlink raises MAVError on bad frames; never let others escape
+            frames, framing = [], BAD_FRAME
+        if not datagram:
             framing = BAD_FRAME
-            self._parser = self._new_parser()
         for frame in frames:
-            if isinstance(frame, mavlink2.MAVLink_bad_data):
-                if framing != BAD_CRC:
-                    framing = BAD_CRC if "CRC" in str(frame.reason) else BAD_FRAME
-                continue
             out.append(self._frame(frame))
         if framing is not None:
             out.append(Rejection(framing))
@@ -328,6 +402,26 @@ def _pack(
         return bytes(msg.pack(packer, force_mavlink1=mavlink_version == 1))
     except (OverflowError, struct.error) as exc:
         raise ValueError(f"a value does not fit VISION_POSITION_ESTIMATE (float32): {exc}") from exc
+
+
+def encode_heartbeat(
+    *, sysid: int = DEFAULT_SYSID, compid: int = DEFAULT_COMPID, seq: int = 0
+) -> bytes:
+    """A MAVLink 2 ``HEARTBEAT`` of an onboard companion component: type
+    MAV_TYPE_ONBOARD_CONTROLLER, autopilot MAV_AUTOPILOT_INVALID (not a flight
+    controller), base and custom mode 0, system status MAV_STATE_ACTIVE.
+    ``seq`` wraps modulo 256."""
+    packer = mavlink2.MAVLink(None, srcSystem=sysid & 0xFF, srcComponent=compid & 0xFF)
+    packer.seq = seq & 0xFF
+    msg = mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+        mavlink2.MAV_AUTOPILOT_INVALID,
+        0,
+        0,
+        mavlink2.MAV_STATE_ACTIVE,
+        3,
+    )
+    return bytes(msg.pack(packer))
 
 
 def encode_vision_position_estimate(

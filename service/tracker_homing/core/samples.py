@@ -3,7 +3,9 @@
 No pydantic on this path: it runs once per sample. A sample carries either an
 ``orientation`` quaternion (norm within 1e-3 of 1, normalised here) or a
 ``rotmat`` (a rotation within 1e-3, converted to a quaternion). Position
-coordinates beyond ±1e9 m are refused (``bad_position``): they could overflow later.
+coordinates beyond ±MAX_ABS_POSITION_M are refused (``bad_position``): they could
+overflow later. :func:`check_pose` holds the value checks; every input path
+(this parser, the MAVLink decoder) ends with it, so the paths cannot diverge.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from typing import Any
 
 import orjson
 
-from .rotations import Quat, Vec3, matrix_to_quat
+from .rotations import Mat3, Quat, Vec3, matrix_to_quat
 
 MAX_PAYLOAD_BYTES = 65_536
 NORM_TOLERANCE = 1e-3
@@ -85,41 +87,72 @@ def _position(obj: Any) -> Vec3:
     if type(obj) is not dict:
         raise _Reject(BAD_POSITION)
     try:
-        x = _number(obj["x"], BAD_POSITION)
-        y = _number(obj["y"], BAD_POSITION)
-        z = _number(obj["z"], BAD_POSITION)
+        return (
+            _number(obj["x"], BAD_POSITION),
+            _number(obj["y"], BAD_POSITION),
+            _number(obj["z"], BAD_POSITION),
+        )
     except KeyError:
         raise _Reject(BAD_POSITION) from None
-    if max(abs(x), abs(y), abs(z)) > MAX_ABS_POSITION_M:
-        raise _Reject(BAD_POSITION)
-    return (x, y, z)
 
 
 def _quaternion(obj: Any) -> Quat:
     if type(obj) is not dict:
         raise _Reject(BAD_ORIENTATION)
     try:
-        w = _number(obj["w"], BAD_ORIENTATION)
-        x = _number(obj["x"], BAD_ORIENTATION)
-        y = _number(obj["y"], BAD_ORIENTATION)
-        z = _number(obj["z"], BAD_ORIENTATION)
+        return (
+            _number(obj["w"], BAD_ORIENTATION),
+            _number(obj["x"], BAD_ORIENTATION),
+            _number(obj["y"], BAD_ORIENTATION),
+            _number(obj["z"], BAD_ORIENTATION),
+        )
     except KeyError:
         raise _Reject(BAD_ORIENTATION) from None
-    norm = math.sqrt(w * w + x * x + y * y + z * z)
-    if abs(norm - 1.0) > NORM_TOLERANCE:
-        raise _Reject(BAD_QUATERNION_NORM)
-    return (w / norm, x / norm, y / norm, z / norm)
 
 
-def _rotmat(obj: Any) -> Quat:
+def _rotmat(obj: Any) -> Mat3:
     if type(obj) is not list or len(obj) != 3:
         raise _Reject(BAD_ORIENTATION)
     rows = []
     for row in obj:
         if type(row) is not list or len(row) != 3:
             raise _Reject(BAD_ORIENTATION)
-        rows.append(tuple(_number(v, BAD_ORIENTATION) for v in row))
-    (a, b, c), (d, e, f), (g, h, i) = rows
+        a, b, c = (_number(v, BAD_ORIENTATION) for v in row)
+        rows.append((a, b, c))
+    return (rows[0], rows[1], rows[2])
+
+
+def check_pose(
+    position: Vec3,
+    orientation: Quat | Mat3,
+    stamp: float | None = None,
+    seq: int | None = None,
+) -> Sample | str:
+    """The value checks of every input path: a :class:`Sample`, or the reject reason.
+
+    ``position`` p_b [m]; ``orientation`` q_b,tr (w, x, y, z) or R_b,tr (3x3,
+    row-major). ``non_finite`` for a NaN or infinity; ``bad_position`` for a
+    coordinate beyond ±MAX_ABS_POSITION_M; ``bad_quaternion_norm`` for a quaternion
+    whose norm is off 1 by more than NORM_TOLERANCE (else it is normalised);
+    ``not_rotation`` for a matrix whose columns are not orthonormal or whose
+    determinant is not +1 within NORM_TOLERANCE (else its quaternion is taken).
+    """
+    x, y, z = position
+    if len(orientation) == 4:
+        numbers: tuple[float, ...] = orientation
+    else:
+        numbers = (*orientation[0], *orientation[1], *orientation[2])
+    if not all(math.isfinite(v) for v in (x, y, z, *numbers)):
+        return NON_FINITE
+    if max(abs(x), abs(y), abs(z)) > MAX_ABS_POSITION_M:
+        return BAD_POSITION
+    if len(orientation) == 4:
+        w, qx, qy, qz = orientation
+        norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+        if abs(norm - 1.0) > NORM_TOLERANCE:
+            return BAD_QUATERNION_NORM
+        return Sample(position, (w / norm, qx / norm, qy / norm, qz / norm), stamp, seq)
+    (a, b, c), (d, e, f), (g, h, i) = orientation
     # Columns must be orthonormal and det(R) = +1, each within the tolerance.
     gram = (
         a * a + d * d + g * g - 1.0,
@@ -130,9 +163,9 @@ def _rotmat(obj: Any) -> Quat:
         b * c + e * f + h * i,
         a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) - 1.0,
     )
-    if max(abs(v) for v in gram) > NORM_TOLERANCE:
-        raise _Reject(NOT_ROTATION)
-    return matrix_to_quat(((a, b, c), (d, e, f), (g, h, i)))
+    if not all(abs(v) <= NORM_TOLERANCE for v in gram):
+        return NOT_ROTATION
+    return Sample(position, matrix_to_quat(orientation), stamp, seq)
 
 
 def _common_sample(doc: dict[str, Any]) -> Sample | None:
@@ -225,4 +258,4 @@ def parse_raw(payload: bytes, max_bytes: int = MAX_PAYLOAD_BYTES) -> Sample | st
             raise _Reject(BAD_SEQ)
     except _Reject as reject:
         return reject.reason
-    return Sample(position, orientation, stamp, seq)
+    return check_pose(position, orientation, stamp, seq)
