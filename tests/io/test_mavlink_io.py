@@ -8,10 +8,13 @@ last proves every earlier datagram has been handled.
 
 from __future__ import annotations
 
+import itertools
 import math
 import queue
+import random
 import socket
 import threading
+import time
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -19,10 +22,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink2
 from scipy.spatial.transform import Rotation
 
+from support.strategies import PROPERTY_SETTINGS
 from tracker_homing.core.mavlink_codec import (
     Convention,
     decode_vision_position_estimate,
@@ -30,6 +36,8 @@ from tracker_homing.core.mavlink_codec import (
 )
 from tracker_homing.core.rotations import Quat, Vec3, quat_to_matrix
 from tracker_homing.io.mavlink_udp import (
+    CLOCK_RESET_S,
+    WALL_BURST,
     MavlinkReceiver,
     MavlinkSender,
     parse_endpoint,
@@ -329,12 +337,65 @@ class FakeClock:
 
 
 def receive(sock: socket.socket) -> Any:
-    """One datagram, parsed by pymavlink as an autopilot would."""
-    data = sock.recv(65535)
+    """The next VISION_POSITION_ESTIMATE, parsed by pymavlink as an autopilot would.
+
+    HEARTBEATs (the sender's own, 1 Hz, from another thread) are skipped."""
     parser = mavlink2.MAVLink(None)
-    msgs = parser.parse_buffer(data)
-    assert msgs is not None and len(msgs) == 1
-    return msgs[0]
+    while True:
+        msgs = parser.parse_buffer(sock.recv(65535))
+        assert msgs is not None and len(msgs) == 1
+        if msgs[0].get_type() != "HEARTBEAT":
+            return msgs[0]
+
+
+@dataclass
+class Arrivals:
+    """Everything the autopilot socket receives, with the arrival time (monotonic) of each."""
+
+    sock: socket.socket
+    poses: list[tuple[float, Any]] = field(default_factory=list)
+    heartbeats: list[tuple[float, Any]] = field(default_factory=list)
+    others: list[Any] = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+
+    def __post_init__(self) -> None:
+        self.sock.settimeout(0.05)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        parser = mavlink2.MAVLink(None)
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(65535)
+            except TimeoutError:
+                continue
+            now = time.monotonic()
+            for msg in parser.parse_buffer(data) or []:
+                kind = msg.get_type()
+                if kind == "VISION_POSITION_ESTIMATE":
+                    self.poses.append((now, msg))
+                elif kind == "HEARTBEAT":
+                    self.heartbeats.append((now, msg))
+                else:
+                    self.others.append(msg)
+
+    def wait_for_poses(self, n: int) -> None:
+        deadline = time.monotonic() + WAIT_S
+        while len(self.poses) < n:
+            assert time.monotonic() < deadline, f"{len(self.poses)} of {n} poses arrived"
+            time.sleep(0.01)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(WAIT_S)
+
+
+def most_in_window(times: list[float], window_s: float = 1.0) -> int:
+    """The most of ``times`` that fall in any half-open window of ``window_s``."""
+    values = np.sort(np.array(times))
+    ends = np.searchsorted(values, values + window_s, side="left")
+    return int(np.max(ends - np.arange(len(values))))
 
 
 def test_autopilot_sees_the_homed_pose(autopilot: socket.socket) -> None:
@@ -364,7 +425,7 @@ def test_rate_limit_250_hz_in_30_hz_out(autopilot: socket.socket) -> None:
     sent_at: list[float] = []
     with MavlinkSender(out, clock=clock) as sender:  # default 30 Hz
         for i in range(offered):
-            clock.now = 1000.0 + i / input_hz
+            clock.now = 1000.0 + i / input_hz  # a real-time feed: wall time = stamp time
             if sender.offer((float(i), 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), clock.now):
                 sent_at.append(clock.now)
                 # The autopilot sees this very pose: the newest one, never a queued older one.
@@ -393,7 +454,7 @@ def test_rate_limit_passes_slow_input_and_restarts_after_gap(autopilot: socket.s
         clock.now += 1.0 / 30.0
         assert sender.offer((0.0, 0.0, 0.0), q)
         for _ in range(52):
-            receive(autopilot)
+            assert receive(autopilot).usec == 0  # no stamp: usec 0 (unknown)
 
 
 def test_reset_counter_steps_and_wraps(autopilot: socket.socket) -> None:
@@ -430,22 +491,26 @@ def test_configured_covariance_and_no_listener() -> None:
 
 def test_sender_is_thread_safe(autopilot: socket.socket) -> None:
     out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
-    with MavlinkSender(out, max_rate_hz=1e9) as sender:
+    ticks = itertools.count()  # each call one second later: the wall guard never refuses
+    stamps = itertools.count(1)
+    with MavlinkSender(out, max_rate_hz=1e9, clock=lambda: float(next(ticks))) as sender:
         barrier = threading.Barrier(4)
 
         def work() -> None:
             barrier.wait(timeout=WAIT_S)
-            for _ in range(25):
-                sender.offer((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+            for _ in range(25):  # stamps 1 µs apart, offered by 4 threads in any order
+                sender.offer((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), next(stamps) * 1e-6)
 
         threads = [threading.Thread(target=work) for _ in range(4)]
         for t in threads:
             t.start()
         for t in threads:
             t.join(WAIT_S)
-        assert sender.sent + sender.dropped == 100
-        seqs = {receive(autopilot).get_seq() for _ in range(sender.sent)}
-        assert len(seqs) == sender.sent  # each message got its own sequence number
+        assert sender.sent + sender.dropped + sender.out_of_order == 100 and sender.sent > 0
+        msgs = [receive(autopilot) for _ in range(sender.sent)]
+    assert len({m.get_seq() for m in msgs}) == len(msgs)  # each got its own sequence number
+    usecs = [m.usec for m in msgs]
+    assert usecs == sorted(set(usecs))  # strictly increasing in the order they arrived
 
 
 def test_localhost_reaches_an_ipv4_listener(autopilot: socket.socket) -> None:
@@ -454,27 +519,249 @@ def test_localhost_reaches_an_ipv4_listener(autopilot: socket.socket) -> None:
         assert receive(autopilot).x == 2.0  # ENU y -> NED x
 
 
+T0 = 1_765_700_000.0
+Q0 = (1.0, 0.0, 0.0, 0.0)
+
+
 def test_rate_limit_runs_on_the_pose_stamps(autopilot: socket.socket) -> None:
-    """Stamped poses are decimated on their own clock, whatever the wall clock does."""
-    clock = FakeClock()  # never advances: a burst handled in no time at all
+    """Stamped poses are decimated on their own clock: the grid is that of the stamps."""
+    clock = FakeClock()
     out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
-    q = (1.0, 0.0, 0.0, 0.0)
-    t0 = 1_765_700_000.0
     with MavlinkSender(out, clock=clock, max_rate_hz=25.0) as sender:
-        sent = [i for i in range(101) if sender.offer((0.0, 0.0, 0.0), q, t0 + i * 0.01)]
+        sent = []
+        for i in range(101):
+            clock.now = 1000.0 + i * 0.01 + 0.003 * (i % 2)  # wall time jitters by 3 ms
+            if sender.offer((0.0, 0.0, 0.0), Q0, T0 + i * 0.01):
+                sent.append(i)
         assert sent == list(range(0, 101, 4))  # every 40 ms of stamp time: 26 over 1 s
         usecs = [receive(autopilot).usec for _ in sent]
-        assert usecs == [round((t0 + i * 0.01) * 1e6) for i in sent]  # rounded, not truncated
-        # The sender's clock was reset (stamps restart lower): the grid restarts at once.
-        assert sender.offer((0.0, 0.0, 0.0), q, 5.0)
-        assert not sender.offer((0.0, 0.0, 0.0), q, 5.01)
-        assert sender.offer((0.0, 0.0, 0.0), q, 5.04)
-        assert [receive(autopilot).usec for _ in range(2)] == [5_000_000, 5_040_000]
+        assert usecs == [round((T0 + i * 0.01) * 1e6) for i in sent]  # rounded, not truncated
         assert sender.stats() == {
-            "sent": 28,
-            "dropped": 101 - 26 + 1,
+            "sent": 26,
+            "dropped": 75,
+            "out_of_order": 0,
+            "clock_resets": 0,
+            "heartbeats": sender.heartbeats,
             "errors": 0,
             "reset_counter": 0,
             "max_rate_hz": 25.0,
             "frame": "enu-to-ned",
         }
+
+
+def test_older_poses_are_dropped_and_the_grid_only_moves_forward(autopilot: socket.socket) -> None:
+    clock = FakeClock()
+    out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
+    with MavlinkSender(out, clock=clock, max_rate_hz=25.0) as sender:  # period 40 ms
+
+        def offer(stamp: float) -> bool:
+            clock.now += 0.04  # wall time never limits here
+            return sender.offer((0.0, 0.0, 0.0), Q0, stamp)
+
+        assert offer(T0 + 10.0)
+        assert not offer(T0 + 9.99)  # older: out of order
+        assert not offer(T0 + 10.0)  # the same stamp: not newer
+        assert not offer(T0 + 10.0000002)  # newer, but the same usec
+        assert not offer(T0 + 10.02)  # newer, before the next slot (10.04): rate
+        assert offer(T0 + 10.05)  # slot 10.04 taken; the next is 10.08
+        assert not offer(T0 + 9.2)  # 0.85 s older: out of order, the grid does not move
+        assert not offer(T0 + 8.5)  # 1.55 s older, alone: a straggler, out of order
+        assert not offer(T0 + 10.06)  # still before 10.08
+        assert offer(T0 + 10.08)
+        usecs = [receive(autopilot).usec for _ in range(3)]
+        assert usecs == [round((T0 + s) * 1e6) for s in (10.0, 10.05, 10.08)]
+        stats = sender.stats()
+        assert (stats["sent"], stats["dropped"], stats["out_of_order"]) == (3, 2, 5)
+        assert stats["clock_resets"] == 0
+
+
+def test_a_reset_clock_restarts_the_grid_once_confirmed(autopilot: socket.socket) -> None:
+    clock = FakeClock()
+    out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
+    with MavlinkSender(out, clock=clock, max_rate_hz=25.0) as sender:
+
+        def offer(stamp: float) -> bool:
+            clock.now += 0.04
+            return sender.offer((0.0, 0.0, 0.0), Q0, stamp)
+
+        assert offer(T0)
+        assert not offer(5.0)  # > 1 s older: a reset or a straggler? Not sent yet.
+        assert not offer(4.99)  # older than that one: not confirmed
+        assert offer(5.01)  # newer than the last candidate: the clock was reset
+        assert not offer(5.02)  # the new grid: next slot 5.05
+        assert offer(5.05)
+        assert not offer(4.0)  # > 1 s older, alone: a straggler, out of order
+        assert not offer(5.06)
+        assert offer(5.09)
+        usecs = [receive(autopilot).usec for _ in range(4)]
+        assert usecs == [round(T0 * 1e6), 5_010_000, 5_050_000, 5_090_000]
+        stats = sender.stats()
+        assert (stats["clock_resets"], stats["out_of_order"], stats["dropped"]) == (1, 3, 2)
+        assert stats["reset_counter"] == 0  # a clock reset is not an estimate reset
+
+
+def test_wall_clock_guard_limits_a_replay_faster_than_real_time(autopilot: socket.socket) -> None:
+    clock = FakeClock()  # frozen: the feed arrives in no time at all
+    out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
+    with MavlinkSender(out, clock=clock, max_rate_hz=25.0) as sender:
+        sent = [i for i in range(101) if sender.offer((0.0, 0.0, 0.0), Q0, T0 + i * 0.01)]
+        assert sent == [0, 4]  # two back to back (WALL_BURST), then the wall clock rules
+        clock.now += 0.02  # half a period of wall time: half a token
+        assert not sender.offer((0.0, 0.0, 0.0), Q0, T0 + 1.01)
+        clock.now += 0.02
+        assert sender.offer((0.0, 0.0, 0.0), Q0, T0 + 1.02)
+        # 4x faster than real time: 100 Hz of stamp time per 25 Hz of wall time.
+        sent_at = []
+        for i in range(400):
+            clock.now += 0.0025
+            if sender.offer((0.0, 0.0, 0.0), Q0, T0 + 2.0 + i * 0.01):
+                sent_at.append(clock.now)
+        assert 24 <= len(sent_at) <= 26  # 1 s of wall time at 25 Hz
+        assert most_in_window(sent_at) <= 25 + WALL_BURST
+        assert sender.stats()["dropped"] == 99 + 1 + 400 - len(sent_at)
+        for _ in range(3 + len(sent_at)):
+            receive(autopilot)
+
+
+@PROPERTY_SETTINGS
+@given(
+    steps=st.lists(
+        st.tuples(
+            st.one_of(st.floats(-0.02, 0.05), st.floats(-3.0, 0.5)),  # stamp step [s]
+            st.floats(0.0, 0.05),  # wall step [s]
+        ),
+        min_size=1,
+        max_size=60,
+    ),
+    rate=st.sampled_from([10.0, 30.0, 100.0]),
+)
+def test_any_input_order_keeps_every_rule(steps: list[tuple[float, float]], rate: float) -> None:
+    """Whatever the stamps and the wall clock do, over real UDP: usec strictly increases
+    except at a clock reset, and the rate holds on stamp time and on wall time."""
+    clock = FakeClock()
+    stamp = T0
+    sent: list[tuple[float, float]] = []  # (stamp time, wall time) of each message sent
+    with (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock,
+    ):
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(WAIT_S)
+        with MavlinkSender(
+            f"udpout:127.0.0.1:{sock.getsockname()[1]}", clock=clock, max_rate_hz=rate
+        ) as sender:
+            for stamp_step, wall_step in steps:
+                stamp += stamp_step
+                clock.now += wall_step
+                if sender.offer((0.0, 0.0, 0.0), Q0, stamp):
+                    sent.append((round(stamp * 1e6) * 1e-6, clock.now))
+            usecs = [receive(sock).usec for _ in sent]
+    assert sender.sent + sender.dropped + sender.out_of_order == len(steps)
+    assert usecs == [round(s * 1e6) for s, _w in sent]
+    backwards = [i for i in range(1, len(usecs)) if usecs[i] <= usecs[i - 1]]
+    assert len(backwards) == sender.clock_resets
+    for i in backwards:  # only where the clock went back by more than CLOCK_RESET_S
+        assert usecs[i] < usecs[i - 1] - CLOCK_RESET_S * 1e6
+    runs = np.split(np.arange(len(sent)), backwards)
+    for run in runs:  # stamp time: k messages span at least (k - 1) periods
+        for a, b in itertools.combinations(run, 2):
+            assert sent[b][0] - sent[a][0] >= (b - a) / rate - 2e-6
+    for a, b in itertools.combinations(range(len(sent)), 2):  # wall time: the token bucket
+        assert b - a + 1 <= rate * (sent[b][1] - sent[a][1]) + WALL_BURST + 1e-5
+
+
+# --- real time, real clock ------------------------------------------------------------------
+
+
+def reordered_feed(kind: str, seconds: float, rng: random.Random) -> list[tuple[float, float]]:
+    """``(offer time [s from the start], stamp [s])`` of a 250 Hz feed, in offering order."""
+    n = round(seconds * 250.0)
+    stamps = [T0 + i * 0.004 for i in range(n)]
+    if kind == "shuffled in 12 ms windows":
+        order: list[float] = []
+        for k in range(0, n, 3):
+            window = stamps[k : k + 3]
+            rng.shuffle(window)
+            order += window
+        return [(i * 0.004, s) for i, s in enumerate(order)]
+    if kind == "random delays 0-10 ms":
+        return sorted((i * 0.004 + rng.uniform(0.0, 0.010), s) for i, s in enumerate(stamps))
+    assert kind == "replayed 4x faster"
+    return [(i * 0.001, s) for i, s in enumerate(stamps)]
+
+
+@pytest.mark.parametrize(
+    "kind", ["shuffled in 12 ms windows", "random delays 0-10 ms", "replayed 4x faster"]
+)
+def test_reordered_feed_in_real_time(autopilot: socket.socket, kind: str) -> None:
+    """The autopilot's view of a reordered or fast 250 Hz feed at 30 Hz, on the real clock."""
+    seconds, rate = 3.0, 30.0
+    plan = reordered_feed(kind, seconds, random.Random(kind))
+    arrivals = Arrivals(autopilot)
+    try:
+        with MavlinkSender(
+            f"udpout:127.0.0.1:{autopilot.getsockname()[1]}", frame="none"
+        ) as sender:
+            start = time.monotonic()
+            for at, stamp in plan:  # pacing the feed (not waiting for an outcome)
+                delay = start + at - time.monotonic()
+                if delay > 0.0:
+                    time.sleep(delay)
+                sender.offer((0.0, 0.0, 0.0), Q0, stamp)
+            arrivals.wait_for_poses(sender.sent)
+            stats = sender.stats()
+    finally:
+        arrivals.stop()
+    usecs = [msg.usec for _t, msg in arrivals.poses]
+    walls = [t for t, _msg in arrivals.poses]
+    n = len(usecs)
+    assert n == stats["sent"] and stats["clock_resets"] == 0 and stats["errors"] == 0
+    assert all(b > a for a, b in itertools.pairwise(usecs))  # never older than one sent
+    # Stamp time: exactly the grid's bound (usec is rounded to the microsecond).
+    assert n - 1 <= rate * (usecs[-1] - usecs[0]) * 1e-6 + 1e-4
+    assert most_in_window([u * 1e-6 for u in usecs]) <= rate + 1
+    # Wall time, on arrival (the receiving thread adds its own jitter): the token bucket's bound.
+    assert n - 1 <= rate * (walls[-1] - walls[0]) + WALL_BURST
+    assert most_in_window(walls) <= rate + WALL_BURST + 1
+    assert n >= 0.5 * rate * plan[-1][0]  # and it does send
+    if kind != "replayed 4x faster":
+        assert sender.out_of_order > 0  # the feed was reordered indeed
+
+
+def test_heartbeat_at_1_hz_from_open_to_close(autopilot: socket.socket) -> None:
+    arrivals = Arrivals(autopilot)
+    out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
+    try:
+        sender = MavlinkSender(out, sysid=7, compid=191)
+        opened = time.monotonic()
+        try:
+            deadline = opened + WAIT_S
+            while not arrivals.heartbeats or arrivals.heartbeats[-1][0] < opened + 3.5:
+                assert time.monotonic() < deadline, "heartbeats stopped"
+                time.sleep(0.05)
+            assert sender.offer((0.0, 0.0, 0.0), Q0, T0)  # poses flow in the same sequence
+            arrivals.wait_for_poses(1)
+        finally:
+            sender.close()
+        closed = time.monotonic()
+        # Nothing after close: wait past two periods, then look.
+        while time.monotonic() < closed + 2.0:
+            time.sleep(0.05)
+    finally:
+        arrivals.stop()
+    window = [t for t, _msg in arrivals.heartbeats if opened <= t < opened + 3.5]
+    assert len(window) in (3, 4), [t - opened for t, _ in arrivals.heartbeats]
+    assert arrivals.heartbeats[0][0] - opened < 0.5  # the first one at once
+    assert all(t <= closed for t, _msg in arrivals.heartbeats)
+    assert arrivals.poses and not arrivals.others
+    for _t, msg in arrivals.heartbeats:
+        assert msg.get_msgbuf()[0] == 0xFD  # MAVLink 2
+        assert (msg.get_srcSystem(), msg.get_srcComponent()) == (7, 191)
+        assert msg.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
+        assert msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID
+        assert msg.system_status == mavlink2.MAV_STATE_ACTIVE
+        assert (msg.base_mode, msg.custom_mode, msg.mavlink_version) == (0, 0, 3)
+    # One sequence for the component: heartbeats and poses count up together.
+    every = sorted(arrivals.heartbeats + arrivals.poses, key=lambda item: item[0])
+    seqs = [msg.get_seq() for _t, msg in every]
+    assert seqs == [i & 0xFF for i in range(len(seqs))]
+    assert sender.stats()["heartbeats"] == len(arrivals.heartbeats)

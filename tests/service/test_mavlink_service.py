@@ -15,18 +15,24 @@ rotation-vector noise, N samples averaged per taught point, K = 5 "sigmas"):
 - position error of one homed sample ≤ K·√3·σ_p·(1 + 1/√N) + θ_f·|p_c|;
 - orientation error of one homed sample ≤ K·√3·σ_r + θ_f.
 
-The autopilot test feeds noise-free raw samples with chosen stamps on Zenoh, so
-every outgoing message is matched exactly to its homed pose by ``usec`` =
-round(stamp · 1e6), and the rate limiter, which runs on the pose stamps, gives
-message counts that do not depend on scheduling.
+The autopilot test feeds noise-free raw samples with chosen stamps on Zenoh, in
+real time (250 Hz), so every outgoing message is matched exactly to its homed
+pose by ``usec`` = round(stamp · 1e6). The rate limiter runs on the pose stamps,
+with a wall-clock guard that a real-time feed does not reach unless the service
+stalls; so the test checks what holds whatever the scheduling (never early on
+the stamp grid, never more than the grid allows, strictly increasing ``usec``)
+and that the output keeps up; the exact decimation is proven by the sender's own
+tests (tests/io) on an injected clock.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 import socket
 import subprocess
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -40,6 +46,7 @@ import pytest
 import zenoh
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.generator.mavcrc import x25crc
 from scipy.spatial.transform import Rotation
 
 from support.processes import LoggedProcess
@@ -47,6 +54,7 @@ from support.service import CLI, ServiceProcess
 from support.sessions import Collector, SessionFactory, free_port, get_json_when_ready, wait_until
 from tracker_homing.core.mavlink_codec import check_convention, encode_rexygen, encode_standard
 from tracker_homing.core.rotations import Quat, Vec3
+from tracker_homing.core.samples import MAX_ABS_POSITION_M
 from tracker_homing.sim.simulator import MavlinkSink, SimSample, SimTruth, SimulatedTracker
 
 Array = npt.NDArray[np.float64]
@@ -161,6 +169,11 @@ def receive_frames(sock: socket.socket) -> list[Any]:
     frames = mavlink2.MAVLink(None).parse_buffer(data) or []
     assert frames and all(f.get_type() != "BAD_DATA" for f in frames), data
     return list(frames)
+
+
+def receive_poses(sock: socket.socket) -> list[Any]:
+    """The VISION_POSITION_ESTIMATEs of one datagram (a HEARTBEAT's gives none)."""
+    return [f for f in receive_frames(sock) if f.get_type() != "HEARTBEAT"]
 
 
 def drain(sock: socket.socket) -> None:
@@ -331,6 +344,30 @@ def test_flood_of_malformed_datagrams_is_counted_and_good_ones_pass(
 
     identity = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     cov_nan = rexygen_cov([*identity[:4], math.nan, *identity[5:]])
+    huge = 3.4e38  # float32's largest: finite, and no rotation
+    cov_huge = rexygen_cov([huge, huge, 0.0, huge, -huge, 0.0, 0.0, 0.0, 1.0])
+    far = 2.0 * MAX_ABS_POSITION_M
+
+    def foreign_flag() -> bytes:  # an incompatibility flag nobody knows, with a good CRC
+        frame = bytearray(good(0))
+        frame[2] = 0x02
+        crc = x25crc(bytes(frame[1:-2]))
+        crc.accumulate(bytes([mavlink2.MAVLink_vision_position_estimate_message.crc_extra]))
+        frame[-2:] = crc.crc.to_bytes(2, "little")
+        return bytes(frame)
+
+    m_ok = r_ok.as_matrix()
+    signer = mavlink2.MAVLink(None, srcSystem=1, srcComponent=197)
+    signer.signing.secret_key = bytes(range(32))  # a key the service does not have
+    signer.signing.sign_outgoing = True
+    signer.signing.timestamp = 1
+
+    def signed_good(i: int) -> bytes:  # the same pose as good(i), signed (MAVLink 2)
+        cov = [float(v) for v in m_ok.reshape(9)] + [0.0] * 12
+        xyz_mm = (1000.0 * 0.001 * i, 200.0, -300.0)
+        msg = mavlink2.MAVLink_vision_position_estimate_message(USEC0 + i, *xyz_mm, 0, 0, 0, cov, 0)
+        return bytes(msg.pack(signer))
+
     kinds: list[tuple[str, Callable[[], bytes]]] = [
         ("bad_frame", garbage),
         ("bad_frame", lambda: b""),
@@ -342,6 +379,11 @@ def test_flood_of_malformed_datagrams_is_counted_and_good_ones_pass(
         ("non_finite", lambda: encode_rexygen((math.nan, 0.0, 0.0), q_ok, 1)),
         ("non_finite", lambda: encode_rexygen((0.0, 0.0, math.inf), q_ok, 1)),
         ("non_finite", lambda: cov_nan),
+        ("non_finite", lambda: encode_rexygen((0.0, math.nan, 0.0), q_ok, 1)),  # one coordinate
+        ("bad_position", lambda: encode_rexygen((far, 0.0, 0.0), q_ok, 1)),
+        ("bad_position", lambda: encode_rexygen((0.0, 0.0, -far), q_ok, 1)),
+        ("not_rotation", lambda: cov_huge),
+        ("bad_frame", foreign_flag),
         ("not_rotation", lambda: encode_rexygen((0.0, 0.0, 0.0), scaled, 1)),
         ("not_rotation", lambda: encode_rexygen((0.0, 0.0, 0.0), mirror, 1)),
         ("no_rotation", lambda: rexygen_cov([0.0] * 9)),
@@ -361,8 +403,15 @@ def test_flood_of_malformed_datagrams_is_counted_and_good_ones_pass(
                     reason, make = kinds[int(rng.integers(len(kinds)))]
                     udp.sendto(make(), address)
                     expected[f"mavlink_{reason}"] += 1
-                    if rng.random() < 0.2:
-                        udp.sendto(good(goods), address)
+                    if rng.random() < 0.2:  # a good pose: plain, signed, or after a cut frame
+                        variant = int(rng.integers(3))
+                        if variant == 0:
+                            udp.sendto(good(goods), address)
+                        elif variant == 1:
+                            udp.sendto(signed_good(goods), address)
+                        else:
+                            udp.sendto(good(goods)[:20] + good(goods), address)
+                            expected["mavlink_bad_crc"] += 1  # the cut frame runs into the good
                         goods += 1
                 udp.sendto(good(goods) + good(goods + 1), address)  # two frames, one datagram
                 goods += 2
@@ -375,7 +424,7 @@ def test_flood_of_malformed_datagrams_is_counted_and_good_ones_pass(
             doc = status(session)
             assert doc["samples"]["accepted"] == goods == homed.count
             assert doc["samples"]["rejected_by_reason"] == dict(expected)
-            assert doc["samples"]["rejected"] == bad_per_batch * batches
+            assert doc["samples"]["rejected"] == sum(expected.values())
             assert doc["mavlink_unrouted"] == {}
             assert set(expected) == {f"mavlink_{reason}" for reason, _ in kinds}
             for i, item in enumerate(homed.values()):  # every good pose, in order, intact
@@ -383,6 +432,88 @@ def test_flood_of_malformed_datagrams_is_counted_and_good_ones_pass(
                 p = item["position"]
                 assert (p["x"], p["y"], p["z"]) == pytest.approx((0.001 * i, 0.2, -0.3), abs=1e-7)
                 assert angle_between(matrix_of_doc(item["orientation"]), r_ok.as_matrix()) < 1e-6
+
+
+# ---------------------------------------------------------------------- one set of checks
+@pytest.mark.parametrize("path", ["mavlink", "zenoh"])
+def test_every_input_path_applies_the_same_sample_checks(
+    tmp_path: Path, zsession: SessionFactory, udp: socket.socket, path: str
+) -> None:
+    """A pose beyond MAX_ABS_POSITION_M, or a matrix that is not a rotation, is refused for
+    the same reason whether it comes as MAVLink or as a Zenoh raw sample (MAVLink's reasons
+    are counted with a ``mavlink_`` prefix); a pose within the bound passes either way."""
+    far = 2.0 * MAX_ABS_POSITION_M  # 2e7 m with the bound at 1e7 m
+    eye = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    scaled = ((1.01, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    bad: list[tuple[Vec3, tuple[Vec3, Vec3, Vec3]]] = [
+        ((far, 0.0, 0.0), eye),
+        ((0.1, -far, 0.2), eye),
+        ((0.0, 0.0, far), eye),
+        ((0.1, 0.2, 0.3), scaled),
+    ]
+    inside = (0.5 * MAX_ABS_POSITION_M, 0.2, 0.3)
+    with start_service(tmp_path, ["--mavlink-in", "udpin:127.0.0.1:0"]) as service:
+        address = ("127.0.0.1", mavlink_in_port(service))
+        session = zsession("client", connect=[service.endpoint])
+        publisher = session.declare_publisher(
+            f"tracker/{TRACKER}/raw", congestion_control=zenoh.CongestionControl.BLOCK
+        )
+
+        def send(position: Vec3, matrix: tuple[Vec3, Vec3, Vec3], usec: int) -> None:
+            if path == "mavlink":
+                udp.sendto(encode_rexygen(position, matrix, usec), address)
+            else:
+                doc = {
+                    "position": dict(zip("xyz", position, strict=True)),
+                    "rotmat": [list(row) for row in matrix],
+                    "stamp": usec * 1e-6,
+                }
+                publisher.put(orjson.dumps(doc))
+
+        with Collector(session, f"tracker/{TRACKER}/homed") as homed:
+            status(session)  # replied after our subscriber's declaration (same link, in order)
+            for position, matrix in bad:
+                send(position, matrix, USEC0)
+            send(inside, eye, USEC0 + 1)
+            send((0.1, 0.2, 0.3), eye, USEC0 + 2)  # in order after the others: all handled
+            homed.wait_for_match(
+                lambda r: usec_of(r.json()["stamp"]) == USEC0 + 2, WAIT_S, what="the good pose"
+            )
+            doc = status(session)
+        prefix = "mavlink_" if path == "mavlink" else ""
+        assert doc["samples"]["rejected_by_reason"] == {
+            f"{prefix}bad_position": 3,
+            f"{prefix}not_rotation": 1,
+        }
+        assert doc["samples"]["accepted"] == homed.count == 2
+
+
+# ---------------------------------------------------------------------- heartbeat
+def test_heartbeat_from_start_until_exit(tmp_path: Path, autopilot: socket.socket) -> None:
+    """With --mavlink-out the component announces itself at 1 Hz from the start, before
+    any homed pose (none: nothing is homed), and stops when the service exits."""
+    out = f"udpout:127.0.0.1:{autopilot.getsockname()[1]}"
+    arrivals: list[float] = []
+    with start_service(tmp_path, ["--mavlink-out", out]) as service:
+        drain(autopilot)  # count from a heartbeat seen as it arrives, not one queued
+        deadline = time.monotonic() + WAIT_S
+        while not arrivals or arrivals[-1] < arrivals[0] + 3.5:
+            assert time.monotonic() < deadline, arrivals
+            frames = receive_frames(autopilot)  # WAIT_S timeout each
+            arrivals.append(time.monotonic())
+            assert [f.get_type() for f in frames] == ["HEARTBEAT"]
+            (beat,) = frames
+            assert (beat.get_srcSystem(), beat.get_srcComponent()) == (1, 197)
+            assert beat.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
+            assert beat.autopilot == mavlink2.MAV_AUTOPILOT_INVALID
+            assert beat.system_status == mavlink2.MAV_STATE_ACTIVE
+        assert service.stop() == 0
+    window = [t for t in arrivals if t < arrivals[0] + 3.5]
+    assert len(window) in (3, 4), [t - arrivals[0] for t in arrivals]
+    drain(autopilot)  # what was sent before the exit
+    autopilot.settimeout(2.5)  # two periods and more: nothing after the exit
+    with pytest.raises(TimeoutError):
+        autopilot.recv(65535)
 
 
 # ---------------------------------------------------------------------- autopilot out
@@ -400,10 +531,21 @@ class Feeder:
     seq: int = 0
     expected_counter: dict[int, int | None] = field(default_factory=dict)  # usec -> counter
     counter: int | None = None  # reset_counter in force; None while not homed
+    gap_s: float = 0.0  # a pause still to be kept before the next sample [s]
+
+    def pause(self, seconds: float) -> None:
+        """A gap in the feed, in stamp time and in wall time (kept by the next ``send``)."""
+        self.stamp += seconds
+        self.gap_s += seconds
 
     def send(self, n: int, pose: Callable[[int], tuple[Vec3, Rotation]]) -> list[float]:
+        """Publish ``n`` samples at 250 Hz of wall time (pacing, not a wait for an outcome)."""
         stamps = []
+        start, self.gap_s = time.monotonic() + self.gap_s, 0.0
         for i in range(n):
+            delay = start + i * DT - time.monotonic()
+            if delay > 0.0:
+                time.sleep(delay)
             self.stamp += DT
             p_c, r_c = pose(i)
             p_b, q_b = self.truth.to_base(p_c, quat_of(r_c))
@@ -438,16 +580,22 @@ def undo_frame(msg: Any, frame: str) -> tuple[Array, Array]:
 
 
 def check_grid(sent: list[float], burst: list[float], rate_hz: float) -> None:
-    """Stamps sent from a burst (after a gap) lie on the limiter's grid of period 1/rate."""
+    """Stamps sent from a burst keep to the limiter's grid of period 1/rate: the first is
+    the burst's first (after a gap in stamps and in wall time the grid restarts and the
+    wall-clock guard has its tokens back), the k-th is never before slot t0 + k/rate, so
+    no more go out than the grid has slots. How many of the slots are used depends on
+    the wall-clock guard when the loaded service stalls and catches up, so it is not
+    asserted here (the sender's own tests do, on an injected clock)."""
     period = 1.0 / rate_hz
-    span = burst[-1] - burst[0]
-    assert math.floor(span * rate_hz) <= len(sent) <= math.floor(span * rate_hz) + 1
-    assert len(sent) < len(burst)  # the limiter did drop
-    for k, stamp in enumerate(sent):  # the first pose at or after each slot t0 + k/rate
-        slot = burst[0] + k * period
+    slots = math.floor((burst[-1] - burst[0]) * rate_hz) + 1
+    assert sent and sent[0] == burst[0]
+    assert all(b > a for a, b in itertools.pairwise(sent))
+    for k, stamp in enumerate(sent):
         # 1e-5 s: stamps near 1.7e9 s are doubles 2.4e-7 s apart, and at 50 Hz every slot
         # coincides with a 250 Hz sample, so rounding picks that sample or the next.
-        assert slot - 1e-5 <= stamp < slot + DT + 1e-5, (k, stamp - slot)
+        assert stamp >= burst[0] + k * period - 1e-5, (k, stamp - burst[0] - k * period)
+    assert len(sent) <= slots
+    assert len(sent) < len(burst)  # the limiter did drop
 
 
 @pytest.mark.parametrize(("frame", "rate_hz"), [("enu-to-ned", 30.0), ("none", 50.0)])
@@ -477,15 +625,18 @@ def test_autopilot_receives_the_homed_pose(
         with Collector(session, f"tracker/{TRACKER}/homed") as homed:
             status(session)  # replied after our subscriber's declaration (same link, in order)
 
-            def command(name: str, n: int = 10, pose: Any = None) -> dict[str, Any]:
-                pose = pose or feed.still((0.1, 0.1, 0.1), (0.0, 0.0, 0.0))
-                # A command may overtake raw samples still queued in the service (another
-                # Zenoh callback): let every sample be handled first.
+            def all_handled() -> None:
                 wait_until(
                     lambda: status(session)["samples"]["accepted"] == feed.seq,
                     WAIT_S,
                     what="every raw sample accepted",
                 )
+
+            def command(name: str, n: int = 10, pose: Any = None) -> dict[str, Any]:
+                pose = pose or feed.still((0.1, 0.1, 0.1), (0.0, 0.0, 0.0))
+                # A command may overtake raw samples still queued in the service (another
+                # Zenoh callback): let every sample be handled first.
+                all_handled()
                 return held_command(session, name, lambda: feed.send(n, pose))
 
             def home(counter_after: int) -> None:
@@ -495,7 +646,9 @@ def test_autopilot_receives_the_homed_pose(
                 feed.counter = counter_after
 
             def burst(n: int) -> None:
-                feed.stamp += 1.0  # a gap: the limiter's grid restarts at the next pose
+                # After a command's reply every sample is handled; a gap of 0.1 s then
+                # restarts the limiter's grid at the next pose and refills its tokens.
+                feed.pause(0.1)
                 bursts.append(feed.send(n, moving))
 
             feed.send(20, moving)  # raw frame: nothing goes out
@@ -512,18 +665,23 @@ def test_autopilot_receives_the_homed_pose(
             command("load", 0)
             feed.counter = 5
             burst(50)
-            feed.stamp += 1.0
+            all_handled()
+            feed.pause(0.1)  # the closing pose goes out: after a gap, and its token is back
             closing = usec_of(feed.send(1, moving)[0])
 
             messages: list[Any] = []
+            deadline = time.monotonic() + WAIT_S
             while not messages or messages[-1].usec != closing:
-                messages += receive_frames(autopilot)
+                assert time.monotonic() < deadline, "the closing pose did not go out"
+                messages += receive_poses(autopilot)
             homed.wait_for_match(
                 lambda r: usec_of(r.json()["stamp"]) == closing, WAIT_S, what="the closing pose"
             )
             doc = status(session)
         assert doc["mavlink_out"]["sent"] == len(messages)  # none lost, none unseen
         assert doc["mavlink_out"]["errors"] == 0
+        assert doc["mavlink_out"]["out_of_order"] == doc["mavlink_out"]["clock_resets"] == 0
+        assert doc["mavlink_out"]["heartbeats"] >= 1
         assert doc["mavlink_out"]["reset_counter"] == 5
         assert doc["mavlink_out"]["frame"] == frame
 

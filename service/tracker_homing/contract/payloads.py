@@ -394,7 +394,10 @@ class MavlinkOutStats(BaseModel):
     model_config = _CLOSED
 
     sent: int = Field(ge=0, description="VISION_POSITION_ESTIMATE messages sent")
-    dropped: int = Field(ge=0, description="poses skipped by the rate limit")
+    dropped: int = Field(ge=0, description="poses skipped by the rate limit (stamp or wall time)")
+    out_of_order: int = Field(ge=0, description="poses not newer than the last one sent")
+    clock_resets: int = Field(ge=0, description="times the sender's stamps restarted > 1 s back")
+    heartbeats: int = Field(ge=0, description="HEARTBEAT messages sent (1 Hz)")
     errors: int = Field(ge=0, description="send errors")
     reset_counter: int = Field(ge=0, description="the message's reset_counter (bumped on a jump)")
     max_rate_hz: float = Field(gt=0.0, description="[Hz]")

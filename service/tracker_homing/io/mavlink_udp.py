@@ -1,10 +1,11 @@
-"""UDP adapters for MAVLink: a receiver thread (``udpin:``) and a rate-limited sender (``udpout:``).
+"""UDP adapters for MAVLink: a receiver thread (``udpin:``) and a rate-limited sender (``udpout:``)
+that also sends the component's 1 Hz ``HEARTBEAT``.
 
 Plain ``socket`` UDP rather than ``pymavlink.mavutil``: mavutil keeps process-wide
 state (``os.environ`` ``MAVLINK_DIALECT``/``MAVLINK20``, a module-level dialect),
 has no clean way to stop a blocking reader from another thread, and would hide
-the per-datagram errors we count. All MAVLink bytes are still packed and parsed
-by pymavlink (:mod:`tracker_homing.mavlink_codec`).
+the per-datagram errors we count. All MAVLink messages are still packed and decoded
+by pymavlink (:mod:`tracker_homing.core.mavlink_codec`).
 
 - ``udpin:HOST:PORT`` binds HOST:PORT (``0.0.0.0`` for all interfaces, port 0 for
   any free port) and accepts datagrams from any sender, MAVLink 1 and 2 mixed.
@@ -38,6 +39,7 @@ from ..core.mavlink_codec import (
     OutFrame,
     Rejection,
     check_out_frame,
+    encode_heartbeat,
     encode_vision_position_estimate,
 )
 from ..core.rotations import Quat, Vec3
@@ -46,6 +48,14 @@ log = logging.getLogger(__name__)
 
 UNKNOWN_SENDER = "unknown_sender"
 DEFAULT_OUT_RATE_HZ = 30.0
+CLOCK_RESET_S = 1.0
+"""A stamp this much [s] older than the last one sent is a reset of the sender's clock."""
+WALL_BURST = 2
+"""Messages the wall-clock guard of :class:`MavlinkSender` lets out back to back."""
+HEARTBEAT_PERIOD_S = 1.0
+_UINT64_MAX = 2**64 - 1
+_GRID_EPS_S = 1e-6  # a pose within 1 µs (the resolution of usec) of its slot is on it
+_TOKEN_EPS = 1e-6  # rounding of the token bucket's sums
 _MAX_DATAGRAM = 65_535
 _RCVBUF_BYTES = 1 << 20  # ask for 1 MiB (the kernel caps it at net.core.rmem_max)
 _POLL_S = 0.1  # the receiver thread checks its stop flag this often (stop joins well within 1 s)
@@ -237,26 +247,46 @@ class MavlinkReceiver:
 
 
 class MavlinkSender:
-    """Sends homed poses to ``udpout:HOST:PORT`` as standard ``VISION_POSITION_ESTIMATE``.
+    """Sends homed poses to ``udpout:HOST:PORT`` as standard ``VISION_POSITION_ESTIMATE``,
+    and a 1 Hz ``HEARTBEAT`` while open.
 
-    ``offer`` is called for every pose; at most ``max_rate_hz`` messages per
-    second go out. Excess poses are dropped, never queued, so every message sent
-    is the newest pose at the moment it goes. The slots lie on a fixed grid of
-    period 1/max_rate_hz (so 250 Hz input gives 30 Hz, not 1/ceil(...)); after a
-    gap in the input the grid restarts at the next pose.
+    ``offer`` is called for every pose; what goes out follows these rules, in order:
 
-    The limiter runs on the poses' own clock: the ``stamp_s`` given to ``offer``
-    (the sensor's time), or ``clock()`` (monotonic seconds, injectable) for a
-    pose offered without a stamp; use one or the other. So the output is an
-    exact, reproducible decimation of the input: k messages sent span at least
-    (k - 1)/max_rate_hz of stamp time, whatever the scheduling. A stamp earlier
-    than the last one sent (the sender's clock was reset) restarts the grid. A
-    feed replayed faster than real time goes out faster than ``max_rate_hz``
-    of wall time, and a feed whose stamp never advances sends one message.
+    1. **Newest only.** A pose whose ``usec`` is not above the last one sent is
+       dropped (``out_of_order``): the autopilot never gets a message older than
+       one it already has, and ``usec`` strictly increases. One exception: the
+       sender's clock was reset. That is two poses in a row both more than
+       ``CLOCK_RESET_S`` (1 s) older than the last one sent, the second newer
+       than the first (a lone straggler is only out of order); at the second
+       the grid restarts (``clock_resets``) and the pose goes on to rule 2.
+       Nothing else changes (``reset_counter`` is about the estimate, not the
+       clock); ``usec`` goes backwards there and nowhere else.
+    2. **Rate on stamp time.** Slots lie on a fixed grid of period 1/max_rate_hz
+       of the poses' own clock; a pose before the next slot is dropped
+       (``dropped``). The grid only moves forward, and restarts at the next pose
+       after a gap of more than a period. So k messages sent span at least
+       (k - 1)/max_rate_hz of stamp time, whatever the order or scheduling, and
+       250 Hz in gives 30 Hz out (not 1/ceil(...)).
+    3. **Rate on wall time.** A token bucket on ``clock()`` (monotonic seconds,
+       injectable) refills at max_rate_hz and holds at most ``WALL_BURST`` (2)
+       messages: over any T seconds of wall time at most max_rate_hz·T + 2
+       messages go out. A feed replayed faster than real time (or a backlog
+       delivered at once) therefore goes out at max_rate_hz of wall time, the
+       stamp grid still choosing which poses; a real-time feed is not touched
+       by it unless its latency varies by more than about one period. A pose
+       refused here is counted in ``dropped`` and leaves the stamp grid as it was.
 
-    ``usec`` = round(stamp_s * 1e6). ``reset_counter`` (0..255, wraps) is sent
-    in every message; call ``bump_reset_counter`` when homing or zeroing changes.
-    Thread-safe.
+    Dropped poses are never queued: every message sent is the pose offered at
+    that moment. ``stamp_s`` is the sensor's time (seconds); a pose offered
+    without one uses ``clock()`` as its stamp time and sends ``usec`` 0 (use one
+    or the other). ``usec`` = round(stamp_s * 1e6). ``reset_counter`` (0..255,
+    wraps) is sent in every message; call ``bump_reset_counter`` when homing or
+    zeroing changes.
+
+    The ``HEARTBEAT`` (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID,
+    MAV_STATE_ACTIVE, the same sysid/compid and sequence numbers as the poses)
+    goes out from a background thread once per second from construction until
+    ``close``, whether poses flow or not. Thread-safe.
     """
 
     def __init__(
@@ -276,20 +306,31 @@ class MavlinkSender:
         if covariance is not None and len(covariance) != 21:
             raise ValueError(f"MAVLink covariance needs 21 entries, got {len(covariance)}")
         self.frame = check_out_frame(frame)
+        self._rate_hz = max_rate_hz
         self._period = 1.0 / max_rate_hz
         self._covariance = covariance
         self._sysid = sysid
         self._compid = compid
         self._clock = clock
         self._lock = threading.Lock()
-        self._next_due = -math.inf
-        self._last_sent = -math.inf
+        self._next_due = -math.inf  # the stamp grid's next slot [s]
+        self._last_t = -math.inf  # stamp time of the last message sent [s]
+        self._last_usec = -1  # usec of the last stamped message sent
+        self._reset_from: float | None = None  # a pose > CLOCK_RESET_S older than the last one
+        self._tokens = float(WALL_BURST)
+        self._tokens_at = clock()
         self._seq = 0
         self._reset_counter = 0
         self.sent = 0
         self.dropped = 0
+        self.out_of_order = 0
+        self.clock_resets = 0
+        self.heartbeats = 0
         self.errors = 0
         self._sock, self._addr = open_udpout(endpoint)
+        self._closing = threading.Event()
+        self._heartbeat = threading.Thread(target=self._beat, name="mavlink-heartbeat", daemon=True)
+        self._heartbeat.start()
 
     @property
     def reset_counter(self) -> int:
@@ -303,31 +344,49 @@ class MavlinkSender:
             return self._reset_counter
 
     def offer(self, position_m: Vec3, quat: Quat, stamp_s: float | None = None) -> bool:
-        """Send p_c [m], q_c,tr (w, x, y, z) if the rate allows; True when sent.
+        """Send p_c [m], q_c,tr (w, x, y, z) if the rules allow; True when sent.
 
-        ``stamp_s`` (seconds) is the limiter's clock and becomes ``usec``
-        (rounded to the microsecond); None, non-finite or negative sends 0
-        (unknown) and the limiter uses ``clock()``. A pose that cannot be encoded
-        or sent is counted in ``errors``, never raised.
+        ``stamp_s`` (seconds) becomes ``usec`` (rounded to the microsecond); None,
+        non-finite or negative sends 0 (unknown) and the pose's time is
+        ``clock()``. A pose that cannot be encoded or sent is counted in
+        ``errors``, never raised.
         """
         stamped = stamp_s is not None and math.isfinite(stamp_s) and stamp_s > 0.0
         with self._lock:
-            now = stamp_s if stamped and stamp_s is not None else self._clock()
-            if now < self._last_sent:  # the clock went backwards: restart the grid
-                self._next_due = -math.inf
-            if now < self._next_due:
+            wall = self._clock()
+            if stamped and stamp_s is not None:
+                usec = min(round(stamp_s * 1e6), _UINT64_MAX)
+                t = usec * 1e-6
+            else:
+                usec, t = 0, wall
+            reset = t < self._last_t - CLOCK_RESET_S
+            if reset and (self._reset_from is None or t <= self._reset_from):
+                self._reset_from = t  # a reset of the sender's clock, or a straggler?
+                self.out_of_order += 1
+                return False
+            self._reset_from = None
+            if not reset and stamped and usec <= self._last_usec:
+                self.out_of_order += 1
+                return False
+            next_due = -math.inf if reset else self._next_due  # a reset: a new grid
+            if t < next_due - _GRID_EPS_S or not self._take_token(wall):
+                if reset:
+                    self._reset_from = t  # confirmed: the next newer pose restarts the grid
                 self.dropped += 1
                 return False
-            self._next_due += self._period
-            if self._next_due <= now:
-                self._next_due = now + self._period
-            self._last_sent = now
-            usec = round(stamp_s * 1e6) if stamped and stamp_s is not None else 0
+            if reset:
+                self.clock_resets += 1
+            next_due += self._period
+            if next_due <= t:  # late by a period or more (a gap): the grid restarts here
+                next_due = t + self._period
+            self._next_due, self._last_t = next_due, t
+            if stamped:
+                self._last_usec = usec
             try:
                 frame = encode_vision_position_estimate(
                     position_m,
                     quat,
-                    min(usec, 2**64 - 1),
+                    usec,
                     self._reset_counter,
                     self._covariance,
                     self.frame,
@@ -344,21 +403,55 @@ class MavlinkSender:
             self.sent += 1
             return True
 
+    def _take_token(self, wall: float) -> bool:
+        """The wall-clock guard (rule 3): refill the bucket to ``wall``, take a token if any."""
+        elapsed = max(0.0, wall - self._tokens_at)
+        self._tokens = min(float(WALL_BURST), self._tokens + elapsed * self._rate_hz)
+        self._tokens_at = wall
+        if self._tokens < 1.0 - _TOKEN_EPS:
+            return False
+        self._tokens -= 1.0
+        return True
+
+    def _beat(self) -> None:
+        """The heartbeat thread: one HEARTBEAT now and every HEARTBEAT_PERIOD_S until close."""
+        due = time.monotonic()
+        while not self._closing.is_set():
+            with self._lock:
+                try:
+                    beat = encode_heartbeat(sysid=self._sysid, compid=self._compid, seq=self._seq)
+                    self._sock.sendto(beat, self._addr)
+                    self._seq = (self._seq + 1) & 0xFF
+                    self.heartbeats += 1
+                except OSError as exc:
+                    self.errors += 1
+                    log.debug("MAVLink heartbeat failed: %s", exc)
+            # Late (a stalled process): the next one goes at once, never a burst.
+            due = max(due + HEARTBEAT_PERIOD_S, time.monotonic())
+            self._closing.wait(due - time.monotonic())
+
     def stats(self) -> dict[str, int | float | str]:
-        """Counters for ``status``: sent, dropped (rate), errors, reset_counter, rate, frame."""
+        """Counters for ``status``: sent, dropped (rate), out_of_order, clock_resets,
+        heartbeats, errors, reset_counter, rate, frame."""
         with self._lock:
             return {
                 "sent": self.sent,
                 "dropped": self.dropped,
+                "out_of_order": self.out_of_order,
+                "clock_resets": self.clock_resets,
+                "heartbeats": self.heartbeats,
                 "errors": self.errors,
                 "reset_counter": self._reset_counter,
-                "max_rate_hz": 1.0 / self._period,
+                "max_rate_hz": self._rate_hz,
                 "frame": self.frame,
             }
 
     def close(self) -> None:
-        """Close the socket."""
-        self._sock.close()
+        """Stop the heartbeat (joined within 1 s) and close the socket. Idempotent."""
+        self._closing.set()
+        self._heartbeat.join(timeout=1.0)
+        with self._lock:
+            self._sock.close()
 
     def __enter__(self) -> MavlinkSender:
         return self
