@@ -2,11 +2,13 @@
 PYTHON ?= python3
 BENCH_ARGS ?=
 SOAK_ARGS ?=
+UV_VERSION ?= 0.13.8
+CACHE  ?= $(or $(TRACKER_HOMING_CACHE),$(HOME)/.cache/tracker-homing)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck pytest bench bench-core soak schemas clean
+.PHONY: demo test lint typecheck pytest bench bench-core soak schemas lock test-docker clean
 
 # The environment is rebuilt when it is missing or older than pyproject.toml.
 $(STAMP): pyproject.toml
@@ -21,8 +23,8 @@ demo: $(STAMP)
 test: lint typecheck pytest
 
 lint: $(STAMP)
-	$(BIN)/ruff check service tests bench
-	$(BIN)/ruff format --check service tests bench
+	$(BIN)/ruff check service tests bench deploy
+	$(BIN)/ruff format --check service tests bench deploy
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
@@ -41,6 +43,15 @@ soak: $(STAMP)
 
 schemas: $(STAMP)
 	$(BIN)/python -m tracker_homing.io.schema_files schemas service/tracker_homing/contract/schemas
+
+# Re-pin the image's dependencies (deploy/*.lock) after a change of pyproject.toml (needs PyPI).
+lock: $(STAMP)
+	$(BIN)/python -m pip install --quiet 'uv==$(UV_VERSION)'
+	UV_CACHE_DIR=$(CACHE)/uv $(BIN)/python deploy/lock.py
+
+# Build the image and run the compose stack on a Docker engine (skips when none is reachable).
+test-docker: $(STAMP)
+	$(BIN)/pytest -s tests/deploy/docker_stack.py
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache

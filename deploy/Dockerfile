@@ -1,45 +1,63 @@
-# syntax=docker/dockerfile:1
-# tracker-homing service image. Build from the repository root:
+# tracker-homing service image. Needs BuildKit (Docker Engine >= 23, or docker buildx), for the
+# RUN --mount below; no "# syntax=" line, so no frontend is fetched and offline builds work.
+# Build from the repository root:
 #   docker build -f deploy/Dockerfile -t tracker-homing:0.1.0 .
-# or let deploy/compose.yaml build it (docker compose -f deploy/compose.yaml up --build).
+# or let deploy/compose.yaml build it (docker compose -f deploy/compose.yaml build).
+#
+# Reproducible: every Python package comes from deploy/requirements.lock (runtime) and
+# deploy/build-requirements.lock (build backend), pinned with hashes (`make lock`). Pin the base
+# image too by giving its digest, e.g. from `docker buildx imagetools inspect python:3.11-slim`:
+#   docker build --build-arg PYTHON_DIGEST=sha256:<digest> -f deploy/Dockerfile ...
+# (compose passes PYTHON_DIGEST from the environment). Without it the tag alone is used.
 
 ARG PYTHON_IMAGE=python:3.11-slim
+ARG PYTHON_DIGEST=
 
-# ---- stage 1: build the wheel of this repository and of all its dependencies ----
-FROM ${PYTHON_IMAGE} AS build
-ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
+FROM ${PYTHON_IMAGE}${PYTHON_DIGEST:+@}${PYTHON_DIGEST} AS base
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PIP_ROOT_USER_ACTION=ignore \
+    PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
+
+# ---- build stage: the wheel of this repository, with the pinned build backend ----
+FROM base AS build
 WORKDIR /src
+COPY deploy/build-requirements.lock ./
+RUN pip install --require-hashes --only-binary :all: -r build-requirements.lock
 COPY pyproject.toml README.md ./
 COPY service ./service
-RUN pip wheel --wheel-dir /wheels .
+RUN pip wheel --no-deps --no-build-isolation --wheel-dir /wheels .
 
-# ---- stage 2: runtime ----
-FROM ${PYTHON_IMAGE}
-ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 \
-    PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
-# install from the wheels only: the image never builds or downloads anything at this point
-RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
-    pip install --no-index --find-links /wheels tracker-homing
-
-# non-root user; the calibration files live on a volume it owns
+# ---- runtime ----
+FROM base
+# non-root user; its home holds the calibration files (the compose volume is mounted there)
 RUN groupadd --system --gid 10001 tracker \
     && useradd --system --uid 10001 --gid tracker --home-dir /var/lib/tracker-homing \
        --shell /usr/sbin/nologin tracker \
-    && mkdir -p /var/lib/tracker-homing /etc/tracker-homing \
-    && chown tracker:tracker /var/lib/tracker-homing
+    && mkdir -p /var/lib/tracker-homing /run/tracker-homing /etc/tracker-homing \
+    && chown tracker:tracker /var/lib/tracker-homing /run/tracker-homing
+
+# The dependency layer depends on the lock alone: a source change reuses it from the cache.
+COPY deploy/requirements.lock /etc/tracker-homing/requirements.lock
+RUN pip install --require-hashes --only-binary :all: --no-deps \
+        -r /etc/tracker-homing/requirements.lock
+
 COPY deploy/zenoh/service.json5 /etc/tracker-homing/service.json5
-VOLUME ["/var/lib/tracker-homing"]
+# the project itself, from the build stage's wheel only: nothing is downloaded here, and
+# pip check proves the locked packages satisfy every requirement the wheel declares
+RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
+    pip install --no-index --no-deps /wheels/tracker_homing-*.whl && pip check
+
 WORKDIR /var/lib/tracker-homing
 USER tracker
 
 # MAVLink VISION_POSITION_ESTIMATE input (see --mavlink-in below)
 EXPOSE 14550/udp
 
-# Healthy = the service answers its own status queryable through the router.
-ENV HEALTHCHECK_TRACKER=vive1 HEALTHCHECK_CONNECT=tcp/router:7447
-HEALTHCHECK --interval=30s --timeout=10s --start-period=20s --retries=3 \
-    CMD tracker-homing status --tracker "$HEALTHCHECK_TRACKER" \
-        --connect "$HEALTHCHECK_CONNECT" --timeout 2 > /dev/null || exit 1
+# Healthy = the service process serves its trackers: `serve` rewrites this file every second
+# (TRACKER_HOMING_HEALTH_FILE is its --health-file) and the check reads it, no Zenoh session
+# needed. The router link is shown in the check's output, not judged (deploy/README.md).
+ENV TRACKER_HOMING_HEALTH_FILE=/run/tracker-homing/health.json
+HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["tracker-homing", "health", "--file", "/run/tracker-homing/health.json"]
 
 ENTRYPOINT ["tracker-homing"]
 CMD ["serve", "--zenoh-config", "/etc/tracker-homing/service.json5", \

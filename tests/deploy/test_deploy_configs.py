@@ -126,6 +126,21 @@ def test_secure_configs_shape() -> None:
         assert "EXAMPLE-ONLY" in usrpwd["password"], "example passwords must say so"
 
 
+PUBLISHED = re.compile(
+    r"^\$\{(?P<var>[A-Z_]+):-(?P<host>[^:}]+):(?P<port>\d+)\}:(?P<target>\d+)/(?P<proto>tcp|udp)$"
+)
+
+
+def _published(ports: list[str]) -> dict[str, tuple[str, str, str]]:
+    """``{variable: (default host address, default host port, target/proto)}`` of a port list."""
+    out = {}
+    for text in ports:
+        match = PUBLISHED.match(text)
+        assert match, f"{text!r}: publish as ${{VAR:-127.0.0.1:PORT}}:PORT/PROTO"
+        out[match["var"]] = (match["host"], match["port"], f"{match['target']}/{match['proto']}")
+    return out
+
+
 def test_compose_services_ports_volumes() -> None:
     compose = _compose("compose.yaml")
     services = compose["services"]
@@ -133,15 +148,24 @@ def test_compose_services_ports_volumes() -> None:
 
     routr = services["router"]
     assert routr["image"] == f"eclipse/zenoh:{ZENOH_VERSION}"
-    assert {"7447:7447/tcp", "8000:8000/tcp"} <= set(routr["ports"])
+    # published on the loopback interface by default; a variable opens or moves each one
+    assert _published(routr["ports"]) == {
+        "ZENOH_PUBLISH": ("127.0.0.1", "7447", "7447/tcp"),
+        "REST_PUBLISH": ("127.0.0.1", "8000", "8000/tcp"),
+    }
     assert routr["command"] == ["-c", "/etc/zenoh/router.json5"]
     assert "./zenoh/router.json5:/etc/zenoh/router.json5:ro" in routr["volumes"]
 
     service = services["service"]
-    assert service["build"] == {"context": "..", "dockerfile": "deploy/Dockerfile"}
+    assert service["build"] == {
+        "context": "..",
+        "dockerfile": "deploy/Dockerfile",
+        "args": {"PYTHON_DIGEST": "${PYTHON_DIGEST:-}"},
+    }
     assert "router" in service["depends_on"]
-    assert "14550:14550/udp" in service["ports"]
+    assert _published(service["ports"]) == {"MAVLINK_PUBLISH": ("127.0.0.1", "14550", "14550/udp")}
     assert "calibration:/var/lib/tracker-homing" in service["volumes"]
+    assert "healthcheck" not in service, "the image's health check is the one"
     command = service["command"]
     assert command[0] == "serve"
     assert command[command.index("--zenoh-config") + 1] == "/etc/tracker-homing/service.json5"
@@ -152,6 +176,8 @@ def test_compose_services_ports_volumes() -> None:
     sim = services["sim"]
     assert sim["profiles"] == ["sim"]
     assert sim["image"] == service["image"]
+    assert "build" not in sim and sim["pull_policy"] == "never", "one image, built by service"
+    assert "volumes" not in sim
     assert sim["command"][0] == "sim"
     assert "tcp/router:7447" in sim["command"]
 
@@ -177,10 +203,10 @@ def test_secure_overlay_points_at_secure_configs() -> None:
     assert any(
         v.startswith("./zenoh/secure/credentials.txt:") for v in overlay["router"]["volumes"]
     )
-    assert (
-        "./zenoh/secure/service.json5:/etc/tracker-homing/service.json5:ro"
-        in overlay["service"]["volumes"]
-    )
+    # the service gets its own credentials only; its health check needs none
+    assert overlay["service"] == {
+        "volumes": ["./zenoh/secure/service.json5:/etc/tracker-homing/service.json5:ro"]
+    }
 
 
 def _dockerfile() -> str:
@@ -189,22 +215,43 @@ def _dockerfile() -> str:
 
 
 def test_dockerfile_shape() -> None:
+    raw = (DEPLOY / "Dockerfile").read_text()
+    # a "# syntax=" parser directive makes every build fetch a frontend: offline builds fail
+    assert not re.search(r"^#\s*syntax\s*=", raw, re.MULTILINE | re.IGNORECASE)
     text = _dockerfile()
     instructions = [line.strip() for line in text.splitlines() if line.strip()]
     instructions = [line for line in instructions if not line.startswith("#")]
     froms = [line for line in instructions if line.startswith("FROM")]
-    assert len(froms) == 2, "multi-stage: build stage + runtime stage"
+    assert froms == [
+        "FROM ${PYTHON_IMAGE}${PYTHON_DIGEST:+@}${PYTHON_DIGEST} AS base",
+        "FROM base AS build",
+        "FROM base",
+    ]
     assert "ARG PYTHON_IMAGE=python:3.11-slim" in instructions
-    assert any("pip wheel" in line for line in instructions)
-    assert any("--no-index" in line and "tracker-homing" in line for line in instructions)
+    assert "ARG PYTHON_DIGEST=" in instructions
+    assert any("pip wheel --no-deps --no-build-isolation" in line for line in instructions)
+
+    # the runtime stage: the locked dependencies in a layer that depends on the lock alone,
+    # then the project from the wheel, offline
+    runtime = instructions[instructions.index("FROM base") :]
+    layers = [" ".join(line.split()) for line in runtime if line.startswith(("RUN", "COPY"))]
+    assert layers[1] == "COPY deploy/requirements.lock /etc/tracker-homing/requirements.lock"
+    assert layers[2] == (
+        "RUN pip install --require-hashes --only-binary :all: --no-deps "
+        "-r /etc/tracker-homing/requirements.lock"
+    )
+    assert layers[0].startswith("RUN groupadd"), "only the user comes before the dependencies"
+    assert "--no-index --no-deps /wheels/tracker_homing-*.whl && pip check" in layers[-1]
 
     users = [line.split()[1] for line in instructions if line.startswith("USER")]
     assert users and users[-1] not in {"root", "0"}
-    assert 'VOLUME ["/var/lib/tracker-homing"]' in instructions
+    assert not [line for line in instructions if line.startswith("VOLUME")], "no anonymous volumes"
 
     [health] = [line for line in instructions if line.startswith("HEALTHCHECK")]
-    assert "tracker-homing status" in health
-    assert "--timeout 2" in health
+    command = json.loads(health.split(" CMD ", 1)[1])
+    assert command == ["tracker-homing", "health", "--file", "/run/tracker-homing/health.json"]
+    assert "ENV TRACKER_HOMING_HEALTH_FILE=/run/tracker-homing/health.json" in instructions
+    assert "vive1" not in health
 
     [entrypoint] = [line for line in instructions if line.startswith("ENTRYPOINT")]
     assert json.loads(entrypoint.removeprefix("ENTRYPOINT")) == ["tracker-homing"]
@@ -214,10 +261,24 @@ def test_dockerfile_shape() -> None:
     # the compose file runs the same command as the image
     assert _compose("compose.yaml")["services"]["service"]["command"] == args
 
+    ignored = (DEPLOY / "Dockerfile.dockerignore").read_text().splitlines()
     for line in instructions:
         if line.startswith("COPY") and "--from" not in line:
             for source in line.split()[1:-1]:
                 assert (REPO / source).exists(), f"COPY source {source} missing"
+                assert any(
+                    source.rstrip("/") == rule[1:].rstrip("/")
+                    or source.startswith(rule[1:].rstrip("/") + "/")
+                    for rule in ignored
+                    if rule.startswith("!")
+                ), f"{source} is not let into the build context"
+
+
+def test_lock_targets_the_image_python() -> None:
+    # deploy/lock.py compiles the locks for the interpreter of the Dockerfile's base image
+    text = (DEPLOY / "lock.py").read_text()
+    assert 'TARGET_PYTHON = "3.11"' in text
+    assert "ARG PYTHON_IMAGE=python:3.11-slim" in _dockerfile()
 
 
 def test_open_router_and_client_configs_carry_data() -> None:

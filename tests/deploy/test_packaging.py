@@ -7,7 +7,8 @@ resolved recursively and linked from this test environment, so the test stays of
 fast); then the image's ENTRYPOINT + CMD run from that environment with the committed
 ``deploy/zenoh/service.json5`` (container paths mapped into a temporary root, the router
 endpoint given with ``--connect``) next to a router running the committed
-``deploy/zenoh/router.json5``, and the image's HEALTHCHECK command must succeed.
+``deploy/zenoh/router.json5``, and the image's HEALTHCHECK command must find the health file
+that the service writes (the image's ``ENV`` paths mapped into the temporary root too).
 """
 
 from __future__ import annotations
@@ -74,6 +75,19 @@ def stages() -> list[list[str]]:
     return out
 
 
+def stage_named(name: str) -> list[str]:
+    """The instructions of the stage ``FROM ... AS name``."""
+    [stage] = [s for s in stages() if s[0].split()[-2:] == ["AS", name]]
+    return stage
+
+
+def with_parents(stage: list[str]) -> list[str]:
+    """The instructions of ``stage`` preceded by those of the stages it is built FROM."""
+    parent = stage[0].split()[1]
+    named = {s[0].split()[-1]: s for s in stages() if " AS " in s[0]}
+    return [*with_parents(named[parent]), *stage] if parent in named else stage
+
+
 def exec_form(prefix: str) -> list[str]:
     """The JSON array of the runtime stage's ENTRYPOINT or CMD."""
     [line] = [line for line in stages()[-1] if line.startswith(prefix + " ")]
@@ -84,7 +98,7 @@ def exec_form(prefix: str) -> list[str]:
 def runtime_env() -> dict[str, str]:
     """The runtime stage's ENV settings (``ENV A=1 B=2``)."""
     env: dict[str, str] = {}
-    for line in stages()[-1]:
+    for line in with_parents(stages()[-1]):
         if line.startswith("ENV "):
             for item in shlex.split(line.removeprefix("ENV ")):
                 key, _, value = item.partition("=")
@@ -95,7 +109,7 @@ def runtime_env() -> dict[str, str]:
 def copy_build_context(dest: Path) -> None:
     """Reproduce the build stage's COPY instructions (relative to its WORKDIR) into ``dest``."""
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
-    copies = [line.split()[1:] for line in stages()[0] if line.startswith("COPY ")]
+    copies = [line.split()[1:] for line in stage_named("build") if line.startswith("COPY ")]
     assert copies, "the build stage copies the sources"
     for *sources, target in copies:
         for source in sources:
@@ -284,21 +298,36 @@ def _free_udp_port() -> int:
         return port
 
 
+def in_root(root: Path, path: str) -> Path:
+    """A container path under the temporary ``root``."""
+    return root / path.lstrip("/")
+
+
 def container_command(root: Path, router_endpoint: str) -> list[str]:
     """ENTRYPOINT + CMD with container paths under ``root`` and loopback endpoints."""
     for line in stages()[-1]:
         if line.startswith("COPY ") and "--from" not in line:
             source, target = line.split()[1:]
-            (root / target.lstrip("/")).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(REPO / source, root / target.lstrip("/"))
+            in_root(root, target).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / source, in_root(root, target))
     args = []
     for arg in [*exec_form("ENTRYPOINT"), *exec_form("CMD")]:
         if arg.startswith("/"):
-            arg = str(root / arg.lstrip("/"))
+            arg = str(in_root(root, arg))
         elif arg.startswith("udpin:0.0.0.0:"):
             arg = f"udpin:127.0.0.1:{_free_udp_port()}"
         args.append(arg)
     return [*args, "--connect", router_endpoint]
+
+
+def container_env(installed: Installed, root: Path) -> dict[str, str]:
+    """The image's environment with its paths (the health file) under ``root``."""
+    env = dict(installed.env)
+    for key, value in runtime_env().items():
+        if value.startswith("/"):
+            env[key] = str(in_root(root, value))
+            Path(env[key]).parent.mkdir(parents=True, exist_ok=True)
+    return env
 
 
 @pytest.fixture(scope="module")
@@ -310,36 +339,43 @@ def serving(installed: Installed) -> Iterator[tuple[LoggedProcess, str, Path]]:
         cmd = container_command(root, proc.endpoint)
         assert cmd[0] == "tracker-homing"  # found on PATH: the venv's console script
         cmd[0] = str(installed.venv / "bin" / "tracker-homing")
-        service = LoggedProcess(cmd, env=installed.env, cwd=volume)
+        service = LoggedProcess(cmd, env=container_env(installed, root), cwd=volume)
         try:
             service.wait_for_log(" under ", WAIT_S)
-            yield service, proc.endpoint, volume
+            yield service, proc.endpoint, root
         finally:
             assert service.stop(timeout_s=15) == 0, "\n".join(service.lines[-30:])
 
 
-def _healthcheck(installed: Installed, endpoint: str) -> subprocess.CompletedProcess[str]:
+def _healthcheck(installed: Installed, root: Path) -> subprocess.CompletedProcess[str]:
+    """The image's HEALTHCHECK command (exec form), its paths under ``root``."""
     [line] = [line for line in stages()[-1] if line.startswith("HEALTHCHECK ")]
-    shell = line.split(" CMD ", 1)[1]
-    env = {**installed.env, "HEALTHCHECK_CONNECT": endpoint}
+    command: list[str] = json.loads(line.split(" CMD ", 1)[1])
+    assert command[0] == "tracker-homing"
+    command[0] = str(installed.venv / "bin" / "tracker-homing")
+    command = [str(in_root(root, arg)) if arg.startswith("/") else arg for arg in command]
     return subprocess.run(
-        ["sh", "-c", shell], capture_output=True, text=True, timeout=60, env=env, check=False
+        command, capture_output=True, text=True, timeout=60, env=installed.env, check=False
     )
 
 
 def test_image_start_command_serves_from_the_venv(
     installed: Installed, serving: tuple[LoggedProcess, str, Path]
 ) -> None:
-    service, endpoint, volume = serving
-    # the image's HEALTHCHECK, as Docker runs it (retried while the routes settle)
+    service, endpoint, root = serving
+    volume = in_root(root, "/var/lib/tracker-homing")
+    # the image's HEALTHCHECK, as Docker runs it: the health file the service writes
     deadline = time.monotonic() + WAIT_S
-    while (health := _healthcheck(installed, endpoint)).returncode != 0:
+    while (health := _healthcheck(installed, root)).returncode != 0:
         assert time.monotonic() < deadline, f"health check failed: {health.stderr}"
+        time.sleep(0.2)
+    assert health.stdout.startswith("healthy: serving vive1 ")
+    assert "zenoh link up: 1 router(s)" in health.stdout
     status_cmd = [
         str(installed.venv / "bin" / "tracker-homing"),
         "status",
         "--tracker",
-        runtime_env()["HEALTHCHECK_TRACKER"],
+        "vive1",
         "--connect",
         endpoint,
         "--timeout",

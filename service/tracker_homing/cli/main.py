@@ -43,6 +43,7 @@ _SERVE_OPTIONS: list[tuple[str, dict[str, Any]]] = [
     ("--mavlink-out-frame", {"choices": ("enu-to-ned", "none"), "help": "default enu-to-ned"}),
     ("--mavlink-out-rate", {"type": float, "metavar": "HZ", "help": "default 30"}),
     ("--mavlink-out-tracker", {"metavar": "ID", "help": "default: the first --tracker"}),
+    ("--health-file", {"type": Path, "metavar": "FILE", "help": "rewritten every second"}),
 ]
 _SERVE_LISTS = [
     ("--tracker", "trackers", "ID", "tracker id (repeatable; default vive1)"),
@@ -92,6 +93,7 @@ def _add_client_options(parser: argparse.ArgumentParser, timeout: float) -> None
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     from ..sim.cli import add_sim_arguments
+    from .health import add_health_arguments
 
     parser = argparse.ArgumentParser(
         prog="tracker-homing",
@@ -110,6 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_client_options(watch, timeout=5.0)
     watch.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     add_sim_arguments(commands.add_parser("sim", help="run a simulated tracker"))
+    add_health_arguments(commands.add_parser("health", help="check the service's health file"))
     bridge = commands.add_parser("mavlink-bridge", help="MAVLink in, raw samples out on Zenoh")
     _add_client_options(bridge, timeout=5.0)
     bridge.add_argument("--mavlink-in", required=True, metavar="udpin:HOST:PORT")
@@ -147,6 +150,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from ..sim.cli import run_sim
 
         return run_sim(args)
+    if args.command == "health":
+        from .health import run_health
+
+        return run_health(args)
     from .client import run_bridge, run_client_command, run_watch
 
     if args.command == "watch":

@@ -27,6 +27,7 @@ import zenoh
 from ..contract.keys import COMMANDS, is_tracker_id, split_key
 from ..core.homing import CommandResult, error
 from ..core.samples import Sample
+from .health import HealthFile
 from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
 from .settings import ServiceSettings
 from .tracker_server import JSON, TrackerServer
@@ -140,6 +141,11 @@ class HomingService:
                 settings.mavlink_out_rate,
                 extra={"tracker": "-"},
             )
+        self._health = (
+            None
+            if settings.health_file is None
+            else HealthFile(settings.health_file, session, self.trackers)
+        )
         log.info(
             "serving %s under %s/",
             ", ".join(self.trackers),
@@ -327,6 +333,8 @@ class HomingService:
     def close(self) -> None:
         """Stops timers and MAVLink, answers held queries with ``shutting_down``."""
         self._stop.set()
+        if self._health is not None:
+            self._health.close()
         if self._mavlink_in is not None:
             self._mavlink_in.stop()
         for server in self.trackers.values():

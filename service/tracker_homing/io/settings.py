@@ -53,6 +53,7 @@ class ServiceSettings(BaseSettings):
     mavlink_out_frame: Literal["enu-to-ned", "none"] = "enu-to-ned"
     mavlink_out_rate: float = Field(30.0, gt=0.0)
     mavlink_out_tracker: str | None = None
+    health_file: Path | None = Field(None, description="rewritten every second while serving")
 
     @field_validator("trackers")
     @classmethod
