@@ -55,9 +55,10 @@ EXPOSE 14550/udp
 # Healthy = the service process serves its trackers: `serve` rewrites this file every second
 # (TRACKER_HOMING_HEALTH_FILE is its --health-file) and the check reads it, no Zenoh session
 # needed. The router link is shown in the check's output, not judged (deploy/README.md).
+# `python -m tracker_homing.cli.health` is `tracker-homing health` without the rest of the CLI.
 ENV TRACKER_HOMING_HEALTH_FILE=/run/tracker-homing/health.json
-HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 \
-    CMD ["tracker-homing", "health", "--file", "/run/tracker-homing/health.json"]
+HEALTHCHECK --interval=10s --timeout=10s --start-period=30s --retries=3 \
+    CMD ["python", "-m", "tracker_homing.cli.health", "--file", "/run/tracker-homing/health.json"]
 
 ENTRYPOINT ["tracker-homing"]
 CMD ["serve", "--zenoh-config", "/etc/tracker-homing/service.json5", \

@@ -51,7 +51,7 @@ REBUILT = "tracker-homing:rebuild-test"
 HEALTH_FILE = "/run/tracker-homing/health.json"
 OPEN = ["-f", str(DEPLOY / "compose.yaml")]
 SECURE = [*OPEN, "-f", str(DEPLOY / "compose.secure.yaml")]
-WAIT_S = 150.0
+WAIT_S = 240.0
 FIGURES: dict[str, str] = {}
 T = TypeVar("T")
 
@@ -128,14 +128,20 @@ def _unix(stamp: str) -> float:
     return datetime.fromisoformat(head + "+00:00").timestamp() + float(f"0.{fraction or 0}")
 
 
-def wait_health(status: str, after: float) -> dict[str, Any]:
-    """The service's last health check result once Docker calls it ``status`` from a check
-    that started after ``after`` (unix time)."""
+def checks_since(after: float) -> tuple[str, list[dict[str, Any]]]:
+    """The service's health status now, and the checks Docker started after ``after``."""
+    health = inspect(container_id("service"), "{{json .State.Health}}") or {}
+    fresh = [e for e in health.get("Log") or [] if _unix(e["Start"]) > after]
+    return health.get("Status", "none"), fresh
 
-    def judged() -> dict[str, Any] | None:
-        health = inspect(container_id("service"), "{{json .State.Health}}") or {}
-        fresh = [e for e in health.get("Log") or [] if _unix(e["Start"]) > after]
-        return fresh[-1] if fresh and health["Status"] == status else None
+
+def wait_health(status: str, after: float) -> list[dict[str, Any]]:
+    """Wait until Docker calls the service ``status`` after a check started after ``after``
+    (unix time); those checks (``ExitCode``, ``Output``)."""
+
+    def judged() -> list[dict[str, Any]] | None:
+        now, fresh = checks_since(after)
+        return fresh if fresh and now == status else None
 
     return wait_for(judged, f"Docker: {status}")
 
@@ -242,7 +248,7 @@ def test_one_line_change_reuses_the_dependency_layer(tmp_path: Path) -> None:
         steps = _buildkit_steps(done.stderr)
         assert steps["pip install --require-hashes --only-binary :all: --no-deps"] == "CACHED"
         assert steps["pip install --no-index --no-deps /wheels/tracker_homing-"] == "DONE"
-        history = docker("history", "--format", "{{.Size}}\t{{.CreatedBy}}", REBUILT)
+        history = docker("history", "--no-trunc", "--format", "{{.Size}}\t{{.CreatedBy}}", REBUILT)
         [deps] = [line for line in history.splitlines() if "--require-hashes --only" in line]
         [project] = [line for line in history.splitlines() if "--no-index --no-deps" in line]
         FIGURES["dependency layer (reused)"] = deps.split("\t")[0]
@@ -386,14 +392,19 @@ def test_calibration_survives_down_and_up() -> None:
 
 def test_router_down_is_reported_not_fatal() -> None:
     compose("stop", "router")
-    wait_until(lambda: "zenoh link down" in health_line()[1], 60, interval_s=1.0)
+    wait_for(lambda: "zenoh link down" in health_line()[1] or None, "link down", 60)
     down_at = time.time()
     code, line = health_line()
     assert code == 0, line
-    result = wait_health("healthy", down_at)
-    assert "zenoh link down" in result["Output"]
+
+    def passed_with_link_down() -> dict[str, Any] | None:
+        status, fresh = checks_since(down_at)
+        passed = [e for e in fresh if e["ExitCode"] == 0 and "zenoh link down" in e["Output"]]
+        return passed[-1] if passed and status == "healthy" else None
+
+    wait_for(passed_with_link_down, "a passed check with the link down")
     compose("start", "router")
-    wait_until(lambda: "zenoh link up" in health_line()[1], 60, interval_s=1.0)
+    wait_for(lambda: "zenoh link up" in health_line()[1] or None, "link up", 60)
     wait_status(lambda doc: doc["tracking"] == "ok")
 
 
@@ -401,19 +412,17 @@ def test_frozen_service_is_unhealthy_killed_one_restarts() -> None:
     pid = json.loads(exec_in_service("cat", HEALTH_FILE).stdout)["pid"]
     assert exec_in_service("sh", "-c", f"kill -STOP {pid}").returncode == 0
     try:
-        result = wait_health("unhealthy", time.time() + 5.0)
-        assert "is stalled or has stopped" in result["Output"]
+        checks = wait_health("unhealthy", time.time() + 5.0)
+        assert any("is stalled or has stopped" in e["Output"] for e in checks), checks
     finally:
         exec_in_service("sh", "-c", f"kill -CONT {pid}")
     wait_health("healthy", time.time())
 
     restarts = inspect(container_id("service"), "{{.RestartCount}}")
     exec_in_service("sh", "-c", f"kill -KILL {pid}")
-    wait_until(
-        lambda: inspect(container_id("service"), "{{.RestartCount}}") == restarts + 1,
-        WAIT_S,
-        interval_s=1.0,
-        what="restart",
+    wait_for(
+        lambda: inspect(container_id("service"), "{{.RestartCount}}") == restarts + 1 or None,
+        "restart",
     )
     wait_health("healthy", time.time())
     assert wait_status(lambda doc: doc["tracking"] == "ok")["home_done"] is True

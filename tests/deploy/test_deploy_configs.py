@@ -249,7 +249,13 @@ def test_dockerfile_shape() -> None:
 
     [health] = [line for line in instructions if line.startswith("HEALTHCHECK")]
     command = json.loads(health.split(" CMD ", 1)[1])
-    assert command == ["tracker-homing", "health", "--file", "/run/tracker-homing/health.json"]
+    assert command == [
+        "python",
+        "-m",
+        "tracker_homing.cli.health",
+        "--file",
+        "/run/tracker-homing/health.json",
+    ]
     assert "ENV TRACKER_HOMING_HEALTH_FILE=/run/tracker-homing/health.json" in instructions
     assert "vive1" not in health
 

@@ -351,9 +351,9 @@ def _healthcheck(installed: Installed, root: Path) -> subprocess.CompletedProces
     """The image's HEALTHCHECK command (exec form), its paths under ``root``."""
     [line] = [line for line in stages()[-1] if line.startswith("HEALTHCHECK ")]
     command: list[str] = json.loads(line.split(" CMD ", 1)[1])
-    assert command[0] == "tracker-homing"
-    command[0] = str(installed.venv / "bin" / "tracker-homing")
+    assert command[:3] == ["python", "-m", "tracker_homing.cli.health"]
     command = [str(in_root(root, arg)) if arg.startswith("/") else arg for arg in command]
+    command[0] = str(installed.python)
     return subprocess.run(
         command, capture_output=True, text=True, timeout=60, env=installed.env, check=False
     )
