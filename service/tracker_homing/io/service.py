@@ -36,9 +36,10 @@ from ..core.requests import command_name, parse_get, parse_put, query_parameters
 from ..core.samples import Sample
 from ..core.tracker import TrackerCore
 from .calibration_store import CalibrationError, calibration_path, check_writable
+from .health import HealthFile
 from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
 from .settings import ServiceSettings
-from .tracker_server import JSON, TrackerServer, reply
+from .tracker_server import JSON, TrackerServer, ZenohReply, reply
 from .zenoh_config import service_config
 
 log = logging.getLogger("tracker_homing")
@@ -92,6 +93,7 @@ class HomingService:
         self._queryables: list[zenoh.Queryable[None]] = []
         self._command_puts: zenoh.Subscriber[None] | None = None
         self._ticker: threading.Thread | None = None
+        self._health: HealthFile | None = None
         self.trackers: dict[str, TrackerServer] = {}
 
     # --- life ---------------------------------------------------------------------------
@@ -150,10 +152,14 @@ class HomingService:
                 settings.mavlink_out_rate,
                 extra={"tracker": "-"},
             )
+        if settings.health_file is not None:
+            self._health = HealthFile(settings.health_file, session, self.trackers)
 
     def close(self) -> None:
         """Stops timers and MAVLink, answers held queries with ``shutting_down``."""
         self._stop.set()
+        if self._health is not None:
+            self._health.close()
         if self._mavlink_in is not None:
             self._mavlink_in.stop()
         for server in self.trackers.values():
@@ -241,7 +247,7 @@ class HomingService:
         payload = query.payload
         body = None if payload is None else payload.to_bytes()[: self.settings.max_payload_bytes]
         request = parse_get(name, query_parameters(str(query.parameters)), body)
-        server.command(request, query)
+        server.command(request, ZenohReply(query))
 
     def _on_command_put(self, sample: zenoh.Sample) -> None:
         try:

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Protocol, cast
 
 import orjson
 import zenoh
@@ -25,6 +26,7 @@ import zenoh
 from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
 from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
+from ..core.homing import OutputPose
 from ..core.requests import PutKind, Request
 from ..core.samples import TOO_LARGE, Sample, parse_raw
 from ..core.tracker import Effects, LoadFailure, TrackerCore
@@ -32,6 +34,34 @@ from .calibration_store import CalibrationError, load_calibration, save_calibrat
 from .mavlink_udp import MavlinkSender
 
 JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class Replier(Protocol):
+    """Where a command's result goes: a held Zenoh query, a ROS 2 service call, ..."""
+
+    def send(self, tracker: str, result: CommandResult) -> None:
+        """Delivers ``result`` (called once, from the tracker's reply thread)."""
+
+
+class PoseListener(Protocol):
+    """Gets every output pose after it was published (e.g. the ROS 2 layer)."""
+
+    def on_pose(self, tracker: str, pose: OutputPose, homed: bool) -> None:
+        """One output pose of ``tracker``; called outside the tracker's lock, in order."""
+
+
+class ZenohReply:
+    """A held Zenoh query as a :class:`Replier`."""
+
+    __slots__ = ("query",)
+
+    def __init__(self, query: zenoh.Query) -> None:
+        self.query = query
+
+    def send(self, tracker: str, result: CommandResult) -> None:
+        reply(self.query, tracker, result)
+
+
 _LOG_EVERY_S = 60.0  # a failure on the sample path is logged once per this period
 _MAVLINK_FIELDS = ("mavlink_unrouted", "mavlink_out")  # in status only where MAVLink is used
 
@@ -47,6 +77,7 @@ class TrackerServer:
         max_payload_bytes: int,
         homed_congestion: zenoh.CongestionControl,
         mavlink_out: MavlinkSender | None = None,
+        pose_listener: PoseListener | None = None,
         on_calibration_changed: Callable[[TrackerCore], None] | None = None,
     ) -> None:
         self.core = core
@@ -59,13 +90,12 @@ class TrackerServer:
         )
         self._homed_congestion = homed_congestion
         self._mavlink_out = mavlink_out
+        self._pose_listener = pose_listener
         self._on_calibration_changed = on_calibration_changed
         self._lock = threading.Lock()
-        self._outbox: list[bytes] = []
+        self._outbox: list[tuple[bytes, OutputPose]] = []
         self._publishing = False
-        self._replies: queue.SimpleQueue[tuple[zenoh.Query, CommandResult] | None] = (
-            queue.SimpleQueue()
-        )
+        self._replies: queue.SimpleQueue[tuple[Replier, CommandResult] | None] = queue.SimpleQueue()
         self._reply_thread: threading.Thread | None = None
         self._failures = 0
         self._failure_logged_at = -_LOG_EVERY_S
@@ -136,7 +166,7 @@ class TrackerServer:
                 self.core.reject(parsed)
                 return
             pose, payload, effects = self.core.sample(parsed, now, wall)
-            self._outbox.append(payload)
+            self._outbox.append((payload, pose))
             turn = not self._publishing
             self._publishing = True
             if self._mavlink_out is not None and pose.home_done:  # UDP: never blocks long
@@ -155,16 +185,18 @@ class TrackerServer:
 
     def _drain_outbox(self) -> None:
         """Publishes queued poses in order until the outbox is empty (one thread at a time)."""
-        homed = self._homed
+        homed, listener, tracker = self._homed, self._pose_listener, self.tracker
         while True:
             with self._lock:
                 batch, self._outbox = self._outbox, []
                 if not batch:
                     self._publishing = False
                     return
-            if homed is not None:
-                for payload in batch:
+            for payload, pose in batch:
+                if homed is not None:
                     homed.put(payload)
+                if listener is not None:
+                    listener.on_pose(tracker, pose, pose.home_done)
 
     def _sample_path_failed(self) -> None:
         """Logs a failure of the sample path once per minute, with a count, never per sample."""
@@ -176,14 +208,14 @@ class TrackerServer:
 
     # --- commands and timers ------------------------------------------------------------
 
-    def command(self, request: Request | CommandFailure, query: zenoh.Query | None) -> None:
-        """Runs a command; its reply (to ``query``, if any) goes out when it is done."""
+    def command(self, request: Request | CommandFailure, replier: Replier | None) -> None:
+        """Runs a command; its result goes to ``replier`` (if any) when it is done."""
         now, wall = time.monotonic(), time.time()
         with self._lock:
             if isinstance(request, Request) and request.name == "load":
-                effects = self.core.load(self._read_file(), query, wall)
+                effects = self.core.load(self._read_file(), replier, wall)
             else:
-                effects = self.core.command(request, query, now, wall)
+                effects = self.core.command(request, replier, now, wall)
             self._apply(effects)
         self._publish_status_if_changed()
 
@@ -246,8 +278,8 @@ class TrackerServer:
             if self._on_calibration_changed is not None:
                 self._on_calibration_changed(self.core)
         for holder, result in effects.replies:
-            if isinstance(holder, zenoh.Query):
-                self._replies.put((holder, result))
+            if holder is not None:  # the core hands back what command() was given
+                self._replies.put((cast(Replier, holder), result))
 
     def _save(self, calibration: Calibration, effects: Effects) -> Effects:
         """Writes the proposal's file and resolves the proposal whatever happens."""
@@ -294,11 +326,11 @@ class TrackerServer:
 
     def _reply_loop(self) -> None:
         while (item := self._replies.get()) is not None:
-            query, result = item
+            replier, result = item
             try:
-                reply(query, self.tracker, result)
+                replier.send(self.tracker, result)
             except Exception:
-                self.log.exception("reply to %s failed", query.selector)
+                self.log.exception("reply of %s failed", result.command)
 
 
 def reply(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:
