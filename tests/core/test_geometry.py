@@ -1,4 +1,4 @@
-"""Property tests of tracker_homing.core.geometry (frame from three points, homed pose; SPEC 3).
+"""Property tests of tracker_homing.core.geometry (frame from three points, homed pose: §3).
 
 Expected values come from the known frame the points were built from and from
 scipy.spatial.transform, not from the code under test.
@@ -195,7 +195,7 @@ def spec_pose(
     p_b: FloatArray,
     q_b_tr: QuatTuple,
 ) -> tuple[FloatArray, FloatArray]:
-    """SPEC 3 with scipy: p = R_bcᵀ (p_b − P1) − p0, R = R_bcᵀ R_b,tr R0ᵀ."""
+    """contract §3 with scipy: p = R_bcᵀ (p_b − P1) − p0, R = R_bcᵀ R_b,tr R0ᵀ."""
     rot_cb = Rotation.from_matrix(r_bc).inv()
     p = np.asarray(rot_cb.apply(p_b - p1), dtype=np.float64) - p0
     r = rot_cb * scipy_rotation(q_b_tr) * Rotation.from_matrix(r0).inv()

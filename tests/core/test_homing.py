@@ -1,4 +1,4 @@
-"""State-machine tests of :class:`TrackerHoming` (SPEC 3 and 4): no network, no files.
+"""State-machine tests of :class:`TrackerHoming` (contract §3 and 4): no network, no files.
 
 The expected values come from a known hidden base frame built with scipy: a
 ``World`` holds R_bc and P1, turns known F_c poses into raw F_b samples, and the

@@ -1,4 +1,4 @@
-"""tracker_homing.core.mavlink_codec against pymavlink-built frames and scipy (SPEC 7).
+"""tracker_homing.core.mavlink_codec against pymavlink-built frames and scipy (contract §7).
 
 Input frames are packed here with pymavlink directly (never with the encoder
 under test) and output frames are parsed here with pymavlink directly; expected

@@ -1,4 +1,4 @@
-"""Property tests of tracker_homing.core.rotations against scipy.spatial.transform (SPEC 3).
+"""Property tests of tracker_homing.core.rotations against scipy.spatial.transform (contract §3).
 
 Quaternions are compared as matrices, or up to sign, since q and −q are the same rotation.
 """

@@ -1,4 +1,4 @@
-"""Raw-sample validation (SPEC 5): :func:`parse_raw` accepts good samples, names every reject.
+"""Raw-sample validation (contract §5): :func:`parse_raw` accepts good samples, names every reject.
 
 Rotations are checked against scipy.spatial.transform (the independent reference).
 """

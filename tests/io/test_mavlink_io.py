@@ -662,9 +662,9 @@ def test_any_input_order_keeps_every_rule(steps: list[tuple[float, float]], rate
     for i in backwards:  # only where the clock went back by more than CLOCK_RESET_S
         assert usecs[i] < usecs[i - 1] - CLOCK_RESET_S * 1e6
     runs = np.split(np.arange(len(sent)), backwards)
-    for run in runs:  # stamp time: k messages span at least (k - 1) periods
+    for run in runs:  # stamp time: one message per slot, so k messages span > (k - 2) periods
         for a, b in itertools.combinations(run, 2):
-            assert sent[b][0] - sent[a][0] >= (b - a) / rate - 2e-6
+            assert sent[b][0] - sent[a][0] > (b - a - 1) / rate - 2e-6
     for a, b in itertools.combinations(range(len(sent)), 2):  # wall time: the token bucket
         assert b - a + 1 <= rate * (sent[b][1] - sent[a][1]) + WALL_BURST + 1e-5
 

@@ -320,7 +320,7 @@ def test_sim_publishes_noisy_samples_of_the_commanded_pose(
     docs = [d for d in docs_of(items) if d["seq"] >= start]
     assert len(docs) >= 500
 
-    # Exactly the SPEC 5 shape and encoding.
+    # Exactly the contract §5 shape and encoding.
     for item, doc in zip(items[-5:], docs[-5:], strict=True):
         assert item.encoding == "application/json"
         assert set(doc) == {"position", "orientation", "stamp", "seq"}

@@ -1,4 +1,4 @@
-"""Fuzzing a running service with hypothesis: raw payloads and command queries (SPEC 5).
+"""Fuzzing a running service with hypothesis: raw payloads and command queries (contract §5).
 
 One service per module (homed on a rotated frame and zeroed, so every raw sample goes
 through the whole transform). Raw batches: every payload is counted (accepted or

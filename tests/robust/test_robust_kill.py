@@ -1,4 +1,4 @@
-"""SIGKILL of the real service during real calibration saves, 50 times (SPEC 6).
+"""SIGKILL of the real service during real calibration saves, 50 times (contract §6).
 
 One router, one raw stream and one ``zero`` put per sample for the whole test; the
 service (client mode, ``--avg-samples 1``) is restarted for each round on whatever file

@@ -526,7 +526,7 @@ def test_schemas_reject_what_the_contract_forbids(captured: Captured) -> None:
 
 
 def test_spec_examples_validate() -> None:
-    """The JSON examples of SPEC 5 are valid."""
+    """The JSON examples of contract §5 are valid."""
     raw = {
         "position": {"x": 0.1, "y": 0.2, "z": 0.3},
         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},

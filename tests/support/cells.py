@@ -90,7 +90,7 @@ class World:
         return Sample(vec(p_b), wxyz(self.r_bc * r_c), stamp, seq)
 
     def homed(self, sample: Sample) -> tuple[FloatArray, Rotation]:
-        """The F_c pose (p_c, R_c,tr) of a raw sample, by the SPEC 3 formula."""
+        """The F_c pose (p_c, R_c,tr) of a raw sample, by the contract §3 formula."""
         p_c = self.r_bc.inv().apply(np.asarray(sample.position) - self.origin)
         return p_c, self.r_bc.inv() * rotation_of(sample.orientation)
 

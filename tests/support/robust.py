@@ -48,7 +48,7 @@ UNIT_TOLERANCE = 1e-9
 def raw_payload(
     position: Sequence[float], orientation: Quat = IDENTITY, seq: int | None = None
 ) -> bytes:
-    """A valid raw sample (SPEC 5): position p_b [m], orientation q_b,tr (w, x, y, z)."""
+    """A valid raw sample (contract §5): position p_b [m], orientation q_b,tr (w, x, y, z)."""
     w, x, y, z = orientation
     doc: dict[str, Any] = {
         "position": {"x": position[0], "y": position[1], "z": position[2]},

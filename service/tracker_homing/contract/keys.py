@@ -1,4 +1,4 @@
-"""The Zenoh key space (SPEC 5) and tracker-id validation.
+"""The Zenoh key space (contract §5) and tracker-id validation.
 
 A tracker id becomes a key chunk and a file name, so only ``[A-Za-z0-9_-]{1,64}``
 is accepted: no ``/``, ``.``, ``*``, ``$`` or ``..`` can ever reach either.

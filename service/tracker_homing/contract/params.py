@@ -1,4 +1,4 @@
-"""Homing parameters (SPEC 2): the one declaration of their names, defaults, bounds and units.
+"""Homing parameters (contract §2): the one declaration of their names, defaults, bounds and units.
 
 Settings, environment variables, the TOML file, ``serve`` flags and their help are derived
 from these fields; every bound is a sane range for a real cell, so that no value can make

@@ -1,4 +1,4 @@
-"""Pydantic models of the JSON payloads on the wire (SPEC 5).
+"""Pydantic models of the JSON payloads on the wire (contract §5).
 
 They are the contract and the source of the JSON Schemas in ``schemas/`` (see
 :mod:`tracker_homing.schemas`). The hot path does not validate through them: raw

@@ -1,4 +1,4 @@
-"""Frame from three points and the homed-pose transform (SPEC 3).
+"""Frame from three points and the homed-pose transform (contract §3).
 
 ``p_b``: position in the base-station frame F_b [m]; ``R_bc``: rotation of the
 taught frame F_c into F_b; ``(p0, R0)``: zero offset taken in F_c (or F_b before

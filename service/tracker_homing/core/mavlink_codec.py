@@ -11,7 +11,7 @@ import; leave it unset.) Frames are cut out of each datagram here (start byte,
 length, signature flag) and decoded by pymavlink one by one, so that a broken
 frame does not take the good frames after it down with it (see :class:`MavlinkDecoder`).
 
-Conventions on input (SPEC 7), chosen per socket:
+Conventions on input (contract §7), chosen per socket:
 
 - ``rexygen``: ``x, y, z`` = p_b in **millimetres**; ``covariance[0..8]`` =
   R_b,tr **row by row** (r00, r01, r02, r10, …, r22); roll/pitch/yaw ignored.

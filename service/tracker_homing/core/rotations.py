@@ -1,6 +1,6 @@
 """Rotations: quaternions, matrices, ZYX Euler angles, averages and spreads.
 
-Conventions (SPEC 3): quaternions are Hamilton ``(w, x, y, z)``; matrices are
+Conventions (contract §3): quaternions are Hamilton ``(w, x, y, z)``; matrices are
 row-major 3x3 and rotate column vectors (``R_ab`` maps frame-b vectors into
 frame a); Euler angles are ``(gamma, beta, alpha)`` in degrees with
 ``R = Rz(gamma) @ Ry(beta) @ Rx(alpha)``.
@@ -47,7 +47,7 @@ def quat_conjugate(q: Quat) -> Quat:
 
 
 def quat_normalize(q: Quat) -> Quat:
-    """Unit quaternion with ``w >= 0`` (the sign SPEC 3 asks for on output)."""
+    """Unit quaternion with ``w >= 0`` (the sign contract §3 asks for on output)."""
     w, x, y, z = q
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if w < 0.0:

@@ -1,4 +1,4 @@
-"""Raw-sample validation (SPEC 5): bytes in, a :class:`Sample` or a reject reason out.
+"""Raw-sample validation (contract §5): bytes in, a :class:`Sample` or a reject reason out.
 
 No pydantic on this path: it runs once per sample. A sample carries either an
 ``orientation`` quaternion (norm within 1e-3 of 1, normalised here) or a

@@ -264,9 +264,11 @@ class MavlinkSender:
     2. **Rate on stamp time.** Slots lie on a fixed grid of period 1/max_rate_hz
        of the poses' own clock; a pose before the next slot is dropped
        (``dropped``). The grid only moves forward, and restarts at the next pose
-       after a gap of more than a period. So k messages sent span at least
-       (k - 1)/max_rate_hz of stamp time, whatever the order or scheduling, and
-       250 Hz in gives 30 Hz out (not 1/ceil(...)).
+       after a gap of more than a period. Each message takes its own slot, so k
+       messages sent span more than (k - 2)/max_rate_hz of stamp time (each slot
+       is one period wide: two messages can be closer than a period only across
+       a slot boundary), whatever the order or scheduling, and 250 Hz in gives
+       30 Hz out (not 1/ceil(...)).
     3. **Rate on wall time.** A token bucket on ``clock()`` (monotonic seconds,
        injectable) refills at max_rate_hz and holds at most ``WALL_BURST`` (2)
        messages: over any T seconds of wall time at most max_rate_hz·T + 2

@@ -76,7 +76,7 @@ class ServiceSettings(BaseSettings):
         return self
 
     def homing_params(self) -> HomingParams:
-        """The homing parameters (SPEC 2) of these settings."""
+        """The homing parameters (contract §2) of these settings."""
         return HomingParams(
             avg_samples=self.avg_samples,
             zero_after_home=self.zero_after_home,

@@ -3,7 +3,7 @@
 The simulator holds a random (seeded) transform of the cell frame F_c into the
 base-station frame F_b: ``R_bc`` and ``p_bc`` (the origin O_c = P1, in F_b [m]).
 It is told where the tracker is as a pose in F_c and publishes what a real
-tracker would report, raw samples in F_b (SPEC 5)::
+tracker would report, raw samples in F_b (contract §5)::
 
     p_b = p_bc + R_bc p_c + n_p            n_p ~ N(0, noise_mm^2) per axis [mm → m]
     R_b,tr = R_bc R_c,tr Exp([n_r]x)       n_r ~ N(0, noise_deg^2) per axis [deg → rad]
@@ -163,7 +163,7 @@ class SampleSink(Protocol):
 
 
 def sample_to_json(sample: SimSample, rotmat: bool = False) -> bytes:
-    """The SPEC 5 raw-sample JSON of a sample (``rotmat`` instead of ``orientation`` if asked)."""
+    """The raw-sample JSON (contract §5) of a sample (``rotmat`` instead of ``orientation``)."""
     px, py, pz = sample.position
     doc: dict[str, Any] = {"position": {"x": px, "y": py, "z": pz}}
     if rotmat:
