@@ -150,7 +150,9 @@ def test_figures_match_their_definitions(
     assert fig.origin_mm == pytest.approx(
         1000.0 * math.sqrt(np.trace(covs[0])), rel=1e-9, abs=1e-12
     )
-    assert np.allclose(fig.origin_c_mm, 1000.0 * np.sqrt(np.diag(cov_o_c)), rtol=1e-9, atol=1e-9)
+    assert np.allclose(
+        fig.origin_c_mm.as_tuple(), 1000.0 * np.sqrt(np.diag(cov_o_c)), rtol=1e-9, atol=1e-9
+    )
     # Axis k tilts by |δφ × e_k|: the RMS of that over the covariance of δφ.
     for k, axis_deg in enumerate((fig.x_axis_deg, fig.y_axis_deg, fig.z_axis_deg)):
         e_k = np.eye(3)[k][None, :]
@@ -257,7 +259,7 @@ def test_monte_carlo_homings_match_reported_sigma(geometry: Geometry) -> None:
     )
     for k in range(3):
         assert_within_20_percent(
-            reported.origin_c_mm[k], 1000.0 * float(rms(d_origin_c[:, k])), f"origin {k}"
+            reported.origin_c_mm.as_tuple()[k], 1000.0 * float(rms(d_origin_c[:, k])), f"origin {k}"
         )
     # Axes: RMS of the angle between each taught axis and the true one.
     angles = rms(axis_angles_deg(r_hat))

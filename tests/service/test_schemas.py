@@ -526,7 +526,7 @@ def test_schemas_reject_what_the_contract_forbids(captured: Captured) -> None:
 
 
 def test_spec_examples_validate() -> None:
-    """The JSON examples of contract §5 are valid."""
+    """The JSON examples of contract §5 are valid (the homed pose with §9's frame_valid)."""
     raw = {
         "position": {"x": 0.1, "y": 0.2, "z": 0.3},
         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
@@ -546,6 +546,7 @@ def test_spec_examples_validate() -> None:
         "zero_done": False,
         "teach_point_order": 3,
         "waiting_for_avg": False,
+        "frame_valid": True,
     }
     rotmat = {"position": raw["position"], "rotmat": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}
     assert not schema_errors("raw-sample", raw)

@@ -46,6 +46,8 @@ _SERVE_OPTIONS: list[tuple[str, dict[str, Any]]] = [
     ("--mavlink-out-frame", {"choices": ("enu-to-ned", "none"), "help": "default enu-to-ned"}),
     ("--mavlink-out-rate", {"type": float, "metavar": "HZ", "help": "default 30"}),
     ("--mavlink-out-tracker", {"metavar": "ID", "help": "default: the first --tracker"}),
+    ("--reference-tracker", {"metavar": "ID", "help": "a served tracker fixed to the cell"}),
+    ("--reference-mode", {"choices": ("watch", "compensate"), "help": "default watch"}),
     ("--health-file", {"type": Path, "metavar": "FILE", "help": "rewritten every second"}),
 ]
 _SERVE_LISTS = [

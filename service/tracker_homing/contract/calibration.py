@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .keys import TRACKER_ID_PATTERN
 from .params import HomingParams
-from .payloads import FrameQuality, Matrix3, Quaternion, Vector3
+from .payloads import FrameQuality, FrameUncertainty, Matrix3, Quaternion, Vector3
 
 CALIBRATION_FORMAT: Final = "tracker-homing/calibration"
 CALIBRATION_VERSION: Final = 2
@@ -36,6 +36,20 @@ class Window(BaseModel):
     spread_deg: float = Field(ge=0.0, description="largest angle to the mean [deg]")
     rms_mm: float = Field(ge=0.0, description="RMS distance to the mean [mm]")
     rms_deg: float = Field(ge=0.0, description="RMS angle to the mean [deg]")
+    mean_covariance_m2: Matrix3 | None = Field(
+        None, description="covariance of the mean position [m²]; null for a single sample"
+    )
+
+
+class ReferencePose(BaseModel):
+    """The reference tracker's averaged raw pose in F_b when the homing completed."""
+
+    model_config = _MODEL
+
+    tracker: str = Field(pattern=f"^{TRACKER_ID_PATTERN}$")
+    position: Vector3 = Field(description="mean position [m]")
+    orientation: Quaternion = Field(description="chordal L2 mean orientation")
+    samples: int = Field(ge=1)
 
 
 class Homing(BaseModel):
@@ -48,6 +62,12 @@ class Homing(BaseModel):
     p3: Window
     r_bc: Matrix3 = Field(description="R_bc, columns = F_c axes in F_b, row-major")
     quality: FrameQuality
+    uncertainty: FrameUncertainty | None = Field(
+        None, description="1σ of the frame; null when a window had a single sample"
+    )
+    reference: ReferencePose | None = Field(
+        None, description="the reference tracker's pose at homing; null without one"
+    )
 
 
 class ZeroOffset(BaseModel):

@@ -62,6 +62,7 @@ TeachPointOrder = Annotated[
 ErrorCode = Literal[
     "busy",
     "not_homed",
+    "frame_drift",
     "too_close",
     "collinear",
     "moved",
@@ -197,6 +198,10 @@ class HomedPose(BaseModel):
     zero_done: bool
     teach_point_order: TeachPointOrder
     waiting_for_avg: bool
+    frame_valid: bool = Field(
+        description="false while a reference tracker says F_b moved (watch) or is lost "
+        "(compensate); true without a reference tracker"
+    )
 
 
 # --- command replies ----------------------------------------------------------------------
@@ -210,6 +215,25 @@ class FrameQuality(BaseModel):
     p1_p2_m: float = Field(ge=0.0)
     p1_p3_m: float = Field(ge=0.0)
     angle_deg: float = Field(ge=0.0, le=180.0)
+
+
+class FrameUncertainty(BaseModel):
+    """1σ of a taught frame, propagated linearly from the windows' covariances (§3).
+
+    The noise of a later sample is not included: this is how well the frame itself is known.
+    """
+
+    model_config = _CLOSED
+
+    origin_mm: float = Field(ge=0.0, description="RMS radius of the origin's error [mm]")
+    origin_c_mm: Vector3 = Field(description="1σ of the origin along F_c's x, y, z [mm]")
+    x_axis_deg: float = Field(ge=0.0, description="RMS tilt of the X axis [deg]")
+    y_axis_deg: float = Field(ge=0.0, description="RMS tilt of the Y axis [deg]")
+    z_axis_deg: float = Field(ge=0.0, description="RMS tilt of the Z axis [deg]")
+    point_1m_mm: float = Field(
+        ge=0.0, description="RMS error of a homed point 1 m from P1, over all directions [mm]"
+    )
+    point_1m_worst_mm: float = Field(ge=0.0, description="the same in the worst direction [mm]")
 
 
 class _Ok(BaseModel):
@@ -259,6 +283,9 @@ class TeachHomedResult(_Ok, _TeachWindow, _Flags):
     command: Literal["teach"]
     point: Literal[3]
     quality: FrameQuality
+    uncertainty: FrameUncertainty | None = Field(
+        description="how well the frame is known; null when a window had a single sample"
+    )
 
 
 class ZeroResult(_Ok, _Window, _Flags):
@@ -491,6 +518,31 @@ class MavlinkOutStats(BaseModel):
     frame: Literal["enu-to-ned", "none"]
 
 
+class ReferenceCorrection(BaseModel):
+    """The rigid change of F_b applied to the homing in compensate mode."""
+
+    model_config = _CLOSED
+
+    translation_mm: Vector3 = Field(description="t_T, in F_b [mm]")
+    rotation_deg: float = Field(ge=0.0, description="the angle of R_T [deg]")
+
+
+class ReferenceStatus(BaseModel):
+    """The reference tracker's view of F_b (contract §9)."""
+
+    model_config = _CLOSED
+
+    tracker: TrackerId
+    mode: Literal["watch", "compensate"]
+    state: Literal["not_recorded", "ok", "drifted", "lost"] = Field(
+        description="not_recorded: the homing holds no reference pose; drifted: beyond "
+        "reference_drift_mm or reference_drift_deg; lost: no sample for loss_timeout_s"
+    )
+    drift_mm: float | None = Field(description="REF's mean position now vs at homing [mm]")
+    drift_deg: float | None = Field(description="REF's orientation now vs at homing [deg]")
+    correction: ReferenceCorrection | None = Field(description="in force (compensate mode)")
+
+
 class ServiceInfo(BaseModel):
     """Which service process serves the tracker (to name it when two would serve one id)."""
 
@@ -552,6 +604,11 @@ class Status(BaseModel):
     last_error: RecordedFailure | None
     last_result: RecordedResult | None
     verify: RecordedVerify | None = Field(description="the last verify that completed")
+    uncertainty: FrameUncertainty | None = Field(description="of the homing in force")
+    frame_valid: bool = Field(description="as in the homed poses")
+    reference: ReferenceStatus | None = Field(
+        description="only with a reference tracker (serve --reference-tracker)"
+    )
     parameters: HomingParams
     calibration_path: str
     service: ServiceInfo

@@ -3,7 +3,8 @@
 Positions are averaged arithmetically; orientations by the chordal L2 mean (blind to
 quaternion signs). The spread figures are distances [mm] and angles [deg] of each sample to
 the window's mean: the peak is what the ``moved`` rule checks (a 10 mm jump late in a window
-is caught as surely as one in the middle), the RMS is reported beside it.
+is caught as surely as one in the middle), the RMS is reported beside it. The covariance of
+the mean position is kept for the uncertainty of a homing (:mod:`.uncertainty`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from .rotations import (
     matrix_to_quat,
     quats_to_matrices,
 )
+from .uncertainty import mean_covariance
 
 
 @dataclass(frozen=True)
@@ -52,5 +54,6 @@ def average(positions: list[Vec3], quats: list[Quat]) -> WindowMean:
         spread_deg=float(angles_deg.max()),
         rms_mm=float(np.sqrt(np.mean(distances_mm**2))),
         rms_deg=float(np.sqrt(np.mean(angles_deg**2))),
+        mean_covariance_m2=mean_covariance(points).tolist() if len(points) > 1 else None,
     )
     return WindowMean(p_mean, r_mean, window, points)

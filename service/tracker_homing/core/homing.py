@@ -15,6 +15,7 @@ caller must resolve it first (in the same critical section).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from typing import Literal, TypedDict
@@ -22,6 +23,7 @@ from typing import Literal, TypedDict
 import numpy as np
 
 from ..contract.calibration import CalibrationState, Homing, Window, ZeroOffset
+from ..contract.calibration import ReferencePose as StoredReference
 from ..contract.params import MAX_WINDOW, HomingParams
 from ..contract.payloads import (
     CancelResult,
@@ -39,6 +41,7 @@ from ..contract.payloads import (
 )
 from .averaging import WindowMean, average
 from .geometry import FrameRejected, PoseTransform, check_distance, frame_from_points, frame_quality
+from .reference import BaseChange, ReferencePose, carry_point, compensated_homing
 from .rotations import (
     FloatArray,
     Mat3,
@@ -50,6 +53,7 @@ from .rotations import (
     quat_to_matrix,
 )
 from .samples import Sample
+from .uncertainty import frame_uncertainty
 from .validation import check_state
 
 AveragingCommand = Literal["teach", "zero", "verify"]
@@ -120,6 +124,7 @@ class OutputPose:
 
     __slots__ = (
         "frame",
+        "frame_valid",
         "home_done",
         "orientation",
         "position",
@@ -145,6 +150,7 @@ class OutputPose:
         zero_done: bool,
         teach_point_order: int,
         waiting_for_avg: bool,
+        frame_valid: bool,
     ) -> None:
         self.seq = seq
         self.stamp = stamp
@@ -157,6 +163,11 @@ class OutputPose:
         self.zero_done = zero_done
         self.teach_point_order = teach_point_order
         self.waiting_for_avg = waiting_for_avg
+        self.frame_valid = frame_valid
+
+
+ReferenceProvider = Callable[[], StoredReference | None]
+"""Gives the reference tracker's averaged raw pose when a homing completes (or None)."""
 
 
 class _Averaging:
@@ -185,10 +196,16 @@ class _Averaging:
         return self.command if self.point is None else f"{self.command} P{self.point}"
 
 
-def _transform_for(state: CalibrationState) -> PoseTransform:
+def _frame_of(homing: Homing, change: BaseChange | None) -> tuple[FloatArray, FloatArray]:
+    """``(R_bc, P1)`` of a homing, carried through a change of F_b when there is one."""
+    r_bc = np.array(homing.r_bc, dtype=np.float64)
+    p1 = np.array(homing.p1.position.as_tuple())
+    return (r_bc, p1) if change is None else compensated_homing(r_bc, p1, change)
+
+
+def _transform_for(state: CalibrationState, change: BaseChange | None) -> PoseTransform:
     homing, zero = state.homing, state.zero
-    r_bc = None if homing is None else np.array(homing.r_bc)
-    p1 = None if homing is None else np.array(homing.p1.position.as_tuple())
+    r_bc, p1 = (None, None) if homing is None else _frame_of(homing, change)
     p0 = None if zero is None else np.array(zero.position.as_tuple())
     r0 = None if zero is None else np.array(quat_to_matrix(zero.orientation.wxyz()))
     return PoseTransform(r_bc=r_bc, p1=p1, p0=p0, r0=r0)
@@ -201,9 +218,13 @@ def _quaternion(r: FloatArray) -> Quaternion:
 class TrackerHoming:
     """Homing, zeroing and verifying of one tracker (contract §1-4)."""
 
-    def __init__(self, params: HomingParams) -> None:
+    def __init__(self, params: HomingParams, reference: ReferenceProvider | None = None) -> None:
         self.params = params
+        self.frame_valid = True
+        """Copied into every output pose; the owner sets it from a reference tracker."""
+        self._reference = reference
         self._state = CalibrationState()
+        self._change: BaseChange | None = None
         self._transform = PoseTransform()
         self._sequence: list[Window] = []
         self._averaging: _Averaging | None = None
@@ -295,6 +316,7 @@ class TrackerHoming:
             state.zero is not None,  # zero_done
             self.teach_point_order,
             self._averaging is not None,  # waiting_for_avg
+            self.frame_valid,
         )
         return pose, finished
 
@@ -386,6 +408,22 @@ class TrackerHoming:
         self._sequence = []
         self._set_state(CalibrationState(homing=state.homing, zero=state.zero))
         return LoadResult(ok=True, command="load", message="calibration loaded", **self._flags())
+
+    @property
+    def stored_reference(self) -> ReferencePose | None:
+        """The reference tracker's pose recorded with the homing in force, if any."""
+        homing = self._state.homing
+        if homing is None or homing.reference is None:
+            return None
+        ref = homing.reference
+        rotation = np.array(quat_to_matrix(ref.orientation.wxyz()))
+        return ReferencePose(np.array(ref.position.as_tuple()), rotation)
+
+    def compensate(self, change: BaseChange | None) -> None:
+        """Carries the homing through a change of F_b measured by a reference tracker (None:
+        no correction); the outputs of the next sample on use it."""
+        self._change = change
+        self._transform = _transform_for(self._state, change)
 
     def accept(self, proposal: Proposal) -> TeachHomedResult | ZeroResult:
         """Applies a proposal once it has been saved."""
@@ -512,7 +550,21 @@ class TrackerHoming:
             p1, p2, mean.position, params.min_point_distance_m, params.min_axis_angle_deg
         )
         r_bc = frame_from_points(p1, p2, mean.position)
-        homing = Homing(p1=p1_w, p2=p2_w, p3=window, r_bc=r_bc.tolist(), quality=quality)
+        covariances = [w.mean_covariance_m2 for w in (p1_w, p2_w, window)]
+        uncertainty = (
+            frame_uncertainty(p1, p2, mean.position, *(np.array(c) for c in covariances))
+            if all(c is not None for c in covariances)
+            else None
+        )
+        homing = Homing(
+            p1=p1_w,
+            p2=p2_w,
+            p3=window,
+            r_bc=r_bc.tolist(),
+            quality=quality,
+            uncertainty=uncertainty,
+            reference=None if self._reference is None else self._reference(),
+        )
         zero = None
         if params.zero_after_home:
             r0 = r_bc.T @ np.array(quat_to_matrix(p1_w.orientation.wxyz()))
@@ -531,6 +583,7 @@ class TrackerHoming:
             position_b=window.position,
             orientation_b=window.orientation,
             quality=quality,
+            uncertainty=uncertainty,
             home_done=True,
             zero_done=zero is not None,
             teach_point_order=3,
@@ -543,8 +596,8 @@ class TrackerHoming:
         if homing is None:
             p0, r0 = mean.position, mean.rotation
         else:
-            r_bc = np.array(homing.r_bc)
-            p0 = r_bc.T @ (mean.position - np.array(homing.p1.position.as_tuple()))
+            r_bc, p1 = _frame_of(homing, self._change)
+            p0 = r_bc.T @ (mean.position - p1)
             r0 = r_bc.T @ mean.rotation
         window = mean.window
         zero = ZeroOffset(
@@ -570,12 +623,15 @@ class TrackerHoming:
     def _verified(self, target: VerifyTarget, mean: WindowMean) -> VerifyResult:
         homing = self._state.homing
         assert homing is not None  # verify starts only when homed and load/reset cancel it
-        r_bc = np.array(homing.r_bc)
-        p1 = np.array(homing.p1.position.as_tuple())
+        r_bc, p1 = _frame_of(homing, self._change)
         measured_c = r_bc.T @ (mean.position - p1)
-        if target.point is not None:
-            stored = (homing.p1, homing.p2, homing.p3)[target.point - 1]
-            expected_c = r_bc.T @ (np.array(stored.position.as_tuple()) - p1)
+        if target.point is not None:  # the stored point, carried through the correction
+            stored_b = np.array(
+                (homing.p1, homing.p2, homing.p3)[target.point - 1].position.as_tuple()
+            )
+            if self._change is not None:
+                stored_b = carry_point(stored_b, self._change)
+            expected_c = r_bc.T @ (stored_b - p1)
         else:
             assert target.expected_c is not None
             expected_c = np.array(target.expected_c)
@@ -609,8 +665,10 @@ class TrackerHoming:
         self._proposal = None
 
     def _set_state(self, state: CalibrationState) -> None:
+        if state.homing is not self._state.homing:
+            self._change = None  # a correction belongs to the homing it was measured for
         self._state = state
-        self._transform = _transform_for(state)
+        self._transform = _transform_for(state, self._change)
 
     def _flags(self) -> _Flags:
         return {

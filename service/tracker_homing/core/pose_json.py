@@ -29,5 +29,6 @@ def encode_pose(tracker: str, pose: OutputPose) -> bytes:
             "zero_done": pose.zero_done,
             "teach_point_order": pose.teach_point_order,
             "waiting_for_avg": pose.waiting_for_avg,
+            "frame_valid": pose.frame_valid,
         }
     )

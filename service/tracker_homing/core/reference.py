@@ -9,7 +9,8 @@ averaged pose of the same, unmoved REF differs only because F_b moved: the rigid
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -125,3 +126,76 @@ class RollingPose:
         # The chordal mean of one matrix (the sum) is its projection onto SO(3).
         rotation = chordal_mean(np.array(self._sums[3:]).reshape(1, 3, 3))
         return ReferencePose(position=position, rotation=rotation)
+
+
+ReferenceMode = Literal["watch", "compensate"]
+ReferenceState = Literal["not_recorded", "ok", "drifted", "lost"]
+
+
+@dataclass(frozen=True)
+class ReferenceReading:
+    """REF as the adapter sees it now: its rolling mean over ``samples`` samples (None until
+    it has a full window) and whether it is lost (no sample for loss_timeout_s)."""
+
+    mean: ReferencePose | None
+    samples: int
+    lost: bool
+
+
+@dataclass(frozen=True)
+class ReferenceVerdict:
+    """What REF says about F_b: the state, the drift, the change to apply, frame validity."""
+
+    state: ReferenceState
+    drift_mm: float | None
+    drift_deg: float | None
+    change: BaseChange | None
+    """The correction in force (compensate mode), None otherwise."""
+    frame_valid: bool
+
+
+class ReferenceWatch:
+    """Turns REF's readings into a verdict (contract §9), one reading at a time.
+
+    ``watch``: beyond either limit the frame is not valid until REF is back within them (or
+    the tracker is homed again); a lost REF keeps the last validity, there is no evidence.
+    ``compensate``: the measured change T = T_now · T_stored⁻¹ is applied whatever its size;
+    the frame stays valid while REF is tracked and turns invalid when it is lost (the last
+    correction stays in force).
+    """
+
+    def __init__(self, mode: ReferenceMode, limit_mm: float, limit_deg: float) -> None:
+        self.mode: ReferenceMode = mode
+        self.limit_mm = limit_mm
+        self.limit_deg = limit_deg
+        self._verdict = ReferenceVerdict("not_recorded", None, None, None, True)
+
+    @property
+    def verdict(self) -> ReferenceVerdict:
+        """The last verdict."""
+        return self._verdict
+
+    def reset(self) -> ReferenceVerdict:
+        """No reference pose in force (no homing, or one taught without REF)."""
+        self._verdict = ReferenceVerdict("not_recorded", None, None, None, True)
+        return self._verdict
+
+    def judge(self, stored: ReferencePose | None, reading: ReferenceReading) -> ReferenceVerdict:
+        """The verdict for REF's pose at homing ``stored`` and its reading now."""
+        last = self._verdict
+        if stored is None:
+            return self.reset()
+        if reading.lost or reading.mean is None:
+            valid = last.frame_valid if self.mode == "watch" else False
+            verdict = ReferenceVerdict("lost", last.drift_mm, last.drift_deg, last.change, valid)
+        else:
+            drift_mm, drift_deg = drift(stored, reading.mean)
+            drifted = drift_mm > self.limit_mm or drift_deg > self.limit_deg
+            state: ReferenceState = "drifted" if drifted else "ok"
+            if self.mode == "compensate":
+                change = base_change(stored, reading.mean)
+                verdict = ReferenceVerdict(state, drift_mm, drift_deg, change, True)
+            else:
+                verdict = ReferenceVerdict(state, drift_mm, drift_deg, None, not drifted)
+        self._verdict = verdict
+        return verdict

@@ -11,30 +11,39 @@ moves bytes: it owns the Zenoh entities, the file store and the lock.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import TypeAdapter
 
 from ..contract.calibration import Calibration
+from ..contract.calibration import ReferencePose as StoredReference
 from ..contract.params import HomingParams
 from ..contract.payloads import (
     CommandFailure,
     CommandResult,
     PendingCommand,
     PutCounters,
+    Quaternion,
     RecordedFailure,
     RecordedResult,
     RecordedVerify,
+    ReferenceCorrection,
+    ReferenceStatus,
     SampleCounters,
     ServiceInfo,
     Status,
+    Vector3,
     VerifyResult,
 )
 from .homing import OutputPose, Proposal, ProposalPending, TrackerHoming, failure
 from .pose_json import encode_pose
+from .reference import ReferenceMode, ReferenceReading, ReferenceVerdict, ReferenceWatch
 from .requests import PutKind, Request
+from .rotations import angles_to_deg, matrix_to_quat
 from .samples import Sample
 from .tracking import TrackingMonitor
 
@@ -56,6 +65,16 @@ class Effects:
 
 
 @dataclass(frozen=True)
+class ReferenceConfig:
+    """A reference tracker fixed to the cell (contract §9): its id, the mode, and where its
+    readings come from (the adapter's rolling mean of its raw samples)."""
+
+    tracker: str
+    mode: ReferenceMode
+    read: Callable[[], ReferenceReading]
+
+
+@dataclass(frozen=True)
 class LoadFailure:
     """A calibration file that could not be loaded: ``no_file`` or ``invalid_file``."""
 
@@ -64,6 +83,7 @@ class LoadFailure:
 
 
 _RECORDED: TypeAdapter[Any] = TypeAdapter(RecordedResult)
+_IDENTITY = np.eye(3)
 
 
 def _utc(wall: float) -> datetime:
@@ -83,6 +103,7 @@ class TrackerCore:
         calibration_path: str,
         service: ServiceInfo,
         version: str,
+        reference: ReferenceConfig | None = None,
     ) -> None:
         self.prefix = prefix
         self.tracker = tracker
@@ -90,7 +111,15 @@ class TrackerCore:
         self.calibration_path = calibration_path
         self.service = service
         self.version = version
-        self.homing = TrackerHoming(params)
+        self.reference = reference
+        self._watch = (
+            None
+            if reference is None
+            else ReferenceWatch(
+                reference.mode, params.reference_drift_mm, params.reference_drift_deg
+            )
+        )
+        self.homing = TrackerHoming(params, None if reference is None else self._reference_now)
         self.tracking = TrackingMonitor(loss_timeout_s)
         self._rejected: Counter[str] = Counter()
         self._puts: Counter[PutKind] = Counter()
@@ -268,6 +297,8 @@ class TrackerCore:
         if silent is not None:
             effects = effects or Effects()
             effects.logs.append(("warning", f"tracking lost: no sample for {silent:.3f} s"))
+        if self.reference is not None:
+            effects = self._judge_reference(wall, effects)
         return effects
 
     def close(self, wall: float) -> Effects:
@@ -279,6 +310,72 @@ class TrackerCore:
             if ended is not None:
                 self._finish(ended, self._take_holder(), wall, effects)
         return effects
+
+    # --- the reference tracker --------------------------------------------------------
+
+    def _reference_now(self) -> StoredReference | None:
+        """REF's averaged raw pose for a homing that completes now (None: REF not usable)."""
+        assert self.reference is not None
+        reading = self.reference.read()
+        if reading.lost or reading.mean is None:
+            return None
+        return StoredReference(
+            tracker=self.reference.tracker,
+            position=Vector3.of(reading.mean.position),
+            orientation=Quaternion.of_wxyz(matrix_to_quat(reading.mean.rotation)),
+            samples=reading.samples,
+        )
+
+    def _judge_reference(self, wall: float, effects: Effects | None) -> Effects | None:
+        """Reads REF, applies the correction (compensate) and the frame validity."""
+        assert self.reference is not None and self._watch is not None
+        before = self._watch.verdict
+        verdict = self._watch.judge(self.homing.stored_reference, self.reference.read())
+        if verdict.change is not before.change:
+            self.homing.compensate(verdict.change)
+        self.homing.frame_valid = verdict.frame_valid
+        if verdict.state == before.state and verdict.frame_valid == before.frame_valid:
+            return effects
+        effects = effects or Effects()
+        effects.logs.append(("info", f"reference {self.reference.tracker}: {verdict.state}"))
+        if verdict.state == "drifted" and self._watch.mode == "watch":
+            self._finish(
+                failure(
+                    "reference",
+                    "frame_drift",
+                    f"the reference tracker {self.reference.tracker} moved "
+                    f"{verdict.drift_mm:.1f} mm / {verdict.drift_deg:.2f} deg since the homing "
+                    f"(limits {self.params.reference_drift_mm:g} mm / "
+                    f"{self.params.reference_drift_deg:g} deg): the base stations moved; homed "
+                    "poses are not valid until it is back or the tracker is homed again",
+                ),
+                None,
+                wall,
+                effects,
+            )
+        return effects
+
+    def _reference_status(self) -> ReferenceStatus | None:
+        if self.reference is None or self._watch is None:
+            return None
+        verdict: ReferenceVerdict = self._watch.verdict
+        change = verdict.change
+        correction = (
+            None
+            if change is None
+            else ReferenceCorrection(
+                translation_mm=Vector3.of(change.translation * 1000.0),
+                rotation_deg=float(angles_to_deg(change.rotation[None], _IDENTITY)[0]),
+            )
+        )
+        return ReferenceStatus(
+            tracker=self.reference.tracker,
+            mode=self._watch.mode,
+            state=verdict.state,
+            drift_mm=verdict.drift_mm,
+            drift_deg=verdict.drift_deg,
+            correction=correction,
+        )
 
     # --- documents -------------------------------------------------------------------
 
@@ -321,6 +418,9 @@ class TrackerCore:
             last_error=self._last_error,
             last_result=self._last_result,
             verify=self._last_verify,
+            uncertainty=None if homing.state.homing is None else homing.state.homing.uncertainty,
+            frame_valid=homing.frame_valid,
+            reference=self._reference_status(),
             parameters=self.params,
             calibration_path=self.calibration_path,
             service=self.service,
@@ -338,6 +438,8 @@ class TrackerCore:
             homing.teach_point_order,
             None if pending is None else (pending.command, pending.point),
             self.tracking.state,
+            self.homing.frame_valid,
+            None if self._watch is None else self._watch.verdict.state,
             id(self._last_error),
             id(self._last_result),
             id(self._last_verify),

@@ -11,37 +11,18 @@ in F_c [m] and ``δφ`` the small rotation in F_c [rad] with
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
+from ..contract.payloads import FrameUncertainty, Vector3
 from .geometry import frame_from_points
-from .rotations import FloatArray, Vec3
+from .rotations import FloatArray
 
 #: Distance [m] from P1 of the homed point whose uncertainty is reported.
 POINT_DISTANCE_M = 1.0
 
 # Bisection steps of the worst-direction search; each halves a bracket of width |h|.
 _BISECTION_STEPS = 200
-
-
-@dataclass(frozen=True)
-class FrameUncertainty:
-    """1σ figures of a taught frame (tracker noise of later samples not included).
-
-    ``origin_mm``: RMS radius sqrt(trace Σ_P1) of the origin error; ``origin_c_mm``: its 1σ
-    along F_c's x, y, z. ``x_axis_deg`` etc.: RMS angle by which that axis of F_c tilts.
-    ``point_1m_mm``: RMS position error of a homed point 1 m from P1, averaged over all
-    directions in F_c; ``point_1m_worst_mm``: the same in the worst direction.
-    """
-
-    origin_mm: float
-    origin_c_mm: Vec3
-    x_axis_deg: float
-    y_axis_deg: float
-    z_axis_deg: float
-    point_1m_mm: float
-    point_1m_worst_mm: float
 
 
 def mean_covariance(window: FloatArray) -> FloatArray:
@@ -141,11 +122,7 @@ def uncertainty_figures(covariance: FloatArray) -> FrameUncertainty:
 
     return FrameUncertainty(
         origin_mm=math.sqrt(max(trace_o, 0.0)) * 1000.0,
-        origin_c_mm=(
-            float(sigma_o[0]) * 1000.0,
-            float(sigma_o[1]) * 1000.0,
-            float(sigma_o[2]) * 1000.0,
-        ),
+        origin_c_mm=Vector3.of(sigma_o * 1000.0),
         x_axis_deg=axis_deg(0),
         y_axis_deg=axis_deg(1),
         z_axis_deg=axis_deg(2),

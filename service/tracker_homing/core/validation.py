@@ -21,12 +21,14 @@ from ..contract.payloads import Quaternion, Vector3
 from .geometry import FrameRejected, frame_from_points, frame_quality
 from .rotations import FloatArray, rotation_error
 from .samples import MAX_ABS_POSITION_M
+from .uncertainty import frame_uncertainty
 
 STORED_TOLERANCE = 1e-6
 """How far a stored rotation may be from one (|q| − 1, RᵀR − I) and a stored derived figure
 (R_bc, the quality figures) from its recomputed value. A saved state meets it to ~1e-15."""
 
 MAX_ABS_ZERO_OFFSET_M = 2.0 * math.sqrt(3.0) * MAX_ABS_POSITION_M
+_MAX_COV_M2 = 3.0 * MAX_ABS_POSITION_M**2  # a sample variance of positions within the bounds
 """Largest |coordinate| of a zero offset on the homed pose: the distance of two points
 within the input bounds (a raw zero offset is a raw position, within MAX_ABS_POSITION_M)."""
 
@@ -65,6 +67,13 @@ def _homing_problems(homing: Homing, params: HomingParams) -> Iterator[str]:
         yield "homing.r_bc is not a rotation matrix (not orthonormal)"
     elif not np.allclose(frame_from_points(p1, p2, p3), r_bc, rtol=0.0, atol=STORED_TOLERANCE):
         yield "homing.r_bc does not match the frame recomputed from p1, p2 and p3"
+    yield from _uncertainty_problems(homing, p1, p2, p3)
+    if homing.reference is not None:
+        ref = homing.reference
+        yield from _position_problems("homing.reference.position", ref.position, MAX_ABS_POSITION_M)
+        yield from _unit_problems("homing.reference.orientation", ref.orientation)
+        if not 1 <= ref.samples <= MAX_WINDOW:
+            yield f"homing.reference.samples is {ref.samples}, not 1 … {MAX_WINDOW}"
     stored = homing.quality
     for field, value in (
         ("p1_p2_m", quality.p1_p2_m),
@@ -73,6 +82,39 @@ def _homing_problems(homing: Homing, params: HomingParams) -> Iterator[str]:
     ):
         if not math.isclose(getattr(stored, field), value, rel_tol=0.0, abs_tol=STORED_TOLERANCE):
             yield f"homing.quality.{field} is not what p1, p2 and p3 give ({value:.9g})"
+
+
+def _uncertainty_problems(
+    homing: Homing, p1: FloatArray, p2: FloatArray, p3: FloatArray
+) -> Iterator[str]:
+    """Each window's covariance is a covariance; the uncertainty is what they give."""
+    covariances = []
+    for name, window in (("p1", homing.p1), ("p2", homing.p2), ("p3", homing.p3)):
+        if window.mean_covariance_m2 is None:
+            continue
+        c = np.array(window.mean_covariance_m2, dtype=np.float64)
+        if c.shape != (3, 3) or not np.all(np.isfinite(c)) or np.max(np.abs(c)) > _MAX_COV_M2:
+            yield f"homing.{name}.mean_covariance_m2 is not a finite 3x3 matrix of sane size"
+            return
+        if not np.allclose(c, c.T, rtol=0.0, atol=1e-18) or np.linalg.eigvalsh(c).min() < -1e-18:
+            yield f"homing.{name}.mean_covariance_m2 is not symmetric positive semi-definite"
+            return
+        covariances.append(c)
+    if len(covariances) < 3:
+        if homing.uncertainty is not None:
+            yield "homing.uncertainty is given without the covariances of all three windows"
+        return
+    expected = frame_uncertainty(p1, p2, p3, *covariances).model_dump()
+    stored = None if homing.uncertainty is None else homing.uncertainty.model_dump()
+    if stored is None or not _close(stored, expected):
+        yield "homing.uncertainty is not what the windows' covariances give"
+
+
+def _close(a: object, b: object) -> bool:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    assert isinstance(a, float) and isinstance(b, float)
+    return math.isclose(a, b, rel_tol=1e-9, abs_tol=STORED_TOLERANCE)
 
 
 def _zero_problems(zero: ZeroOffset, homing: Homing | None, params: HomingParams) -> Iterator[str]:

@@ -34,10 +34,11 @@ from ..contract.payloads import ServiceInfo
 from ..core.homing import failure
 from ..core.requests import command_name, parse_get, parse_put, query_parameters
 from ..core.samples import Sample
-from ..core.tracker import TrackerCore
+from ..core.tracker import ReferenceConfig, TrackerCore
 from .calibration_store import CalibrationError, calibration_path, check_writable
 from .health import HealthFile
 from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
+from .reference_feed import ReferenceFeed
 from .settings import ServiceSettings
 from .tracker_server import JSON, TrackerServer, ZenohReply, reply
 from .zenoh_config import service_config
@@ -113,6 +114,8 @@ class HomingService:
             else zenoh.CongestionControl.DROP
         )
         params = settings.homing_params()
+        ref = settings.reference_tracker
+        feed = None if ref is None else ReferenceFeed(params.avg_samples, settings.loss_timeout_s)
         for tracker in settings.trackers:
             path = calibration_path(settings.calibration_path, tracker, self.prefix)
             core = TrackerCore(
@@ -123,6 +126,9 @@ class HomingService:
                 calibration_path=str(path),
                 service=self.info,
                 version=__version__,
+                reference=None
+                if feed is None or ref is None or tracker == ref
+                else ReferenceConfig(ref, settings.reference_mode, feed.read),
             )
             server = TrackerServer(
                 core,
@@ -130,6 +136,7 @@ class HomingService:
                 max_payload_bytes=settings.max_payload_bytes,
                 homed_congestion=congestion,
                 mavlink_out=self._mavlink_out if tracker == self._out_tracker else None,
+                reference_feed=feed if tracker == ref else None,
             )
             self.trackers[tracker] = server
             server.start(session)

@@ -54,6 +54,12 @@ class ServiceSettings(BaseSettings):
     mavlink_out_rate: float = Field(30.0, gt=0.0)
     mavlink_out_tracker: str | None = None
     health_file: Path | None = Field(None, description="rewritten every second while serving")
+    reference_tracker: str | None = Field(
+        None, description="a served tracker fixed to the cell: it watches the base frame"
+    )
+    reference_mode: Literal["watch", "compensate"] = Field(
+        "watch", description="watch: report a moved base frame; compensate: correct for it"
+    )
 
     @field_validator("trackers")
     @classmethod
@@ -68,6 +74,18 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def _valid_prefix(cls, prefix: str) -> str:
         return check_prefix(prefix)
+
+    @model_validator(mode="after")
+    def _reference_is_served(self) -> ServiceSettings:
+        ref = self.reference_tracker
+        if ref is not None and ref not in self.trackers:
+            raise ValueError(
+                f"reference_tracker {ref!r} must be one of the served trackers "
+                f"({', '.join(self.trackers)}); serve it with --tracker {ref}"
+            )
+        if ref is not None and len(self.trackers) < 2:
+            raise ValueError("a reference tracker watches other trackers: serve at least two")
+        return self
 
     @model_validator(mode="after")
     def _one_file_per_tracker(self) -> ServiceSettings:

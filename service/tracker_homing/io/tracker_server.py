@@ -32,6 +32,7 @@ from ..core.samples import TOO_LARGE, Sample, parse_raw
 from ..core.tracker import Effects, LoadFailure, TrackerCore
 from .calibration_store import CalibrationError, load_calibration, save_calibration
 from .mavlink_udp import MavlinkSender
+from .reference_feed import ReferenceFeed
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 
@@ -79,6 +80,7 @@ class TrackerServer:
         mavlink_out: MavlinkSender | None = None,
         pose_listener: PoseListener | None = None,
         on_calibration_changed: Callable[[TrackerCore], None] | None = None,
+        reference_feed: ReferenceFeed | None = None,
     ) -> None:
         self.core = core
         self.tracker = core.tracker
@@ -91,6 +93,7 @@ class TrackerServer:
         self._homed_congestion = homed_congestion
         self._mavlink_out = mavlink_out
         self._pose_listener = pose_listener
+        self._reference_feed = reference_feed
         self._on_calibration_changed = on_calibration_changed
         self._lock = threading.Lock()
         self._outbox: list[tuple[bytes, OutputPose]] = []
@@ -165,6 +168,8 @@ class TrackerServer:
             if isinstance(parsed, str):
                 self.core.reject(parsed)
                 return
+            if self._reference_feed is not None:  # this tracker is the cell's reference
+                self._reference_feed.add(parsed)
             pose, payload, effects = self.core.sample(parsed, now, wall)
             self._outbox.append((payload, pose))
             turn = not self._publishing
