@@ -2,20 +2,28 @@
 PYTHON ?= python3
 BENCH_ARGS ?=
 SOAK_ARGS ?=
-VENV   := .venv
-BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+VENV    := .venv
+BIN     := $(VENV)/bin
+RUNTIME := $(VENV)/.runtime
+STAMP   := $(VENV)/.installed
 
 .PHONY: demo test lint typecheck pytest bench bench-core soak schemas clean
 
-# The environment is rebuilt when it is missing or older than pyproject.toml.
-$(STAMP): pyproject.toml
+# Two stamps: the runtime dependencies (enough for `make demo`), and the test extras on top
+# (everything else). Each is redone when it is missing or older than pyproject.toml, so
+# `make demo` after `make test` installs nothing and `make test` after `make demo` adds the
+# extras only.
+$(RUNTIME): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e .
+	touch $(RUNTIME)
+
+$(STAMP): $(RUNTIME)
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+demo: $(RUNTIME)
 	$(BIN)/python -m tracker_homing.sim.demo
 
 test: lint typecheck pytest

@@ -38,7 +38,15 @@ from support.sessions import (
 )
 from tracker_homing.core.rotations import Quat
 from tracker_homing.sim.cli import add_sim_arguments, run_sim
-from tracker_homing.sim.simulator import SimSample, SimTruth, SimulatedTracker, parse_pose_json
+from tracker_homing.sim.simulator import (
+    BaseOffset,
+    SimSample,
+    SimTruth,
+    SimulatedCell,
+    SimulatedTracker,
+    parse_base_json,
+    parse_pose_json,
+)
 
 Array = npt.NDArray[np.float64]
 
@@ -571,3 +579,155 @@ def test_open_session_closes(router: RouterProcess) -> None:
     with open_session("client", connect=[router.endpoint]) as s:
         assert not s.is_closed()
     assert s.is_closed()
+
+
+# ---------------------------------------------------------------------- a shared base frame
+def _euler_rotation(rpy_deg: Sequence[float]) -> Rotation:
+    """R_d = Rz(yaw) Ry(pitch) Rx(roll) from (roll, pitch, yaw) [deg], by scipy."""
+    roll, pitch, yaw = rpy_deg
+    return Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True)
+
+
+def _expected_raw(
+    truth: SimTruth, offset: BaseOffset, p_c: Sequence[float], r_c: Rotation
+) -> tuple[Array, Rotation]:
+    """p_b, R_b,tr of a pose in F_c after F_b moved by ``offset``, computed with scipy."""
+    r_bc = Rotation.from_matrix(np.array(truth.r_bc))
+    p_b0 = np.array(truth.p_bc) + r_bc.apply(p_c)
+    r_d = _euler_rotation(offset.rotate_deg)
+    return r_d.apply(p_b0) + np.array(offset.translate_mm) * 1e-3, r_d * r_bc * r_c
+
+
+def _assert_sample(
+    sample: SimSample, truth: SimTruth, offset: BaseOffset, p_c: Sequence[float], r_c: Rotation
+) -> None:
+    p_b, r_b = _expected_raw(truth, offset, p_c, r_c)
+    assert np.allclose(sample.position, p_b, atol=1e-12), (sample.position, p_b)
+    w, x, y, z = sample.orientation
+    got = Rotation.from_quat([x, y, z, w])
+    assert (got.inv() * r_b).magnitude() < 1e-9
+
+
+def test_cell_trackers_share_one_base_and_move_with_it() -> None:
+    cell = SimulatedCell(None, ["vive1", "ref1"], noise_mm=0.0, noise_deg=0.0, seed=9)
+    assert cell.base.initial == SimulatedTracker(None, "x", seed=9).truth  # same seed, same F_b
+    vive, ref = cell.trackers["vive1"], cell.trackers["ref1"]
+    assert vive.truth == ref.truth == cell.base.initial
+    poses = {"vive1": (P_CMD, R_CMD), "ref1": ((0.8, 0.1, 0.0), Rotation.identity())}
+    for tracker_id, (p_c, r_c) in poses.items():
+        cell.trackers[tracker_id].move_to(p_c, r_c.as_matrix())
+    initial = cell.base.initial
+    for _ in range(3):
+        for tracker_id, (p_c, r_c) in poses.items():
+            _assert_sample(cell.trackers[tracker_id].sample(), initial, BaseOffset(), p_c, r_c)
+
+    bump = BaseOffset(translate_mm=(20.0, 0.0, 0.0), rotate_deg=(0.0, 0.0, 2.0))
+    first = {t: s.samples_sent for t, s in cell.trackers.items()}
+    assert cell.move_base(bump) == first  # the next sample of each reflects it
+    assert cell.base.offset == bump and vive.truth == ref.truth == cell.base.truth
+    for _ in range(3):
+        for tracker_id, (p_c, r_c) in poses.items():
+            _assert_sample(cell.trackers[tracker_id].sample(), initial, bump, p_c, r_c)
+    # The reference's raw pose moved by exactly the rigid change T: p' = R_d p + t.
+    p_ref0, _ = _expected_raw(initial, BaseOffset(), *poses["ref1"])
+    moved = np.array(ref.sample().position)
+    shift = np.array([0.02, 0.0, 0.0])
+    assert np.allclose(moved, _euler_rotation((0, 0, 2)).apply(p_ref0) + shift, atol=1e-12)
+
+    # Not cumulative: a second move is measured from where F_b began, zero puts it back.
+    tilt = BaseOffset(translate_mm=(0.0, -5.0, 3.0), rotate_deg=(1.0, -2.0, 0.5))
+    cell.move_base(tilt)
+    _assert_sample(vive.sample(), initial, tilt, *poses["vive1"])
+    cell.move_base(BaseOffset())
+    _assert_sample(vive.sample(), initial, BaseOffset(), *poses["vive1"])
+    assert vive.truth == initial
+
+
+def test_moving_the_base_is_atomic_per_sample_while_publishing() -> None:
+    """Samples stream while another thread moves F_b back and forth: every sample reflects
+    exactly the move in force from the seq that move reported."""
+
+    class ListSink:
+        def __init__(self) -> None:
+            self.samples: list[SimSample] = []
+
+        def emit(self, sample: SimSample) -> None:
+            self.samples.append(sample)
+
+        def close(self) -> None:
+            pass
+
+    sinks = {"a": ListSink(), "b": ListSink()}
+    cell = SimulatedCell(
+        None,
+        ["a", "b"],
+        rate_hz=2000.0,
+        noise_mm=0.0,
+        noise_deg=0.0,
+        seed=2,
+        extra_sinks={t: [sink] for t, sink in sinks.items()},
+    )
+    cell.trackers["b"].move_to((0.3, -0.2, 0.1))
+    offsets = [BaseOffset((10.0 * i, -3.0, 1.0), (0.5 * i, 1.0, -0.25 * i)) for i in range(1, 21)]
+    moves: list[tuple[dict[str, int], BaseOffset]] = []
+    with cell:
+        for offset in offsets:
+            moves.append((cell.move_base(offset), offset))
+            target = {t: s + 5 for t, s in moves[-1][0].items()}
+            wait_until(
+                lambda target=target: all(  # type: ignore[misc]
+                    cell.trackers[t].samples_sent > n for t, n in target.items()
+                ),
+                10.0,
+                0.001,
+                what="samples after a move",
+            )
+    initial = cell.base.initial
+    poses = {
+        "a": ((0.0, 0.0, 0.0), Rotation.identity()),
+        "b": ((0.3, -0.2, 0.1), Rotation.identity()),
+    }
+    checked = 0
+    for tracker_id, sink in sinks.items():
+        starts = [seqs[tracker_id] for seqs, _ in moves]
+        assert starts == sorted(starts)
+        for sample in sink.samples:
+            in_force = [
+                offset
+                for start, (_, offset) in zip(starts, moves, strict=True)
+                if sample.seq >= start
+            ]
+            if in_force:
+                _assert_sample(sample, initial, in_force[-1], *poses[tracker_id])
+                checked += 1
+    assert checked >= 2 * 20 * 5
+
+
+def test_parse_base_json_accepts_offsets_and_refuses_nonsense() -> None:
+    offset = parse_base_json(
+        b'{"translate_mm": {"x": 20, "y": 0, "z": -1.5}, "rotate_deg": {"roll": 0, "pitch": 0,'
+        b' "yaw": 2}}'
+    )
+    assert offset == BaseOffset((20.0, 0.0, -1.5), (0.0, 0.0, 2.0))
+    assert parse_base_json(b"{}") == BaseOffset()
+    assert np.allclose(offset.r_delta, _euler_rotation((0, 0, 2)).as_matrix(), atol=1e-15)
+    for bad in (
+        b"nope",
+        b"[]",
+        b'{"translate": {"x": 1}}',
+        b'{"translate_mm": {"x": 1}}',
+        b'{"translate_mm": {"x": 1e9, "y": 0, "z": 0}}',
+        b'{"rotate_deg": {"roll": NaN, "pitch": 0, "yaw": 0}}',
+    ):
+        with pytest.raises(ValueError):
+            parse_base_json(bad)
+
+
+def test_parse_pose_json_accepts_roll_pitch_yaw() -> None:
+    _, q = parse_pose_json(
+        b'{"position": {"x": 0, "y": 0, "z": 0}, "rpy_deg": {"roll": 10, "pitch": 20, "yaw": 30}}'
+    )
+    w, x, y, z = q
+    assert (
+        Rotation.from_quat([x, y, z, w]).inv() * _euler_rotation((10, 20, 30))
+    ).magnitude() < 1e-9

@@ -119,12 +119,16 @@ def test_timeout_without_samples_query_parameter(tmp_path: Path) -> None:
 
 
 def test_timeout_without_samples_service_option(tmp_path: Path) -> None:
+    # The CLI always asks for its own window (?timeout=), so the service's option is seen by
+    # a query without one; the CLI's window is tested in tests/cli.
     with served(tmp_path, [*SERVE, "--avg-timeout-s", "0.3"]) as cell:
         cell.sim.pause()
-        reply = _refused(cell.cli("teach", "--samples", "5"), "timeout")
-        assert "0 of 5" in reply["message"]
-        _refused(cell.cli("zero"), "timeout")
+        doc = _error(cell.command("teach", "samples=5"), "timeout")
+        assert "0 of 5" in doc["message"]
+        _error(cell.command("zero"), "timeout")
         assert cell.status()["zero_done"] is False
+        reply = _refused(cell.cli("zero", "--timeout", "2.4"), "timeout")  # window 1.8 s
+        assert "zero" in reply["message"]
 
 
 def test_unknown_tracker_and_bad_requests(tmp_path: Path) -> None:
@@ -140,9 +144,9 @@ def test_unknown_tracker_and_bad_requests(tmp_path: Path) -> None:
         _error(cell.command("teach", "samples=0"), "bad_request")
         _error(cell.command("teach", "colour=red"), "bad_request")
         _error(cell.command("reset", "samples=5"), "bad_request")
-        # An invalid id is refused by the CLI itself, before any query.
+        # An invalid id is refused by the CLI itself, before any query: a usage error.
         code, _, stderr = cell.cli("status", tracker="../etc")
-        assert code == 1 and "invalid tracker id" in stderr
+        assert code == 2 and "--tracker: invalid tracker id" in stderr
         status = cell.status()
         assert status["teach_point_order"] == 0 and status["last_error"]["error"] == "bad_request"
 

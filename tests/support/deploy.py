@@ -20,6 +20,8 @@ from typing import Any
 
 import zenoh
 
+from tracker_homing.io.zenoh_config import build_config
+
 from .sessions import free_port
 
 REPO = Path(__file__).resolve().parents[2]
@@ -93,20 +95,18 @@ def secure_router_overrides() -> dict[str, Any]:
 def client_config(
     config_file: Path | None, endpoint: str, overrides: dict[str, Any] | None = None
 ) -> zenoh.Config:
-    """Load a client config (or an empty one) and point it at ``endpoint``; fail fast."""
-    config: zenoh.Config = (
-        zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    """Load a client config (or an empty one) and point it at ``endpoint``; fail fast.
+
+    Built by the package's one builder; ``overrides`` map config paths to JSON values.
+    """
+    return build_config(
+        "client",
+        (),
+        [endpoint],
+        config_file,
+        connect_timeout_s=0.0,
+        extra=overrides,
     )
-    settings: dict[str, Any] = {
-        "mode": "client",
-        "connect/endpoints": [endpoint],
-        "connect/timeout_ms": 0,
-        "scouting/multicast/enabled": False,
-        **(overrides or {}),
-    }
-    for path, value in settings.items():
-        config.insert_json5(path, json.dumps(value))
-    return config
 
 
 def open_role(role: str, endpoint: str, overrides: dict[str, Any] | None = None) -> zenoh.Session:

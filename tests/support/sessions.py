@@ -21,11 +21,13 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal, Protocol, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import zenoh
 
-Mode = Literal["peer", "client", "router"]
+from tracker_homing.io.zenoh_config import WAIT_FOREVER, build_config
+from tracker_homing.io.zenoh_config import Mode as Mode
+
 T = TypeVar("T")
 
 TESTS_DIR = Path(__file__).resolve().parent
@@ -34,8 +36,6 @@ ROUTER_READY = "ROUTER READY"
 ROUTER_FAILED = "ROUTER FAILED"
 
 DEFAULT_CLIENT_CONNECT_TIMEOUT_MS = 5000
-# Reconnect quickly after a router restart (zenoh's default backs off to seconds).
-TEST_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -59,10 +59,10 @@ def zenoh_config(
     connect_timeout_ms: int | None = None,
     gossip: bool | None = None,
     fast_retry: bool = True,
-    base_file: str | Path | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config for tests: multicast scouting off, exactly these endpoints.
+    """A Zenoh config for tests, from the package's one builder: multicast scouting off,
+    exactly these endpoints.
 
     ``listen``/``connect`` replace the defaults (a peer no longer listens on a random
     port of every interface). A client fails to open after ``connect_timeout_ms``
@@ -71,29 +71,23 @@ def zenoh_config(
     within ~1 s after a router restart. ``gossip`` None keeps zenoh's default
     (on for peers and routers). ``extra`` maps config paths to JSON values, applied last.
     """
-    cfg: zenoh.Config = (
-        zenoh.Config.from_file(str(base_file)) if base_file is not None else zenoh.Config()
-    )
-    settings: dict[str, Any] = {
-        "mode": mode,
-        "scouting/multicast/enabled": False,
-        "listen/endpoints": list(listen),
-        "connect/endpoints": list(connect),
-    }
-    if mode == "client":
-        settings["connect/timeout_ms"] = (
-            DEFAULT_CLIENT_CONNECT_TIMEOUT_MS if connect_timeout_ms is None else connect_timeout_ms
-        )
-    elif connect_timeout_ms is not None:
-        settings["connect/timeout_ms"] = connect_timeout_ms
-    if fast_retry:
-        settings["connect/retry"] = TEST_RETRY
+    if connect_timeout_ms is None and mode == "client":
+        connect_timeout_ms = DEFAULT_CLIENT_CONNECT_TIMEOUT_MS
+    timeout_s = None
+    if connect_timeout_ms is not None:
+        timeout_s = WAIT_FOREVER if connect_timeout_ms < 0 else connect_timeout_ms / 1000
+    settings: dict[str, Any] = {}
     if gossip is not None:
         settings["scouting/gossip/enabled"] = gossip
     settings.update(extra or {})
-    for path, value in settings.items():
-        cfg.insert_json5(path, json.dumps(value))
-    return cfg
+    return build_config(
+        mode,
+        listen,
+        connect,
+        connect_timeout_s=timeout_s,
+        reconnect=fast_retry,
+        extra=settings,
+    )
 
 
 @contextlib.contextmanager

@@ -1,252 +1,565 @@
-"""Client sides of the CLI: one-shot commands, `watch`, and the MAVLink bridge."""
+"""The Python client of the service and of the simulator, over Zenoh.
+
+The command line, the demo and the tests use it; so can any Python program::
+
+    from tracker_homing.cli.client import TrackerClient, client_config, open_session
+
+    with open_session(client_config(["tcp/127.0.0.1:7447"], 5.0), timeout_s=5.0) as session:
+        client = TrackerClient(session, "vive1")
+        reply = client.teach()          # held until the window is averaged
+        print(reply.ok, reply.doc["message"])
+
+Rules: every call has a timeout and may be given a ``stop`` event (Ctrl-C) that ends its wait
+at once. A reply is a :class:`Reply` (ok or error); no reply raises :class:`NoReply`, more
+than one reply from services that own the tracker raises :class:`AmbiguousReply` (two services
+answered; ``unknown_tracker`` errors from services that do not own it are not counted).
+``teach``, ``zero`` and ``verify`` ask the service for a window that ends
+:data:`REPLY_MARGIN_S` before the client gives up, so the service answers ``timeout`` first;
+if the client gives up anyway (no reply, or ``stop``), it sends ``cmd/cancel`` so that no
+window goes on unattended.
+"""
 
 from __future__ import annotations
 
-import argparse
-import json
-import signal
-import sys
+import logging
 import threading
 import time
-from collections import deque
-from types import FrameType
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import orjson
 import zenoh
+from annotated_types import Ge, Le
 
-from ..contract.keys import COMMANDS, TrackerKeys, is_tracker_id
-from ..io.mavlink_udp import MavlinkReceiver, parse_tracker_map
-from ..io.settings import DEFAULT_ENDPOINT
-from ..io.zenoh_config import client_config
+from ..contract.keys import TrackerKeys, check_prefix, check_tracker_id
+from ..contract.params import HomingParams
+from ..io.settings import DEFAULT_PREFIX, DEFAULT_TRACKER
+from ..io.zenoh_config import DEFAULT_ENDPOINT, build_config, zenoh_error_text
+from ..sim.simulator import sim_key
+from .exit_codes import CommandFailed, ExitCode
 
-EXIT_OK, EXIT_ERROR_REPLY, EXIT_NO_REPLY = 0, 1, 2
+log = logging.getLogger("tracker_homing.cli")
 JSON = zenoh.Encoding.APPLICATION_JSON
+AVERAGING_COMMANDS = ("teach", "zero", "verify")
+REPLY_MARGIN_S = 2.0
+"""The service's averaging window ends this long before the client's timeout [s]."""
+DEFAULT_TIMEOUT_S = 5.0
+"""Timeout of the quick commands (status, reset, load, ...) [s]."""
+DEFAULT_AVERAGING_TIMEOUT_S = float(HomingParams.model_fields["avg_timeout_s"].default) + (
+    REPLY_MARGIN_S
+)
+"""Timeout of teach, zero and verify: the service's default window and the margin [s]."""
+CANCEL_TIMEOUT_S = 0.3
+"""How long a ``cancel`` sent on Ctrl-C or on a timeout waits for its reply [s]."""
+CANCELLED_GRACE_S = 0.25
+"""After that cancel, how long the interrupted command waits for its own (cancelled) reply [s]."""
+OPEN_GRACE_S = 0.5
+"""How much longer than its connect timeout :func:`open_session` waits for zenoh [s]."""
+_POLL_S = 0.05
+_UNKNOWN_TRACKER = "unknown_tracker"
+_ZENOH_TIMEOUT = b"Timeout"
 
 
-def _print_json(doc: Any) -> None:
-    sys.stdout.write(json.dumps(doc, indent=2) + "\n")
-    sys.stdout.flush()
+def _window_bounds() -> tuple[float, float]:
+    low, high = 0.0, float("inf")
+    for meta in HomingParams.model_fields["avg_timeout_s"].metadata:
+        if isinstance(meta, Ge):
+            low = float(meta.ge)  # type: ignore[arg-type]
+        elif isinstance(meta, Le):
+            high = float(meta.le)  # type: ignore[arg-type]
+    return low, high
 
 
-def _selector(args: argparse.Namespace) -> str:
-    keys = TrackerKeys(args.prefix, args.tracker)
-    if args.command in COMMANDS:
-        key = keys.cmd(args.command)
-        samples = getattr(args, "samples", None)
-        return key if samples is None else f"{key}?samples={samples}"
-    return keys.status if args.command == "status" else keys.calibration
+def window_timeout(timeout_s: float) -> float:
+    """The averaging window asked of the service for a client timeout [s].
+
+    ``timeout_s`` less :data:`REPLY_MARGIN_S` (less a quarter of it for short timeouts),
+    within the bounds of ``avg_timeout_s``.
+    """
+    low, high = _window_bounds()
+    margin = min(REPLY_MARGIN_S, timeout_s / 4.0)
+    return min(high, max(low, timeout_s - margin))
+
+
+# ---------------------------------------------------------------------- errors
+class ClientError(CommandFailed):
+    """A request that got no usable answer (exit 3 unless said otherwise)."""
+
+
+class Unreachable(ClientError):
+    """The Zenoh session could not be opened in time."""
+
+
+class Interrupted(ClientError):
+    """``stop`` was set before the answer came."""
+
+
+class NoReply(ClientError):
+    """Nobody answered in time."""
+
+
+class AmbiguousReply(ClientError):
+    """More than one service that owns the tracker answered; ``replies`` holds them all."""
+
+    def __init__(self, message: str, replies: Sequence[Reply]) -> None:
+        super().__init__(message)
+        self.replies = list(replies)
+
+
+# ---------------------------------------------------------------------- sessions
+def client_config(
+    connect: Sequence[str] | None,
+    timeout_s: float,
+    config_file: Path | None = None,
+    *,
+    reconnect: bool = False,
+) -> zenoh.Config:
+    """The command line's policy: client mode, multicast scouting off, ``connect`` (default
+    tcp/127.0.0.1:7447 unless ``config_file`` names endpoints), fail after ``timeout_s``.
+
+    ``reconnect``: a long-running client comes back after its router or peer restarts.
+    """
+    endpoints = list(connect or ([] if config_file is not None else [DEFAULT_ENDPOINT]))
+    return build_config(
+        "client",
+        (),
+        endpoints,
+        config_file,
+        connect_timeout_s=timeout_s,
+        reconnect=reconnect,
+        multicast_scouting=False,
+    )
+
+
+def unreachable_message(where: str, timeout_s: float) -> str:
+    """What to check when a client cannot reach Zenoh at ``where``."""
+    return (
+        f"cannot reach Zenoh at {where} within {_secs(timeout_s)} s: is `tracker-homing serve` "
+        f"running and listening there (its --listen, default {DEFAULT_ENDPOINT})? This command "
+        "connects in client mode: it needs a listening peer such as serve, or a Zenoh router, "
+        "at that endpoint (check --connect)"
+    )
+
+
+_abandoned_opens = threading.Event()
+
+
+def abandoned_open() -> bool:
+    """True once :func:`open_session` gave up on a thread still inside ``zenoh.open``.
+
+    Such a process must end with ``os._exit``: a thread that leaves zenoh while the
+    interpreter finalises aborts the process ("FATAL: exception not rethrown").
+    """
+    return _abandoned_opens.is_set()
+
+
+def open_session(
+    config: zenoh.Config,
+    *,
+    timeout_s: float | None,
+    stop: threading.Event | None = None,
+    where: str = DEFAULT_ENDPOINT,
+    grace_s: float = OPEN_GRACE_S,
+) -> zenoh.Session:
+    """Open a Zenoh session without blocking the caller beyond ``timeout_s`` or ``stop``.
+
+    Opening runs in a thread (zenoh blocks there while it looks for its router), so a signal
+    is answered at once. ``config`` should carry the same connect timeout, so that zenoh
+    gives up first (``grace_s`` later this gives up anyway). Unreachable when it
+    fails or does not open in time (``timeout_s`` None: as long as it takes), Interrupted
+    when ``stop`` is set first. A session that opens after the caller gave up is closed.
+    """
+    lock = threading.Lock()
+    opened: list[zenoh.Session] = []
+    failed: list[str] = []
+    abandoned = False
+    done = threading.Event()
+
+    def opener() -> None:
+        try:
+            session = zenoh.open(config)
+        except Exception as exc:  # any failure is reported to the waiting caller
+            failed.append(zenoh_error_text(exc))
+            done.set()
+            return
+        with lock:
+            if abandoned:
+                session.close()
+                return
+            opened.append(session)
+        done.set()
+
+    wait = "as long as it takes" if timeout_s is None else f"up to {_secs(timeout_s)} s"
+    log.debug("opening a Zenoh session to %s (%s)", where, wait)
+    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s + grace_s
+    while not done.wait(_POLL_S):
+        timed_out = deadline is not None and time.monotonic() >= deadline
+        if timed_out or (stop is not None and stop.is_set()):
+            with lock:
+                if opened:  # it opened at the last moment
+                    return opened[0]
+                abandoned = True
+                _abandoned_opens.set()
+            if timed_out:
+                raise Unreachable(unreachable_message(where, timeout_s or 0.0))
+            raise Interrupted(f"interrupted while connecting to Zenoh at {where}")
+    if failed:
+        log.debug("zenoh: %s", failed[0])
+        raise Unreachable(unreachable_message(where, timeout_s or 0.0))
+    return opened[0]
+
+
+# ---------------------------------------------------------------------- replies
+@dataclass(frozen=True)
+class Reply:
+    """One reply: ``ok`` (a reply) or not (a ``reply_err``), its JSON (or text) and who sent it.
+
+    ``interrupted`` is set when the request was interrupted and this reply came after the
+    client sent ``cancel`` (whose own reply is ``cancel``).
+    """
+
+    ok: bool
+    doc: Any
+    replier: str | None = None
+    interrupted: bool = False
+    cancel: Reply | None = field(default=None, compare=False)
+
+    @property
+    def error(self) -> str | None:
+        """The error code of an error reply (``busy``, ``timeout``, ...)."""
+        if self.ok or not isinstance(self.doc, dict):
+            return None
+        code = self.doc.get("error")
+        return code if isinstance(code, str) else None
+
+    @property
+    def message(self) -> str:
+        """The reply's sentence for a person (its ``message``, else the whole reply)."""
+        if isinstance(self.doc, dict) and isinstance(self.doc.get("message"), str):
+            return str(self.doc["message"])
+        return self.doc if isinstance(self.doc, str) else orjson.dumps(self.doc).decode()
 
 
 def _decode(payload: bytes) -> Any:
     try:
         return orjson.loads(payload)
     except orjson.JSONDecodeError:
-        return None
+        return payload.decode("utf-8", errors="replace")
 
 
-def pick_reply(replies: list[tuple[bool, Any]]) -> tuple[bool, Any] | None:
-    """The reply that answers: an ok one, else an error from a service that owns the tracker.
+class PendingQuery:
+    """A ``get`` in flight; its replies are gathered by a callback as they come."""
 
-    Every service process answers ``unknown_tracker`` for trackers it does not serve,
-    so that error counts only when no other reply came.
-    """
-    for ok, doc in replies:
-        if ok:
-            return ok, doc
-    owned = [
-        r
-        for r in replies
-        if not (isinstance(r[1], dict) and r[1].get("error") == "unknown_tracker")
-    ]
-    chosen = owned or replies
-    return chosen[0] if chosen else None
+    def __init__(
+        self, session: zenoh.Session, selector: str, payload: Any, timeout_s: float
+    ) -> None:
+        self.selector = selector
+        self._lock = threading.Lock()
+        self._replies: list[Reply] = []
+        self.finished = threading.Event()
+        kwargs: dict[str, Any] = {}
+        if payload is not None:
+            kwargs = {"payload": orjson.dumps(payload), "encoding": JSON}
+        session.get(
+            selector,
+            zenoh.handlers.Callback(self._on_reply, self.finished.set),
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=max(0.001, timeout_s),
+            **kwargs,
+        )
 
-
-def query(session: zenoh.Session, selector: str, timeout_s: float) -> list[tuple[bool, Any]]:
-    """All replies to ``selector`` as ``(ok, JSON)``; non-JSON replies are skipped."""
-    replies: list[tuple[bool, Any]] = []
-    for reply in session.get(
-        selector, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
-    ):
+    def _on_reply(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
-            doc = _decode(reply.ok.payload.to_bytes())
-            ok = True
+            ok, payload = True, reply.ok.payload.to_bytes()
+        elif reply.err is not None:
+            ok, payload = False, reply.err.payload.to_bytes()
+            if payload == _ZENOH_TIMEOUT:  # zenoh's own error when the query times out
+                return
         else:
-            doc = _decode(reply.err.payload.to_bytes())
-            ok = False
-        if doc is not None:
-            replies.append((ok, doc))
-    return replies
+            return
+        replier = None if reply.replier_id is None else str(reply.replier_id.zid)
+        with self._lock:
+            self._replies.append(Reply(ok, _decode(payload), replier))
+
+    @property
+    def replies(self) -> list[Reply]:
+        """The replies received so far."""
+        with self._lock:
+            return list(self._replies)
+
+    def wait(self, deadline: float, stop: threading.Event | None = None) -> bool:
+        """Wait until every replier has answered (True), ``deadline`` or ``stop`` (False)."""
+        while not self.finished.wait(_POLL_S):
+            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+                return False
+        return True
 
 
-def _open(args: argparse.Namespace, wait: bool = False) -> zenoh.Session | None:
-    config = client_config(args.connect, args.timeout, args.zenoh_config, wait=wait)
-    try:
-        return zenoh.open(config)
-    except zenoh.ZError as exc:
-        where = ", ".join(args.connect or [DEFAULT_ENDPOINT])
-        print(f"tracker-homing: cannot reach Zenoh at {where}: {exc}", file=sys.stderr)
-        return None
+def choose_reply(replies: Sequence[Reply], what: str) -> Reply:
+    """The one reply that answers ``what``.
 
-
-def run_client_command(args: argparse.Namespace) -> int:
-    """teach|zero|reset|load|status|calibration: one query, one printed reply."""
-    if not is_tracker_id(args.tracker):
-        print(f"tracker-homing: invalid tracker id {args.tracker!r}", file=sys.stderr)
-        return EXIT_ERROR_REPLY
-    session = _open(args)
-    if session is None:
-        return EXIT_NO_REPLY
-    with session:
-        replies = query(session, _selector(args), args.timeout)
-    chosen = pick_reply(replies)
-    if chosen is None:
-        print(
-            f"tracker-homing: no reply for {args.tracker!r} within {args.timeout:g} s "
-            "(is the service running and connected?)",
-            file=sys.stderr,
-        )
-        return EXIT_NO_REPLY
-    ok, doc = chosen
-    _print_json(doc)
-    if ok:
-        return EXIT_OK
-    message = doc.get("message") if isinstance(doc, dict) else None
-    print(f"tracker-homing: {message or doc}", file=sys.stderr)
-    return EXIT_ERROR_REPLY
-
-
-def _format_pose(doc: dict[str, Any], rate_hz: float) -> str:
-    p = doc["position"]
-    gamma, beta, alpha = doc["zyx_deg"]
-    flags = "".join(
-        (
-            "H" if doc["home_done"] else "-",
-            "Z" if doc["zero_done"] else "-",
-            str(doc["teach_point_order"]),
-            "A" if doc["waiting_for_avg"] else "-",
-        )
-    )
-    return (
-        f"{doc['tracker']} {doc['frame']:5} {rate_hz:7.1f} Hz  "
-        f"x {p['x'] * 1000:9.2f} y {p['y'] * 1000:9.2f} z {p['z'] * 1000:9.2f} mm  "
-        f"zyx {gamma:8.2f} {beta:7.2f} {alpha:8.2f} deg  [{flags}] seq {doc['seq']}"
-    )
-
-
-def _stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    return stop
-
-
-def run_watch(args: argparse.Namespace) -> int:
-    """Shows the live homed pose, refreshing one line in place (flags: Homed Zeroed order Avg)."""
-    stop = _stop_on_signals()
-    session = _open(args, wait=True)
-    if session is None:
-        return EXIT_NO_REPLY
-    latest: list[bytes] = []
-    arrivals: deque[float] = deque(maxlen=10_000)
-
-    def on_pose(sample: zenoh.Sample) -> None:
-        latest[:] = [sample.payload.to_bytes()]
-        arrivals.append(time.monotonic())
-
-    tty = sys.stdout.isatty()
-    deadline = None if args.duration is None else time.monotonic() + args.duration
-    with session:
-        session.declare_subscriber(TrackerKeys(args.prefix, args.tracker).homed, on_pose)
-        while not stop.wait(0.1):
-            now = time.monotonic()
-            rate = sum(1 for t in list(arrivals) if now - t <= 1.0)
-            doc = _decode(latest[0]) if latest else None
-            line = (
-                _format_pose(doc, float(rate))
-                if isinstance(doc, dict)
-                else f"waiting for {args.prefix}/{args.tracker}/homed ..."
-            )
-            sys.stdout.write(f"\r\033[K{line}" if tty else line + "\n")
-            sys.stdout.flush()
-            if deadline is not None and now >= deadline:
-                break
-    if tty:
-        sys.stdout.write("\n")
-    return EXIT_OK
-
-
-def run_bridge(args: argparse.Namespace) -> int:
-    """MAVLink VISION_POSITION_ESTIMATE in, raw samples out on ``{prefix}/{id}/raw``.
-
-    The UDP port is bound before the Zenoh session opens, so a bad endpoint or
-    mapping fails at once (exit 2). ``seq`` counts per tracker from 1; ``stamp``
-    is the message's usec / 1e6 (receive time when usec is 0).
+    ``unknown_tracker`` errors come from services that do not own the tracker and count only
+    when nothing else came. NoReply for none, AmbiguousReply for more than one.
     """
-    stop = _stop_on_signals()
-    publishers: dict[str, zenoh.Publisher] = {}
-    seqs: dict[str, int] = {}
-    rejected: dict[str, int] = {}
-    session_box: list[zenoh.Session] = []
+    owned = [r for r in replies if r.error != _UNKNOWN_TRACKER]
+    if len(owned) > 1:
+        repliers = ", ".join(r.replier or "?" for r in owned)
+        raise AmbiguousReply(
+            f"{len(owned)} replies to {what} (from Zenoh ids {repliers}): more than one service "
+            "or simulator answers for this tracker; stop all but one (the replies are on stdout)",
+            owned,
+        )
+    if owned:
+        return owned[0]
+    if replies:
+        return replies[0]
+    raise NoReply(f"no reply to {what}")
 
-    def on_pose(tracker: str, position: Any, quat: Any, stamp: float) -> None:
-        pub = publishers.get(tracker)
-        if pub is None:
-            pub = publishers[tracker] = session_box[0].declare_publisher(
-                TrackerKeys(args.prefix, tracker).raw, encoding=JSON
+
+def _selector(key: str, params: Mapping[str, object]) -> str:
+    if not params:
+        return key
+    return key + "?" + ";".join(f"{name}={value}" for name, value in params.items())
+
+
+def _secs(value: float) -> str:
+    """Seconds for a sentence: 4.992 -> "5", 0.25 -> "0.2"."""
+    return f"{round(value, 1):g}"
+
+
+def _seconds(value: float) -> str:
+    return f"{value:.3f}".rstrip("0").rstrip(".")
+
+
+# ---------------------------------------------------------------------- the client
+class TrackerClient:
+    """Commands, status and simulator control of one tracker ``{prefix}/{id}`` over ``session``.
+
+    ``stop`` (e.g. set by SIGINT) ends any wait at once: quick requests raise Interrupted,
+    averaging ones cancel their window first (see :meth:`averaging`).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        tracker: str = DEFAULT_TRACKER,
+        prefix: str = DEFAULT_PREFIX,
+        *,
+        stop: threading.Event | None = None,
+    ) -> None:
+        self.session = session
+        self.tracker = check_tracker_id(tracker)
+        self.prefix = check_prefix(prefix)
+        self.keys = TrackerKeys(prefix, tracker)
+        self.stop = stop
+
+    def _what(self, name: str) -> str:
+        return f"{name} of {self.keys.base}"
+
+    def request(
+        self,
+        key: str,
+        name: str,
+        *,
+        params: Mapping[str, object] | None = None,
+        payload: Any = None,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+    ) -> Reply:
+        """One ``get`` on ``key``: its one reply (NoReply, AmbiguousReply, Interrupted)."""
+        what = self._what(name)
+        query = PendingQuery(self.session, _selector(key, params or {}), payload, timeout_s)
+        log.debug("sent %s", query.selector)
+        finished = query.wait(time.monotonic() + timeout_s, self.stop)
+        if not finished and not query.replies and self.stop is not None and self.stop.is_set():
+            raise Interrupted(f"interrupted while waiting for the reply to {what}")
+        return self._choose(query, what, timeout_s)
+
+    def _choose(self, query: PendingQuery, what: str, timeout_s: float) -> Reply:
+        replies = query.replies
+        if not replies:
+            raise NoReply(
+                f"no reply to {what} within {_secs(timeout_s)} s: is a service for "
+                f"{self.keys.base} running and connected to this Zenoh network?"
             )
-        w, x, y, z = quat
-        seq = seqs[tracker] = seqs.get(tracker, 0) + 1
-        pub.put(
-            orjson.dumps(
-                {
-                    "position": dict(zip("xyz", position, strict=True)),
-                    "orientation": {"x": x, "y": y, "z": z, "w": w},
-                    "stamp": stamp,
-                    "seq": seq,
-                }
-            )
+        return choose_reply(replies, what)
+
+    # --- quick commands -----------------------------------------------------------------
+    def status(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """The tracker's status document."""
+        return self.request(self.keys.status, "status", timeout_s=timeout_s)
+
+    def calibration(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """The calibration in force (the file's schema)."""
+        return self.request(self.keys.calibration, "calibration", timeout_s=timeout_s)
+
+    def command(self, name: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """``reset``, ``load`` or ``cancel``: one reply."""
+        return self.request(self.keys.cmd(name), name, timeout_s=timeout_s)
+
+    def cancel(self, timeout_s: float = CANCEL_TIMEOUT_S) -> Reply:
+        """End an averaging in progress (its caller gets ``cancelled``); ok no-op otherwise."""
+        return self.command("cancel", timeout_s)
+
+    # --- averaging commands -------------------------------------------------------------
+    def teach(
+        self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S
+    ) -> Reply:
+        """Teach the next point (held until its window is averaged)."""
+        return self.averaging("teach", timeout_s=timeout_s, samples=samples)
+
+    def zero(
+        self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S
+    ) -> Reply:
+        """Zero at the current pose (held until its window is averaged)."""
+        return self.averaging("zero", timeout_s=timeout_s, samples=samples)
+
+    def verify(
+        self,
+        *,
+        point: int | None = None,
+        expected: Sequence[float] | None = None,
+        samples: int | None = None,
+        timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S,
+    ) -> Reply:
+        """Compare a window with taught point ``point`` (1, 2, 3) or ``expected`` (x, y, z in
+        F_c [m]); the reply says ``within_tolerance``. Exactly one of the two."""
+        if (point is None) == (expected is None):
+            raise ValueError("verify needs exactly one of point and expected")
+        params: dict[str, object] = {}
+        payload = None
+        if point is not None:
+            params["point"] = point
+        else:
+            assert expected is not None
+            x, y, z = (float(v) for v in expected)
+            payload = {"expected": {"x": x, "y": y, "z": z}}
+        return self.averaging(
+            "verify", timeout_s=timeout_s, samples=samples, params=params, payload=payload
         )
 
-    def on_reject(_tracker: str | None, reason: str) -> None:
-        rejected[reason] = rejected.get(reason, 0) + 1
+    def averaging(
+        self,
+        name: str,
+        *,
+        timeout_s: float,
+        samples: int | None = None,
+        params: Mapping[str, object] | None = None,
+        payload: Any = None,
+    ) -> Reply:
+        """An averaging command with the window ``timeout=`` :func:`window_timeout`.
 
-    try:
-        if not is_tracker_id(args.tracker):
-            raise ValueError(f"invalid tracker id {args.tracker!r}")
-        receiver = MavlinkReceiver(
-            args.mavlink_in,
-            on_pose,
-            on_reject,
-            convention=args.convention,
-            default_tracker=args.tracker,
-            tracker_map=parse_tracker_map(args.mavlink_tracker),
+        When no reply comes in ``timeout_s``, or ``stop`` is set, ``cancel`` is sent; an
+        interrupted command then returns its ``cancelled`` reply (``interrupted`` set) if the
+        service sends it within :data:`CANCELLED_GRACE_S`, else raises Interrupted. A timeout
+        raises NoReply naming what the cancel did.
+        """
+        what = self._what(name)
+        query_params: dict[str, object] = dict(params or {})
+        if samples is not None:
+            query_params["samples"] = samples
+        query_params["timeout"] = _seconds(window_timeout(timeout_s))
+        query = PendingQuery(
+            self.session, _selector(self.keys.cmd(name), query_params), payload, timeout_s
         )
-    except ValueError as exc:
-        print(f"tracker-homing mavlink-bridge: {exc}", file=sys.stderr)
-        return 2
-    try:
-        session = _open(args, wait=True)
-        if session is None:
-            return EXIT_NO_REPLY
-        with session:
-            session_box.append(session)
-            host, port = receiver.address
-            with receiver:
-                print(
-                    f"tracker-homing: bridging {args.mavlink_in} (bound {host}:{port}, "
-                    f"{args.convention} convention) to {args.prefix}/*/raw",
-                    file=sys.stderr,
-                    flush=True,
-                )
-                stop.wait()
-    finally:
-        receiver.stop()
-    if rejected:
-        print(f"tracker-homing: dropped datagrams by reason: {rejected}", file=sys.stderr)
-    return EXIT_OK
+        log.debug("sent %s", query.selector)
+        query.wait(time.monotonic() + timeout_s, self.stop)
+        if query.replies:
+            return self._choose(query, what, timeout_s)
+        # No answer: make sure no window goes on that nobody waits for.
+        cancel = self._cancel_quietly()
+        if self.stop is not None and self.stop.is_set():
+            if cancel is not None:  # the service is there: its cancelled reply is on the way
+                query.wait(time.monotonic() + CANCELLED_GRACE_S)
+            if query.replies:
+                reply = self._choose(query, what, timeout_s)
+                return Reply(reply.ok, reply.doc, reply.replier, interrupted=True, cancel=cancel)
+            raise Interrupted(
+                f"interrupted while waiting for the reply to {what}; {_cancel_outcome(cancel)}"
+            )
+        raise NoReply(
+            f"no reply to {what} within {_secs(timeout_s)} s (is a service for {self.keys.base} "
+            f"running and connected?); {_cancel_outcome(cancel)}"
+        )
+
+    def _cancel_quietly(self) -> Reply | None:
+        query = PendingQuery(self.session, self.keys.cmd("cancel"), None, CANCEL_TIMEOUT_S)
+        query.wait(time.monotonic() + CANCEL_TIMEOUT_S)
+        try:
+            return choose_reply(query.replies, self._what("cancel"))
+        except ClientError:
+            return None
+
+    # --- the simulator ------------------------------------------------------------------
+    def sim_goto(
+        self,
+        position_c: Sequence[float],
+        rpy_deg: Sequence[float] = (0.0, 0.0, 0.0),
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+    ) -> Reply:
+        """Move the simulated tracker to ``position_c`` [m] in F_c, turned by roll, pitch,
+        yaw [deg] (R_c,tr = Rz(yaw) Ry(pitch) Rx(roll))."""
+        x, y, z = (float(v) for v in position_c)
+        roll, pitch, yaw = (float(v) for v in rpy_deg)
+        payload = {
+            "position": {"x": x, "y": y, "z": z},
+            "rpy_deg": {"roll": roll, "pitch": pitch, "yaw": yaw},
+        }
+        key = sim_key(self.prefix, self.tracker, "goto")
+        return self.request(key, "sim goto", payload=payload, timeout_s=timeout_s)
+
+    def sim_base(
+        self,
+        translate_mm: Sequence[float],
+        rotate_deg: Sequence[float],
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+    ) -> Reply:
+        """Move the simulated base frame F_b of this tracker's sim (every tracker in it): rotate
+        by roll, pitch, yaw [deg] about F_b's origin, then translate [mm], from where it began."""
+        x, y, z = (float(v) for v in translate_mm)
+        roll, pitch, yaw = (float(v) for v in rotate_deg)
+        payload = {
+            "translate_mm": {"x": x, "y": y, "z": z},
+            "rotate_deg": {"roll": roll, "pitch": pitch, "yaw": yaw},
+        }
+        key = sim_key(self.prefix, self.tracker, "base")
+        return self.request(key, "sim base", payload=payload, timeout_s=timeout_s)
+
+    def sim_truth(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """The simulator's hidden F_c-in-F_b transform (``r_bc``, ``p_bc``) now in force."""
+        key = sim_key(self.prefix, self.tracker, "truth")
+        return self.request(key, "sim truth", timeout_s=timeout_s)
+
+
+def _cancel_outcome(cancel: Reply | None) -> str:
+    if cancel is None:
+        return "sent cancel, which got no reply either"
+    if cancel.ok:
+        return f"sent cancel: {cancel.message}"
+    return f"sent cancel, refused: {cancel.message}"
+
+
+__all__ = [
+    "AVERAGING_COMMANDS",
+    "CANCEL_TIMEOUT_S",
+    "DEFAULT_AVERAGING_TIMEOUT_S",
+    "DEFAULT_TIMEOUT_S",
+    "REPLY_MARGIN_S",
+    "AmbiguousReply",
+    "ClientError",
+    "ExitCode",
+    "Interrupted",
+    "NoReply",
+    "PendingQuery",
+    "Reply",
+    "TrackerClient",
+    "Unreachable",
+    "abandoned_open",
+    "choose_reply",
+    "client_config",
+    "open_session",
+    "window_timeout",
+]

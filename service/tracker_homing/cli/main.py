@@ -1,159 +1,245 @@
 """The `tracker-homing` command line: serve, client commands, watch, sim, mavlink-bridge.
 
-Client commands print the reply JSON on stdout and exit 0 on an ok reply, 1 on
-an error reply (its message on stderr) and 2 when no reply came.
+Exit codes (:class:`~tracker_homing.cli.exit_codes.ExitCode`, the same for every command):
+0 ok, 1 refused by the service, 2 usage or configuration error, 3 no reply / cannot reach
+Zenoh / more than one service answered. A failure prints one line on stderr, never a
+traceback. SIGINT and SIGTERM stop every command within a second, in every state.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
-from collections.abc import Sequence
-from pathlib import Path
+import threading
+from collections.abc import Callable, Sequence
 from typing import Any
 
-from pydantic import ValidationError
-
 from .. import __version__
-from ..contract.keys import COMMANDS
-from ..io.settings import DEFAULT_ENDPOINT, load_settings
+from ..core.mavlink_codec import CONVENTIONS
+from ..io.settings import SettingsError
+from ..io.signals import stop_on_signals
+from ..io.zenoh_config import ZenohConfigError
+from .arguments import (
+    Parser,
+    add_connection_options,
+    add_duration_option,
+    add_tracker_options,
+    number,
+)
+from .exit_codes import CommandFailed, ExitCode
 
-EXIT_OK, EXIT_ERROR_REPLY, EXIT_NO_REPLY = 0, 1, 2
-CLIENT_COMMANDS = (*COMMANDS, "status", "calibration")
+Run = Callable[[argparse.Namespace, threading.Event], int]
 
-# serve options that map one to one onto ServiceSettings fields
-_SERVE_OPTIONS: list[tuple[str, dict[str, Any]]] = [
-    ("--prefix", {"help": "key prefix (default tracker)"}),
-    ("--mode", {"choices": ("peer", "client", "router"), "help": "Zenoh mode (default peer)"}),
-    ("--zenoh-config", {"type": Path, "metavar": "FILE", "help": "Zenoh JSON5 config file"}),
-    ("--calibration-path", {"metavar": "TEMPLATE", "help": "default calibration/{id}.json"}),
-    ("--avg-samples", {"type": int, "metavar": "N", "help": "samples per teach/zero (100)"}),
-    ("--min-point-distance-m", {"type": float, "metavar": "M", "help": "default 0.02"}),
-    ("--min-axis-angle-deg", {"type": float, "metavar": "DEG", "help": "default 5"}),
-    ("--max-spread-mm", {"type": float, "metavar": "MM", "help": "default 5"}),
-    ("--max-spread-deg", {"type": float, "metavar": "DEG", "help": "default 2"}),
-    ("--avg-timeout-s", {"type": float, "metavar": "S", "help": "default 10"}),
-    ("--loss-timeout-s", {"type": float, "metavar": "S", "help": "tracking lost after (0.5)"}),
-    ("--max-payload-bytes", {"type": int, "metavar": "N", "help": "default 65536"}),
-    ("--homed-congestion", {"choices": ("drop", "block"), "help": "homed publisher (drop)"}),
-    ("--mavlink-in", {"metavar": "udpin:HOST:PORT", "help": "VISION_POSITION_ESTIMATE in"}),
-    ("--mavlink-convention", {"choices": ("rexygen", "standard"), "help": "default rexygen"}),
-    ("--mavlink-out", {"metavar": "udpout:HOST:PORT", "help": "homed pose to an autopilot"}),
-    ("--mavlink-out-frame", {"choices": ("enu-to-ned", "none"), "help": "default enu-to-ned"}),
-    ("--mavlink-out-rate", {"type": float, "metavar": "HZ", "help": "default 30"}),
-    ("--mavlink-out-tracker", {"metavar": "ID", "help": "default: the first --tracker"}),
-]
-_SERVE_LISTS = [
-    ("--tracker", "trackers", "ID", "tracker id (repeatable; default vive1)"),
-    ("--listen", "listen", "ENDPOINT", f"listen endpoint (repeatable; default {DEFAULT_ENDPOINT})"),
-    ("--connect", "connect", "ENDPOINT", "endpoint to connect to (repeatable)"),
-    ("--mavlink-tracker", "mavlink_trackers", "SYSID:COMPID=ID", "MAVLink sender to tracker"),
-]
+QUICK = {
+    "status": "print the status (a summary on a terminal, JSON with --json or in a pipe)",
+    "calibration": "print the calibration in force (JSON)",
+    "reset": "forget homing and zeroing (in memory; the file stays)",
+    "load": "load the calibration file again",
+    "cancel": "end a teach, zero or verify that is averaging (ok when none is)",
+}
+AVERAGING = {
+    "teach": "teach the next point P1, P2 or P3 (held until its window is averaged)",
+    "zero": "zero the pose at the current position and orientation",
+    "verify": "compare a window with a taught point (--point) or a known one (--expected)",
+}
 
 
-def _add_serve(commands: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _client(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .commands import run_client_command
+
+    return run_client_command(args, stop)
+
+
+def _watch(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .streams import run_watch
+
+    return run_watch(args, stop)
+
+
+def _bridge(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .streams import run_bridge
+
+    return run_bridge(args, stop)
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .serve import run_serve
+
+    return run_serve(args, stop)
+
+
+def _sim(args: argparse.Namespace, stop: threading.Event) -> int:
+    from ..sim.cli import run_sim
+
+    return run_sim(args, stop)
+
+
+def _add_client(
+    commands: argparse._SubParsersAction[Any],
+    name: str,
+    text: str,
+    timeout_s: float,
+) -> argparse.ArgumentParser:
+    sub: argparse.ArgumentParser = commands.add_parser(name, help=text, description=text)
+    add_tracker_options(sub)
+    add_connection_options(sub, timeout_s, "give up after S seconds")
+    sub.set_defaults(run=_client, client_command=name)
+    return sub
+
+
+def _add_averaging_options(sub: argparse.ArgumentParser) -> None:
+    sub.add_argument(
+        "--samples",
+        type=number(int, ge=1, le=100_000),
+        metavar="N",
+        help="samples to average (default: the service's avg_samples)",
+    )
+
+
+def _add_sim(commands: argparse._SubParsersAction[Any]) -> None:
+    from ..sim.cli import add_sim_arguments
+    from .client import DEFAULT_TIMEOUT_S
+
+    sim = commands.add_parser(
+        "sim",
+        help="run simulated trackers, or move one (sim goto) or their base (sim base)",
+        description="Without a sub-command: simulate trackers that share one hidden base "
+        "frame, publishing raw samples until SIGINT/SIGTERM.",
+    )
+    add_sim_arguments(sim)
+    sim.set_defaults(run=_sim)
+    controls = sim.add_subparsers(dest="sim_control", metavar="{goto,base}")
+    goto = _add_client(
+        controls, "goto", "move a simulated tracker to a pose in F_c", DEFAULT_TIMEOUT_S
+    )
+    for axis in "XYZ":  # three positionals: argparse cannot name a tuple metavar in errors
+        goto.add_argument(axis.lower(), type=number(), metavar=axis, help=f"{axis}_c [m]")
+    goto.add_argument(
+        "--rpy-deg",
+        type=number(),
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("ROLL", "PITCH", "YAW"),
+        help="orientation in F_c: R = Rz(yaw) Ry(pitch) Rx(roll) (default 0 0 0)",
+    )
+    base = _add_client(
+        controls,
+        "base",
+        "move the hidden base frame F_b of a sim (all its trackers), from where it began",
+        DEFAULT_TIMEOUT_S,
+    )
+    base.add_argument(
+        "--translate-mm",
+        type=number(),
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("X", "Y", "Z"),
+        help="shift of F_b after the rotation [mm] (default 0 0 0)",
+    )
+    base.add_argument(
+        "--rotate-deg",
+        type=number(),
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("ROLL", "PITCH", "YAW"),
+        help="rotation of F_b about its origin, R = Rz(yaw) Ry(pitch) Rx(roll) (default 0 0 0)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every sub-command."""
+    from .client import DEFAULT_AVERAGING_TIMEOUT_S, DEFAULT_TIMEOUT_S
+    from .serve import add_serve_arguments
+
+    parser = Parser(
+        prog="tracker-homing",
+        description="Pose of a 6-DoF tracker in a frame taught with three points, over Zenoh. "
+        "Exit codes: 0 ok, 1 refused by the service, 2 usage or configuration error, "
+        "3 no reply, cannot reach Zenoh, or more than one service answered.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     serve = commands.add_parser(
         "serve",
         help="run the service",
         description="Serve trackers over Zenoh until SIGINT/SIGTERM. Options override "
         "TRACKER_HOMING_* environment variables, which override --config.",
     )
-    serve.add_argument("--config", type=Path, metavar="FILE.toml", help="settings file (TOML)")
-    for flag, dest, metavar, text in _SERVE_LISTS:
-        serve.add_argument(flag, dest=dest, action="append", metavar=metavar, help=text)
-    for flag, options in _SERVE_OPTIONS:
-        serve.add_argument(flag, **options)
-    serve.add_argument(
-        "--zero-after-home",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="zero the orientation at P1 after homing (default off)",
-    )
-
-
-def _add_client_options(parser: argparse.ArgumentParser, timeout: float) -> None:
-    parser.add_argument("--tracker", default="vive1", help="tracker id (default vive1)")
-    parser.add_argument("--prefix", default="tracker", help="key prefix (default tracker)")
-    parser.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"Zenoh endpoint (repeatable; default {DEFAULT_ENDPOINT})",
-    )
-    parser.add_argument(
-        "--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config (e.g. credentials)"
-    )
-    parser.add_argument(
-        "--timeout", type=float, default=timeout, metavar="S", help=f"default {timeout:g} s"
-    )
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every sub-command."""
-    from ..sim.cli import add_sim_arguments
-
-    parser = argparse.ArgumentParser(
-        prog="tracker-homing",
-        description="Pose of a 6-DoF tracker in a frame taught with three points, over Zenoh.",
-    )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    _add_serve(commands)
-    for name in CLIENT_COMMANDS:
-        sub = commands.add_parser(name, help=f"{name} (prints the reply JSON)")
-        _add_client_options(sub, timeout=15.0 if name in ("teach", "zero") else 5.0)
-        if name in ("teach", "zero"):
-            sub.add_argument("--samples", type=int, metavar="N", help="samples to average")
+    add_serve_arguments(serve)
+    serve.set_defaults(run=_serve)
+    for name, text in AVERAGING.items():
+        sub = _add_client(commands, name, text, DEFAULT_AVERAGING_TIMEOUT_S)
+        _add_averaging_options(sub)
+        if name == "verify":
+            target = sub.add_mutually_exclusive_group(required=True)
+            target.add_argument(
+                "--point", type=number(int, ge=1, le=3), metavar="N", help="taught point 1, 2, 3"
+            )
+            target.add_argument(
+                "--expected",
+                type=number(),
+                nargs=3,
+                metavar=("X", "Y", "Z"),
+                help="a known point in F_c [m]",
+            )
+    for name, text in QUICK.items():
+        sub = _add_client(commands, name, text, DEFAULT_TIMEOUT_S)
+        if name == "status":
+            sub.add_argument("--json", action="store_true", help="JSON even on a terminal")
     watch = commands.add_parser("watch", help="show the live homed pose")
-    _add_client_options(watch, timeout=5.0)
-    watch.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    add_sim_arguments(commands.add_parser("sim", help="run a simulated tracker"))
+    add_tracker_options(watch)
+    add_connection_options(watch, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")
+    add_duration_option(watch)
+    watch.set_defaults(run=_watch)
+    _add_sim(commands)
     bridge = commands.add_parser("mavlink-bridge", help="MAVLink in, raw samples out on Zenoh")
-    _add_client_options(bridge, timeout=5.0)
+    add_tracker_options(bridge)
+    add_connection_options(bridge, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")
+    add_duration_option(bridge)
     bridge.add_argument("--mavlink-in", required=True, metavar="udpin:HOST:PORT")
-    bridge.add_argument("--convention", choices=("rexygen", "standard"), default="rexygen")
+    bridge.add_argument("--convention", choices=CONVENTIONS, default=CONVENTIONS[0])
     bridge.add_argument("--mavlink-tracker", action="append", default=[], metavar="SYSID:COMPID=ID")
+    bridge.set_defaults(run=_bridge)
     return parser
 
 
-def _serve(args: argparse.Namespace) -> int:
-    from ..io.service import configure_logging, run_service
-
-    configure_logging(logging.DEBUG if args.verbose else logging.INFO)
-    fields = {dest for _flag, dest, _m, _h in _SERVE_LISTS}
-    fields |= {flag[2:].replace("-", "_") for flag, _ in _SERVE_OPTIONS}
-    fields.add("zero_after_home")
-    overrides = {f: getattr(args, f) for f in fields if getattr(args, f) is not None}
-    try:
-        settings = load_settings(args.config, **overrides)
-    except (ValidationError, ValueError, FileNotFoundError) as exc:
-        print(f"tracker-homing serve: invalid settings: {exc}", file=sys.stderr)
-        return 2
-    try:
-        return run_service(settings)
-    except (ValueError, OSError) as exc:
-        logging.getLogger("tracker_homing").error("cannot serve: %s", exc)
-        return 1
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the `tracker-homing` console script."""
-    args = build_parser().parse_args(argv)
-    if args.command == "serve":
-        return _serve(args)
-    if args.command == "sim":
-        from ..sim.cli import run_sim
+    """Entry point of the `tracker-homing` console script; returns the exit code."""
+    code = _main(argv)
+    from .client import abandoned_open
 
-        return run_sim(args)
-    from .client import run_bridge, run_client_command, run_watch
+    if abandoned_open():  # a thread is still inside zenoh.open: leave without finalising
+        sys.stdout.flush()
+        sys.stderr.flush()
+        logging.shutdown()
+        os._exit(code)
+    return code
 
-    if args.command == "watch":
-        return run_watch(args)
-    if args.command == "mavlink-bridge":
-        return run_bridge(args)
-    return run_client_command(args)
+
+def _main(argv: Sequence[str] | None) -> int:
+    stop = stop_on_signals()
+    try:
+        args = build_parser().parse_args(argv)
+        if args.verbose and args.command != "serve":  # serve configures its own logging
+            logging.basicConfig(level=logging.DEBUG, stream=sys.stderr, format="%(message)s")
+        run: Run = args.run
+        return int(run(args, stop))
+    except SettingsError as exc:
+        for line in exc.lines:
+            print(f"tracker-homing: {line}", file=sys.stderr)
+        return ExitCode.USAGE
+    except ZenohConfigError as exc:
+        print(f"tracker-homing: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
+    except CommandFailed as exc:
+        print(f"tracker-homing: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("tracker-homing: interrupted", file=sys.stderr)
+        return ExitCode.NO_REPLY
 
 
 if __name__ == "__main__":

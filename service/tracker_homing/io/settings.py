@@ -1,58 +1,110 @@
 """Service configuration: command-line options over ``TRACKER_HOMING_*`` environment
-variables over a TOML config file over the embedded defaults (pydantic-settings)."""
+variables over a TOML config file over the defaults (pydantic-settings).
+
+:class:`ServiceSettings` is the one declaration of every ``serve`` setting: the homing
+parameters come from :class:`~tracker_homing.contract.params.HomingParams` (inherited, not
+retyped), the service's own settings are declared here with their bounds. The ``serve``
+flags, their help, the environment names and the TOML keys are all derived from these
+fields; a bad value from any source becomes one sentence naming that source.
+"""
 
 from __future__ import annotations
 
+import os
+import re
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
-from pydantic import Field, field_validator, model_validator
+from annotated_types import Ge, Gt, Le, Lt
+from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic.fields import FieldInfo
+from pydantic_core import ErrorDetails, PydanticUndefined
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
     SettingsConfigDict,
     TomlConfigSettingsSource,
 )
+from pydantic_settings import SettingsError as PydanticSettingsError
 
 from ..contract.keys import check_prefix, check_tracker_id
 from ..contract.params import HomingParams
+from ..core.mavlink_codec import Convention, OutFrame
+from .mavlink_udp import DEFAULT_OUT_RATE_HZ
+from .zenoh_config import Mode, ZenohConfigError, check_endpoint
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_PREFIX = "tracker"
+"""The key prefix: keys are ``{prefix}/{id}/...``."""
+DEFAULT_TRACKER = "vive1"
+"""The tracker id served, and addressed by the command line, when none is given."""
+ENV_PREFIX = "TRACKER_HOMING_"
 
 
-class ServiceSettings(BaseSettings):
-    """Everything `tracker-homing serve` can be told."""
+class CliOption(NamedTuple):
+    """How a setting reads on the ``serve`` command line, where the default would not do:
+    its ``metavar``, and its ``flag`` when that is not ``--`` + its name with dashes."""
 
-    model_config = SettingsConfigDict(env_prefix="TRACKER_HOMING_", extra="forbid")
+    metavar: str
+    flag: str | None = None
 
-    trackers: list[str] = Field(default_factory=lambda: ["vive1"], min_length=1)
-    prefix: str = "tracker"
-    mode: Literal["peer", "client", "router"] | None = Field(
-        None, description="Zenoh mode; default peer (or the --zenoh-config file's)"
+
+class ServiceSettings(HomingParams, BaseSettings):
+    """Everything `tracker-homing serve` can be told: the homing parameters and these."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid")
+
+    trackers: Annotated[list[str], CliOption("ID", "--tracker")] = Field(
+        default_factory=lambda: [DEFAULT_TRACKER],
+        min_length=1,
+        max_length=1000,
+        description="tracker id served (repeatable: one process serves several trackers)",
     )
-    listen: list[str] = Field(default_factory=list)
-    connect: list[str] = Field(default_factory=list)
-    zenoh_config: Path | None = None
-    calibration_path: str = "calibration/{id}.json"
-    avg_samples: int = Field(100, ge=1, le=100_000)
-    zero_after_home: bool = False
-    min_point_distance_m: float = Field(0.02, gt=0.0)
-    min_axis_angle_deg: float = Field(5.0, gt=0.0, lt=90.0)
-    max_spread_mm: float = Field(5.0, gt=0.0)
-    max_spread_deg: float = Field(2.0, gt=0.0)
-    avg_timeout_s: float = Field(10.0, gt=0.0)
-    loss_timeout_s: float = Field(0.5, gt=0.0, description="no sample for this long: lost")
-    max_payload_bytes: int = Field(65_536, ge=256, le=16 * 1024 * 1024)
+    prefix: str = Field(DEFAULT_PREFIX, description="key prefix: keys are {prefix}/{id}/...")
+    mode: Mode | None = Field(None, description="Zenoh mode; peer unless --zenoh-config says")
+    listen: Annotated[list[str], CliOption("ENDPOINT")] = Field(
+        default_factory=list,
+        description="endpoint to listen on (repeatable); peer and router default "
+        "tcp/127.0.0.1:7447 without --zenoh-config",
+    )
+    connect: Annotated[list[str], CliOption("ENDPOINT")] = Field(
+        default_factory=list, description="endpoint to connect to, e.g. a router (repeatable)"
+    )
+    zenoh_config: Path | None = Field(
+        None, description="Zenoh JSON5 config file (e.g. credentials); options override it"
+    )
+    calibration_path: Annotated[str, CliOption("TEMPLATE")] = Field(
+        "calibration/{prefix}/{id}.json",
+        description="calibration file; {prefix} and {id} are substituted",
+    )
+    loss_timeout_s: float = Field(
+        0.5, ge=0.05, le=3600.0, description="no sample for this long: tracking is lost [s]"
+    )
+    max_payload_bytes: int = Field(
+        65_536, ge=256, le=16 * 1024 * 1024, description="larger raw payloads are refused [bytes]"
+    )
     homed_congestion: Literal["drop", "block"] = Field(
         "drop", description="congestion control of the homed publisher"
     )
-    mavlink_in: str | None = None
-    mavlink_convention: Literal["rexygen", "standard"] = "rexygen"
-    mavlink_trackers: list[str] = Field(default_factory=list, description="SYSID:COMPID=ID")
-    mavlink_out: str | None = None
-    mavlink_out_frame: Literal["enu-to-ned", "none"] = "enu-to-ned"
-    mavlink_out_rate: float = Field(30.0, gt=0.0)
-    mavlink_out_tracker: str | None = None
+    mavlink_in: Annotated[str | None, CliOption("udpin:HOST:PORT")] = Field(
+        None, description="receive VISION_POSITION_ESTIMATE on udpin:HOST:PORT"
+    )
+    mavlink_convention: Convention = Field(
+        "rexygen", description="meaning of the MAVLink input fields"
+    )
+    mavlink_trackers: Annotated[list[str], CliOption("SYSID:COMPID=ID", "--mavlink-tracker")] = (
+        Field(default_factory=list, description="MAVLink sender to tracker id (repeatable)")
+    )
+    mavlink_out: Annotated[str | None, CliOption("udpout:HOST:PORT")] = Field(
+        None, description="send the homed pose to an autopilot at udpout:HOST:PORT"
+    )
+    mavlink_out_frame: OutFrame = Field("enu-to-ned", description="frame of the MAVLink output")
+    mavlink_out_rate: float = Field(
+        DEFAULT_OUT_RATE_HZ, ge=0.1, le=1000.0, description="MAVLink output at most this often [Hz]"
+    )
+    mavlink_out_tracker: Annotated[str | None, CliOption("ID")] = Field(
+        None, description="the tracker sent over MAVLink; default the first --tracker"
+    )
 
     @field_validator("trackers")
     @classmethod
@@ -68,29 +120,197 @@ class ServiceSettings(BaseSettings):
     def _valid_prefix(cls, prefix: str) -> str:
         return check_prefix(prefix)
 
+    @field_validator("listen", "connect")
+    @classmethod
+    def _valid_endpoints(cls, endpoints: list[str]) -> list[str]:
+        for endpoint in endpoints:
+            try:
+                check_endpoint(endpoint)
+            except ZenohConfigError as exc:
+                raise ValueError(str(exc)) from None
+        return endpoints
+
     @model_validator(mode="after")
     def _one_file_per_tracker(self) -> ServiceSettings:
         if len(self.trackers) > 1 and "{id}" not in self.calibration_path:
-            raise ValueError("calibration_path must contain {id} when serving several trackers")
+            raise ValueError(
+                "calibration_path must contain {id} when serving several trackers "
+                f"(got {self.calibration_path!r})"
+            )
         return self
 
     def homing_params(self) -> HomingParams:
         """The homing parameters (SPEC 2) of these settings."""
-        return HomingParams(
-            avg_samples=self.avg_samples,
-            zero_after_home=self.zero_after_home,
-            min_point_distance_m=self.min_point_distance_m,
-            min_axis_angle_deg=self.min_axis_angle_deg,
-            max_spread_mm=self.max_spread_mm,
-            max_spread_deg=self.max_spread_deg,
-            avg_timeout_s=self.avg_timeout_s,
+        return HomingParams.model_validate(self.model_dump(include=set(HomingParams.model_fields)))
+
+
+# ---------------------------------------------------------------------- derived names
+def option_flag(name: str) -> str:
+    """The ``serve`` flag of setting ``name`` (``avg_samples`` -> ``--avg-samples``)."""
+    for meta in ServiceSettings.model_fields[name].metadata:
+        if isinstance(meta, CliOption) and meta.flag is not None:
+            return meta.flag
+    return "--" + name.replace("_", "-")
+
+
+def env_name(name: str) -> str:
+    """The environment variable of setting ``name`` (``TRACKER_HOMING_AVG_SAMPLES``)."""
+    return ENV_PREFIX + name.upper()
+
+
+def _number(value: object) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def default_of(field: FieldInfo) -> Any:
+    """The default value of a settings field (its factory called)."""
+    if field.default_factory is not None:
+        return field.default_factory()  # type: ignore[call-arg]
+    return None if field.default is PydanticUndefined else field.default
+
+
+def describe_default(field: FieldInfo) -> str:
+    """The default as ``serve --help`` and the README show it (TOML spelling)."""
+    value = default_of(field)
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list):
+        return "[" + ", ".join(f'"{v}"' for v in value) + "]"
+    return _number(value)
+
+
+def describe_range(field: FieldInfo) -> str:
+    """The numeric bounds, e.g. ``1 … 100000`` or ``> 0``; empty when there are none."""
+    low = high = ""
+    for meta in field.metadata:
+        if isinstance(meta, Ge):
+            low = _number(meta.ge)
+        elif isinstance(meta, Gt):
+            low = f"> {_number(meta.gt)}"
+        elif isinstance(meta, Le):
+            high = _number(meta.le)
+        elif isinstance(meta, Lt):
+            high = f"< {_number(meta.lt)}"
+    if low and high and not low.startswith(">") and not high.startswith("<"):
+        return f"{low} … {high}"
+    return ", ".join(
+        part
+        for part in (
+            low if low.startswith(">") or not low else f">= {low}",
+            high if high.startswith("<") or not high else f"<= {high}",
         )
+        if part
+    )
+
+
+# ---------------------------------------------------------------------- loading
+class SettingsError(ValueError):
+    """Settings that cannot be used; ``lines`` are sentences naming the bad inputs."""
+
+    def __init__(self, lines: list[str]) -> None:
+        super().__init__("; ".join(lines))
+        self.lines = lines
+
+
+_BOUND_WORDS = {
+    "greater_than": ("gt", ">"),
+    "greater_than_equal": ("ge", ">="),
+    "less_than": ("lt", "<"),
+    "less_than_equal": ("le", "<="),
+}
+_KIND_WORDS = {
+    "int_parsing": "must be a whole number",
+    "int_type": "must be a whole number",
+    "int_from_float": "must be a whole number",
+    "float_parsing": "must be a number",
+    "float_type": "must be a number",
+    "finite_number": "must be a finite number",
+    "bool_parsing": "must be true or false",
+    "bool_type": "must be true or false",
+    "string_type": "must be text",
+    "list_type": "must be a list",
+    "path_type": "must be a file name",
+    "extra_forbidden": "is not a setting (see tracker-homing serve --help)",
+}
+
+
+def _sentence(error: ErrorDetails) -> str:
+    kind, ctx = error["type"], error.get("ctx") or {}
+    if kind in _BOUND_WORDS:
+        key, word = _BOUND_WORDS[kind]
+        return f"must be {word} {_number(ctx[key])}"
+    if kind == "literal_error":
+        return f"must be one of {ctx['expected']}"
+    if kind == "too_short":
+        return f"needs at least {ctx['min_length']} value(s)"
+    if kind == "too_long":
+        return f"takes at most {ctx['max_length']} values"
+    if kind == "value_error":
+        return str(ctx.get("error", error["msg"]))
+    return _KIND_WORDS.get(kind, error["msg"][:1].lower() + error["msg"][1:])
+
+
+def _shown(value: object) -> str:
+    text = value if isinstance(value, str) else repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _env_set(name: str) -> bool:
+    wanted = env_name(name)
+    return any(key.upper() == wanted for key in os.environ)
+
+
+def _describe(
+    exc: ValidationError,
+    overrides: Mapping[str, Any],
+    config_file: Path | None,
+    file_data: Mapping[str, Any],
+) -> list[str]:
+    lines: list[str] = []
+    for error in exc.errors():
+        name = str(error["loc"][0]) if error["loc"] else ""
+        sentence = _sentence(error)
+        if not name:
+            lines.append(sentence)
+            continue
+        if name in overrides:
+            where = option_flag(name) if name in ServiceSettings.model_fields else name
+        elif name in ServiceSettings.model_fields and _env_set(name):
+            where = env_name(name)
+        elif name in file_data:
+            where = f"{name} in {config_file}"
+        else:
+            where = name
+        got = "" if error["type"] in ("value_error", "extra_forbidden") else error["input"]
+        lines.append(f"{where}: {sentence}" + (f" (got {_shown(got)})" if got != "" else ""))
+    return lines
+
+
+def _file_source(config_file: Path) -> TomlConfigSettingsSource:
+    if not config_file.exists():
+        raise SettingsError([f"--config {config_file}: no such file"])
+    if not config_file.is_file():
+        raise SettingsError([f"--config {config_file}: not a file"])
+    try:
+        return TomlConfigSettingsSource(ServiceSettings, toml_file=config_file)
+    except OSError as exc:
+        raise SettingsError([f"--config {config_file}: cannot read it ({exc})"]) from None
+    except ValueError as exc:  # tomllib.TOMLDecodeError, UnicodeDecodeError
+        raise SettingsError([f"--config {config_file}: not valid TOML ({exc})"]) from None
 
 
 def load_settings(config_file: Path | None = None, **overrides: Any) -> ServiceSettings:
-    """Settings from ``overrides`` (the command line), the environment and ``config_file``."""
+    """Settings from ``overrides`` (the command line), the environment and ``config_file``.
 
-    class _FromFile(ServiceSettings):
+    SettingsError with one sentence per bad input, each naming where it came from (the
+    flag, the environment variable or the key in the file).
+    """
+    file_source = None if config_file is None else _file_source(config_file)
+    file_data: dict[str, Any] = {} if file_source is None else dict(file_source.toml_data)
+
+    class _Sources(ServiceSettings):
         @classmethod
         def settings_customise_sources(
             cls,
@@ -100,11 +320,16 @@ def load_settings(config_file: Path | None = None, **overrides: Any) -> ServiceS
             dotenv_settings: PydanticBaseSettingsSource,
             file_secret_settings: PydanticBaseSettingsSource,
         ) -> tuple[PydanticBaseSettingsSource, ...]:
-            sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
-            if config_file is not None:
-                sources.append(TomlConfigSettingsSource(settings_cls, toml_file=config_file))
-            return tuple(sources)
+            sources = (init_settings, env_settings)
+            return sources if file_source is None else (*sources, file_source)
 
-    if config_file is not None and not config_file.is_file():
-        raise FileNotFoundError(f"config file {config_file} not found")
-    return _FromFile(**overrides)
+    try:
+        return _Sources(**overrides)
+    except ValidationError as exc:
+        raise SettingsError(_describe(exc, overrides, config_file, file_data)) from None
+    except PydanticSettingsError as exc:
+        match = re.search(r'field "(\w+)"', str(exc))
+        name = match.group(1) if match else "a setting"
+        raise SettingsError(
+            [f'{env_name(name)}: must be JSON, e.g. ["vive1", "vive2"] for a list']
+        ) from None

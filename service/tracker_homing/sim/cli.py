@@ -1,72 +1,123 @@
-"""`tracker-homing sim`: the simulated tracker as a process, driven over Zenoh.
+"""`tracker-homing sim`: simulated trackers as a process, driven over Zenoh.
 
-Publishes at the chosen rate until SIGINT/SIGTERM and serves
-``{prefix}/{id}/sim/goto`` (a pose in F_c to move to) and ``{prefix}/{id}/sim/truth``
-(the hidden ``r_bc``/``p_bc``). With ``--mavlink-out`` the samples go out as MAVLink
-``VISION_POSITION_ESTIMATE`` instead of Zenoh raw (unless ``--zenoh-raw``).
+One process simulates one or several trackers (``--tracker`` repeated) that share one hidden
+base frame F_b. It publishes each tracker's raw samples at the chosen rate until
+SIGINT/SIGTERM (or ``--duration``) and serves, for every tracker ``{id}`` it simulates:
+
+- ``{prefix}/{id}/sim/goto``: move that tracker to a pose in F_c;
+- ``{prefix}/{id}/sim/base``: move the shared F_b (every tracker of this process);
+- ``{prefix}/{id}/sim/truth``: the hidden ``r_bc``/``p_bc`` now in force.
+
+With ``--mavlink-out`` the samples go out as MAVLink ``VISION_POSITION_ESTIMATE`` instead
+of Zenoh raw (unless ``--zenoh-raw``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
-from types import FrameType
 from typing import Any
 
 import orjson
 import zenoh
 
+from ..cli.arguments import add_duration_option, number
+from ..cli.client import Interrupted, open_session
+from ..cli.exit_codes import CommandFailed, ExitCode
+from ..contract.keys import check_tracker_id
 from ..core.mavlink_codec import CONVENTIONS, DEFAULT_COMPID, DEFAULT_SYSID
-from ..io.settings import DEFAULT_ENDPOINT
-from .simulator import MavlinkSink, SampleSink, SimulatedTracker, parse_pose_json
+from ..io.settings import DEFAULT_PREFIX, DEFAULT_TRACKER
+from ..io.signals import stop_on_signals
+from ..io.zenoh_config import DEFAULT_ENDPOINT, MODES, WAIT_FOREVER, build_config
+from .simulator import (
+    MavlinkSink,
+    SampleSink,
+    SimulatedCell,
+    SimulatedTracker,
+    parse_base_json,
+    parse_pose_json,
+    sim_key,
+)
 
 log = logging.getLogger("tracker_homing.sim")
+JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``tracker-homing sim`` options to ``parser`` (also used by ``python -m``)."""
-    parser.add_argument("--tracker", default="vive1", help="tracker id (default vive1)")
-    parser.add_argument("--prefix", default="tracker", help="key prefix (default tracker)")
+    """Add the ``tracker-homing sim`` options to ``parser``."""
     parser.add_argument(
-        "--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default peer)"
+        "--tracker",
+        dest="trackers",
+        action="append",
+        metavar="ID",
+        help=f"tracker id (repeatable: one base frame for all; default {DEFAULT_TRACKER})",
+    )
+    parser.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix ({DEFAULT_PREFIX})")
+    parser.add_argument(
+        "--mode", choices=MODES, default=None, help="Zenoh mode (default peer, or the file's)"
     )
     parser.add_argument(
         "--connect",
         action="append",
-        default=None,
         metavar="ENDPOINT",
         help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT} "
-        "unless --listen is given)",
+        "unless --listen or --zenoh-config is given)",
     )
     parser.add_argument(
-        "--listen", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on"
+        "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)"
     )
     parser.add_argument(
         "--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config (options win)"
     )
-    parser.add_argument("--rate", type=float, default=250.0, help="samples per second [Hz]")
-    parser.add_argument("--noise-mm", type=float, default=0.3, help="position sigma per axis [mm]")
     parser.add_argument(
-        "--noise-deg", type=float, default=0.05, help="orientation sigma per axis [deg]"
+        "--rate",
+        type=number(gt=0.0, le=10_000.0),
+        default=250.0,
+        metavar="HZ",
+        help="samples per second per tracker (default 250)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the hidden frame and noise")
+    parser.add_argument(
+        "--noise-mm",
+        type=number(ge=0.0, le=1000.0),
+        default=0.3,
+        metavar="MM",
+        help="position sigma per axis (default 0.3)",
+    )
+    parser.add_argument(
+        "--noise-deg",
+        type=number(ge=0.0, le=180.0),
+        default=0.05,
+        metavar="DEG",
+        help="orientation sigma per axis (default 0.05)",
+    )
+    parser.add_argument(
+        "--seed", type=number(int), default=0, help="seed of the hidden frame and noise (0)"
+    )
     parser.add_argument(
         "--rotmat", action="store_true", help="send 'rotmat' instead of 'orientation'"
     )
     parser.add_argument(
         "--position",
-        type=float,
+        type=number(),
         nargs=3,
         default=(0.0, 0.0, 0.0),
         metavar=("X", "Y", "Z"),
-        help="initial position in F_c [m] (default 0 0 0)",
+        help="initial position of every tracker in F_c [m] (default 0 0 0)",
     )
-    mavlink = parser.add_argument_group("MAVLink output (instead of Zenoh raw)")
+    parser.add_argument(
+        "--position-of",
+        nargs=4,
+        action="append",
+        default=[],
+        metavar=("ID", "X", "Y", "Z"),
+        help="initial position of tracker ID in F_c [m] (repeatable)",
+    )
+    add_duration_option(parser)
+    mavlink = parser.add_argument_group("MAVLink output (instead of Zenoh raw; one --tracker)")
     mavlink.add_argument(
         "--mavlink-out",
         default=None,
@@ -84,10 +135,16 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         "--mavlink-version", type=int, choices=(1, 2), default=2, help="framing (default 2)"
     )
     mavlink.add_argument(
-        "--mavlink-sysid", type=int, default=DEFAULT_SYSID, help=f"default {DEFAULT_SYSID}"
+        "--mavlink-sysid",
+        type=number(int, ge=0, le=255),
+        default=DEFAULT_SYSID,
+        help=f"default {DEFAULT_SYSID}",
     )
     mavlink.add_argument(
-        "--mavlink-compid", type=int, default=DEFAULT_COMPID, help=f"default {DEFAULT_COMPID}"
+        "--mavlink-compid",
+        type=number(int, ge=0, le=255),
+        default=DEFAULT_COMPID,
+        help=f"default {DEFAULT_COMPID}",
     )
     mavlink.add_argument(
         "--zenoh-raw",
@@ -96,6 +153,40 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         help="also publish raw samples on Zenoh (default: on, off with --mavlink-out)",
     )
     return parser
+
+
+def trackers_of(namespace: argparse.Namespace) -> list[str]:
+    """The simulated tracker ids (checked, distinct); CommandFailed (exit 2) otherwise."""
+    trackers: list[str] = list(namespace.trackers or [DEFAULT_TRACKER])
+    try:
+        for tracker in trackers:
+            check_tracker_id(tracker)
+    except ValueError as exc:
+        raise CommandFailed(f"--tracker: {exc}", ExitCode.USAGE) from None
+    if len(set(trackers)) != len(trackers):
+        raise CommandFailed("--tracker: a tracker id is given twice", ExitCode.USAGE)
+    return trackers
+
+
+def initial_positions(
+    namespace: argparse.Namespace, trackers: Sequence[str]
+) -> dict[str, tuple[float, float, float]]:
+    """Each tracker's first position in F_c [m]: ``--position-of``, else ``--position``."""
+    to_number = number()
+    x, y, z = (float(v) for v in namespace.position)
+    positions = dict.fromkeys(trackers, (x, y, z))
+    for tracker, *coordinates in namespace.position_of:
+        if tracker not in positions:
+            raise CommandFailed(
+                f"--position-of {tracker}: not a simulated tracker (add --tracker {tracker})",
+                ExitCode.USAGE,
+            )
+        try:
+            px, py, pz = (float(to_number(c)) for c in coordinates)
+        except argparse.ArgumentTypeError as exc:
+            raise CommandFailed(f"--position-of {tracker}: {exc}", ExitCode.USAGE) from None
+        positions[tracker] = (px, py, pz)
+    return positions
 
 
 def publishes_zenoh_raw(namespace: argparse.Namespace) -> bool:
@@ -108,23 +199,21 @@ def publishes_zenoh_raw(namespace: argparse.Namespace) -> bool:
 
 
 def sim_zenoh_config(namespace: argparse.Namespace) -> zenoh.Config:
-    """The Zenoh config of ``tracker-homing sim``: the file (if any), then the options."""
-    cfg: zenoh.Config = zenoh.Config()
-    if namespace.zenoh_config:
-        cfg = zenoh.Config.from_file(namespace.zenoh_config)
+    """The simulator's policy: the file (if any), then the options; by default a peer that
+    connects to tcp/127.0.0.1:7447, waits for its router in client mode and reconnects."""
     listen: list[str] = list(namespace.listen or [])
     connect: list[str] = list(namespace.connect or [])
     if not connect and not listen and not namespace.zenoh_config:
         connect = [DEFAULT_ENDPOINT]
-    cfg.insert_json5("mode", json.dumps(namespace.mode))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    if listen or not namespace.zenoh_config:
-        cfg.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect or not namespace.zenoh_config:
-        cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    if namespace.mode == "client":
-        cfg.insert_json5("connect/timeout_ms", "-1")  # wait for the router instead of failing
-    return cfg
+    return build_config(
+        namespace.mode,
+        listen,
+        connect,
+        namespace.zenoh_config,
+        connect_timeout_s=WAIT_FOREVER,
+        reconnect=True,
+        multicast_scouting=False,
+    )
 
 
 def build_extra_sinks(namespace: argparse.Namespace) -> list[SampleSink]:
@@ -147,139 +236,157 @@ def build_extra_sinks(namespace: argparse.Namespace) -> list[SampleSink]:
 
 
 def _reply_json(query: zenoh.Query, doc: dict[str, Any]) -> None:
-    query.reply(query.key_expr, orjson.dumps(doc), encoding=zenoh.Encoding.APPLICATION_JSON)
+    query.reply(query.key_expr, orjson.dumps(doc), encoding=JSON)
 
 
-def _reply_error(query: zenoh.Query, code: str, message: str) -> None:
-    doc = {"ok": False, "error": code, "message": message}
-    query.reply_err(orjson.dumps(doc), encoding=zenoh.Encoding.APPLICATION_JSON)
-
-
-def _guarded(handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
+def _guarded(tracker: str, handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
     """A queryable callback that always replies: any exception becomes a reply_err."""
 
     def callback(query: zenoh.Query) -> None:
         try:
             handler(query)
-        except ValueError as exc:
-            _reply_error(query, "bad_request", str(exc))
         except Exception as exc:
-            log.exception("sim: query %s failed", query.key_expr)
+            if isinstance(exc, ValueError):
+                code, message = "bad_request", str(exc)
+            else:
+                log.exception("sim: query %s failed", query.key_expr)
+                code, message = "internal", f"{type(exc).__name__}: {exc}"
+            doc = {"tracker": tracker, "ok": False, "error": code, "message": message}
             try:
-                _reply_error(query, "internal", f"{type(exc).__name__}: {exc}")
+                query.reply_err(orjson.dumps(doc), encoding=JSON)
             except Exception:
                 log.exception("sim: reply_err failed")
 
     return callback
 
 
+def _payload(query: zenoh.Query, control: str) -> bytes:
+    if query.payload is None:
+        raise ValueError(f"sim/{control} needs a JSON payload")
+    return query.payload.to_bytes()
+
+
 def declare_sim_queryables(
-    session: zenoh.Session, sim: SimulatedTracker
+    session: zenoh.Session, cell: SimulatedCell
 ) -> list[zenoh.Queryable[None]]:
-    """Declare ``{prefix}/{id}/sim/goto`` and ``{prefix}/{id}/sim/truth`` for ``sim``."""
-    base = f"{sim.prefix}/{sim.tracker_id}/sim"
+    """Declare ``sim/goto``, ``sim/base`` and ``sim/truth`` for every tracker of ``cell``."""
+    queryables: list[zenoh.Queryable[None]] = []
+    for sim in cell.trackers.values():
+        queryables += _declare_for(session, cell, sim)
+    return queryables
+
+
+def _declare_for(
+    session: zenoh.Session, cell: SimulatedCell, sim: SimulatedTracker
+) -> list[zenoh.Queryable[None]]:
+    tracker = sim.tracker_id
 
     def goto(query: zenoh.Query) -> None:
-        payload = query.payload
-        if payload is None:
-            raise ValueError("sim/goto needs a pose payload")
-        position, q = parse_pose_json(payload.to_bytes())
+        position, q = parse_pose_json(_payload(query, "goto"))
         sim.move_to(position, q)
         w, x, y, z = q
         _reply_json(
             query,
             {
                 "ok": True,
-                "tracker": sim.tracker_id,
+                "tracker": tracker,
                 "position": {"x": position[0], "y": position[1], "z": position[2]},
                 "orientation": {"x": x, "y": y, "z": z, "w": w},
                 "seq": sim.samples_sent,
             },
         )
 
-    def truth(query: zenoh.Query) -> None:
-        _reply_json(query, {"ok": True, "tracker": sim.tracker_id, **sim.truth.to_json()})
+    def base(query: zenoh.Query) -> None:
+        offset = parse_base_json(_payload(query, "base"))
+        seqs = cell.move_base(offset)
+        _reply_json(query, {"ok": True, "tracker": tracker, **offset.to_json(), "seq": seqs})
 
+    def truth(query: zenoh.Query) -> None:
+        doc = {"ok": True, "tracker": tracker, **sim.truth.to_json()}
+        _reply_json(query, {**doc, "base_offset": cell.base.offset.to_json()})
+
+    handlers = {"goto": goto, "base": base, "truth": truth}
     return [
-        session.declare_queryable(f"{base}/goto", _guarded(goto)),
-        session.declare_queryable(f"{base}/truth", _guarded(truth)),
+        session.declare_queryable(sim_key(sim.prefix, tracker, control), _guarded(tracker, fn))
+        for control, fn in handlers.items()
     ]
 
 
 def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = None) -> int:
-    """Run ``tracker-homing sim`` until SIGINT/SIGTERM (or ``stop_event``). Returns the exit code.
+    """Run ``tracker-homing sim`` until SIGINT/SIGTERM, ``--duration`` or ``stop_event``.
 
-    Signal handlers are installed only when called from the main thread.
+    Returns the exit code; CommandFailed (or ZenohConfigError) for a usage error. Signal
+    handlers are installed only when called from the main thread.
     """
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(message)s")
-    stop = stop_event if stop_event is not None else threading.Event()
-    if threading.current_thread() is threading.main_thread():
-
-        def on_signal(_signum: int, _frame: FrameType | None) -> None:
-            stop.set()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_on_signals(stop_event)
+    ends = None if namespace.duration is None else time.monotonic() + namespace.duration
+    trackers = trackers_of(namespace)
+    positions = initial_positions(namespace, trackers)
+    if namespace.mavlink_out is not None and len(trackers) > 1:
+        raise CommandFailed("--mavlink-out takes exactly one --tracker", ExitCode.USAGE)
+    cfg = sim_zenoh_config(namespace)
     try:
-        cfg = sim_zenoh_config(namespace)
         extra = build_extra_sinks(namespace)
-    except (ValueError, OSError, zenoh.ZError) as exc:
-        print(f"sim: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError) as exc:
+        raise CommandFailed(f"--mavlink-out: {exc}", ExitCode.USAGE) from None
     try:
-        session = zenoh.open(cfg)
-    except zenoh.ZError as exc:
-        print(f"sim: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        where = ", ".join(namespace.connect or namespace.listen or [DEFAULT_ENDPOINT])
+        timeout = None if ends is None else max(0.0, ends - time.monotonic())
+        session = open_session(cfg, timeout_s=timeout, stop=stop, where=where, grace_s=0.0)
+    except Interrupted:
         for sink in extra:
             sink.close()
-        return 1
+        return ExitCode.OK
     with session:
         zenoh_raw = publishes_zenoh_raw(namespace)
-        sim = SimulatedTracker(
+        cell = SimulatedCell(
             session if zenoh_raw else None,
-            namespace.tracker,
+            trackers,
             prefix=namespace.prefix,
             rate_hz=namespace.rate,
             noise_mm=namespace.noise_mm,
             noise_deg=namespace.noise_deg,
             seed=namespace.seed,
             rotmat=namespace.rotmat,
-            extra_sinks=extra,
+            extra_sinks={trackers[0]: extra},
         )
-        sim.move_to(namespace.position)
-        queryables = declare_sim_queryables(session, sim)
-        with sim:
-            targets = ([sim.key] if zenoh_raw else []) + [
-                f"MAVLink {sink.endpoint} ({sink.convention}, v{sink.mavlink_version})"
-                for sink in extra
-                if isinstance(sink, MavlinkSink)
-            ]
-            log.info(
-                "sim: tracker %s publishing %s at %g Hz (noise %g mm, %g deg, seed %d); "
-                "control on %s/%s/sim/{goto,truth}",
-                sim.tracker_id,
-                " and ".join(targets) or "nowhere",
-                sim.rate_hz,
-                sim.noise_mm,
-                sim.noise_deg,
-                namespace.seed,
-                sim.prefix,
-                sim.tracker_id,
-            )
-            stop.wait()  # a signal handler (main thread) or the caller sets it
+        for tracker, sim in cell.trackers.items():
+            sim.move_to(positions[tracker])
+        queryables = declare_sim_queryables(session, cell)
+        with cell:
+            for sim in cell.trackers.values():
+                targets = ([sim.key] if zenoh_raw else []) + [
+                    f"MAVLink {sink.endpoint} ({sink.convention}, v{sink.mavlink_version})"
+                    for sink in (extra if sim.tracker_id == trackers[0] else [])
+                    if isinstance(sink, MavlinkSink)
+                ]
+                log.info(
+                    "sim: tracker %s publishing %s at %g Hz (noise %g mm, %g deg, seed %d); "
+                    "control on %s/%s/sim/{goto,base,truth}",
+                    sim.tracker_id,
+                    " and ".join(targets) or "nowhere",
+                    sim.rate_hz,
+                    sim.noise_mm,
+                    sim.noise_deg,
+                    namespace.seed,
+                    sim.prefix,
+                    sim.tracker_id,
+                )
+            stop.wait(None if ends is None else max(0.0, ends - time.monotonic()))
         for queryable in queryables:
             queryable.undeclare()
-        log.info("sim: stopped after %d samples", sim.samples_sent)
-    return 0
+        sent = sum(sim.samples_sent for sim in cell.trackers.values())
+        log.info("sim: stopped after %d samples", sent)
+    return ExitCode.OK
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m tracker_homing.sim_cli``: the same as ``tracker-homing sim``."""
-    parser = add_sim_arguments(
-        argparse.ArgumentParser(prog="tracker-homing sim", description="A simulated tracker.")
-    )
-    return run_sim(parser.parse_args(argv))
+    """``python -m tracker_homing.sim.cli``: the same as ``tracker-homing sim``."""
+    from ..cli.main import main as cli_main
+
+    return cli_main(["sim", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

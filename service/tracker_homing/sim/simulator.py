@@ -14,6 +14,11 @@ is the wall time [s]. The ground truth never leaves the simulator except through
 :attr:`SimulatedTracker.truth` and the ``sim/truth`` queryable, so a test can
 check that the service recovers it.
 
+Several trackers can share one hidden frame (:class:`SimulatedCell`, one ``sim`` process
+for ``vive1`` and a reference tracker ``ref1``), and that frame can be moved as a bumped base
+station moves it (:meth:`SharedBase.move`): every tracker's raw samples then change by the
+same rigid motion of F_b, ``p_b' = R_d p_b + t_d``, ``R_b,tr' = R_d R_b,tr``.
+
 Samples go to *sinks* (:class:`SampleSink`); the default one publishes JSON on
 ``{prefix}/{id}/raw``. Other transports plug in as extra sinks, see
 :func:`build_extra_sinks`: :class:`MavlinkSink` sends each sample as a MAVLink
@@ -32,7 +37,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Protocol
@@ -41,6 +46,7 @@ import numpy as np
 import orjson
 import zenoh
 
+from ..contract.keys import TrackerKeys
 from ..core.mavlink_codec import (
     DEFAULT_COMPID,
     DEFAULT_SYSID,
@@ -58,18 +64,39 @@ from ..core.rotations import (
     quat_multiply,
     quat_normalize,
     quat_to_matrix,
+    zyx_deg_to_matrix,
 )
 from ..io.mavlink_udp import open_udpout
+from ..io.settings import DEFAULT_PREFIX
 
 __all__ = [
+    "SIM_CONTROLS",
+    "BaseOffset",
     "MavlinkSink",
     "SampleSink",
+    "SharedBase",
     "SimSample",
     "SimTruth",
+    "SimulatedCell",
     "SimulatedTracker",
     "ZenohSink",
+    "parse_base_json",
     "parse_pose_json",
+    "sim_key",
 ]
+
+SIM_CONTROLS = ("goto", "truth", "base")
+"""The simulator's queryables under ``{prefix}/{id}/sim/``."""
+MAX_BASE_SHIFT_MM = 100_000.0
+"""``sim base`` moves F_b by at most this much [mm] (100 m)."""
+
+
+def sim_key(prefix: str, tracker: str, control: str) -> str:
+    """``{prefix}/{id}/sim/{control}`` (``goto``, ``truth`` or ``base``)."""
+    if control not in SIM_CONTROLS:
+        raise ValueError(f"unknown simulator control {control!r}")
+    return f"{TrackerKeys(prefix, tracker).base}/sim/{control}"
+
 
 log = logging.getLogger("tracker_homing.sim")
 
@@ -117,6 +144,17 @@ class SimTruth:
         q_b = quat_normalize(quat_multiply(self.q_bc, as_quat(rotation_c)))
         return p_b, q_b
 
+    def moved(self, translate_m: Vec3, r_delta: Mat3) -> SimTruth:
+        """This frame after F_b moved: rotated by ``r_delta`` about its origin, then shifted by
+        ``translate_m`` [m]: ``R_bc' = R_d R_bc``, ``p_bc' = R_d p_bc + t_d``."""
+        r, p = r_delta, self.p_bc
+        r_bc = tuple(
+            tuple(sum(r[i][k] * self.r_bc[k][j] for k in range(3)) for j in range(3))
+            for i in range(3)
+        )
+        p_bc = tuple(sum(r[i][k] * p[k] for k in range(3)) + translate_m[i] for i in range(3))
+        return SimTruth(r_bc=r_bc, p_bc=p_bc)  # type: ignore[arg-type]
+
     def to_json(self) -> dict[str, Any]:
         """The ``sim/truth`` reply: ``{"r_bc": [[...]], "p_bc": {x,y,z}, "q_bc": {x,y,z,w}}``."""
         w, x, y, z = self.q_bc
@@ -125,6 +163,78 @@ class SimTruth:
             "p_bc": {"x": self.p_bc[0], "y": self.p_bc[1], "z": self.p_bc[2]},
             "q_bc": {"x": x, "y": y, "z": z, "w": w},
         }
+
+
+@dataclass(frozen=True, slots=True)
+class BaseOffset:
+    """Where F_b is relative to where the simulation began: rotated by ``rotate_deg``
+    (roll, pitch, yaw [deg]; R_d = Rz(yaw) Ry(pitch) Rx(roll)) about its origin, then
+    shifted by ``translate_mm`` [mm]."""
+
+    translate_mm: Vec3 = (0.0, 0.0, 0.0)
+    rotate_deg: Vec3 = (0.0, 0.0, 0.0)
+
+    @property
+    def r_delta(self) -> Mat3:
+        """R_d, the rotation of F_b."""
+        roll, pitch, yaw = self.rotate_deg
+        return zyx_deg_to_matrix(yaw, pitch, roll)
+
+    @property
+    def t_delta_m(self) -> Vec3:
+        """t_d, the shift of F_b [m]."""
+        x, y, z = self.translate_mm
+        return (x * 1e-3, y * 1e-3, z * 1e-3)
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"translate_mm": {x,y,z}, "rotate_deg": {roll,pitch,yaw}}``."""
+        x, y, z = self.translate_mm
+        roll, pitch, yaw = self.rotate_deg
+        return {
+            "translate_mm": {"x": x, "y": y, "z": z},
+            "rotate_deg": {"roll": roll, "pitch": pitch, "yaw": yaw},
+        }
+
+
+class SharedBase:
+    """The hidden frame shared by the trackers of one simulated cell; thread-safe.
+
+    :meth:`move` sets where F_b is relative to where it began (not cumulative: a zero
+    offset puts it back) and applies it to every attached tracker at once.
+    """
+
+    def __init__(self, initial: SimTruth) -> None:
+        self.initial = initial
+        self._lock = threading.Lock()
+        self._truth = initial
+        self._offset = BaseOffset()
+        self._trackers: list[SimulatedTracker] = []
+
+    @property
+    def truth(self) -> SimTruth:
+        """The transform of F_c into the (possibly moved) F_b now in force."""
+        return self._truth
+
+    @property
+    def offset(self) -> BaseOffset:
+        """The displacement of F_b from where it began."""
+        return self._offset
+
+    def attach(self, tracker: SimulatedTracker) -> SimTruth:
+        """Register ``tracker`` (called by its constructor); returns the truth in force."""
+        with self._lock:
+            self._trackers.append(tracker)
+            return self._truth
+
+    def move(self, offset: BaseOffset) -> dict[str, int]:
+        """Put F_b at ``offset`` from where it began, for every tracker.
+
+        Returns, per tracker id, the first ``seq`` whose sample reflects the move.
+        """
+        with self._lock:
+            truth = self.initial.moved(offset.t_delta_m, offset.r_delta)
+            self._truth, self._offset = truth, offset
+            return {tracker.tracker_id: tracker.rebase(truth) for tracker in self._trackers}
 
 
 def as_quat(rotation: Rotation) -> Quat:
@@ -275,7 +385,8 @@ class SimulatedTracker:
     ``rate_hz`` samples per second; ``noise_mm`` position sigma per axis [mm];
     ``noise_deg`` orientation sigma per axis of the rotation-vector noise [deg];
     ``seed`` fixes the hidden frame and the noise. ``truth`` replaces the random
-    hidden frame. ``session=None`` publishes only to ``extra_sinks``.
+    hidden frame; ``base`` shares one with other trackers (see :class:`SimulatedCell`).
+    ``session=None`` publishes only to ``extra_sinks``.
 
     Thread-safe: :meth:`move_to`, :meth:`jump`, :meth:`pause`, :meth:`resume` and
     :meth:`send_samples` may be called from any thread while it runs.
@@ -285,13 +396,14 @@ class SimulatedTracker:
         self,
         session: zenoh.Session | None,
         tracker_id: str,
-        prefix: str = "tracker",
+        prefix: str = DEFAULT_PREFIX,
         rate_hz: float = 250.0,
         noise_mm: float = 0.3,
         noise_deg: float = 0.05,
         seed: int = 0,
         *,
         truth: SimTruth | None = None,
+        base: SharedBase | None = None,
         rotmat: bool = False,
         random_signs: bool = True,
         congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.BLOCK,
@@ -310,8 +422,13 @@ class SimulatedTracker:
         self._sigma_p = self.noise_mm * 1e-3
         self._sigma_r = math.radians(self.noise_deg)
         self._random_signs = random_signs
+        if truth is not None and base is not None:
+            raise ValueError("give a truth or a shared base, not both")
         self._rng = np.random.default_rng(seed)
-        self._truth = truth if truth is not None else random_truth(self._rng)
+        if base is None:
+            base = SharedBase(truth if truth is not None else random_truth(self._rng))
+        self.base = base
+        self._truth = base.attach(self)
         self._session = session
         self._rotmat = rotmat
         self._congestion_control = congestion_control
@@ -337,7 +454,7 @@ class SimulatedTracker:
     # ------------------------------------------------------------------ properties
     @property
     def truth(self) -> SimTruth:
-        """The hidden R_bc and p_bc [m]."""
+        """The hidden R_bc and p_bc [m] now in force (the shared base may have moved)."""
         return self._truth
 
     @property
@@ -476,6 +593,16 @@ class SimulatedTracker:
         with self._emit_lock:
             return self._next_sample()
 
+    def rebase(self, truth: SimTruth) -> int:
+        """Use ``truth`` from the next sample on (called by :meth:`SharedBase.move`).
+
+        Returns that sample's ``seq``.
+        """
+        with self._emit_lock:
+            self._truth = truth
+            self._target_b = truth.to_base(*self._commanded)
+            return self._seq
+
     # ------------------------------------------------------------------ internals
     def _set_commanded(self, p: Vec3, q: Quat) -> None:
         self._commanded = (p, q)
@@ -554,6 +681,77 @@ class SimulatedTracker:
                     next_t = time.monotonic()
 
 
+class SimulatedCell:
+    """Several simulated trackers sharing one hidden base frame, as in one ``sim`` process.
+
+    The base frame comes from ``seed`` (or ``truth``) exactly as a lone
+    :class:`SimulatedTracker`'s would; tracker ``i`` draws its noise from ``seed + i``.
+    ``extra_sinks`` maps tracker ids to their extra sinks. Thread-safe like the trackers.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session | None,
+        tracker_ids: Sequence[str],
+        prefix: str = DEFAULT_PREFIX,
+        rate_hz: float = 250.0,
+        noise_mm: float = 0.3,
+        noise_deg: float = 0.05,
+        seed: int = 0,
+        *,
+        truth: SimTruth | None = None,
+        rotmat: bool = False,
+        congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.BLOCK,
+        extra_sinks: Mapping[str, Sequence[SampleSink]] | None = None,
+    ) -> None:
+        if not tracker_ids or len(set(tracker_ids)) != len(tracker_ids):
+            raise ValueError("a simulated cell needs distinct tracker ids")
+        initial = truth if truth is not None else random_truth(np.random.default_rng(seed))
+        self.base = SharedBase(initial)
+        self.trackers = {
+            tracker_id: SimulatedTracker(
+                session,
+                tracker_id,
+                prefix=prefix,
+                rate_hz=rate_hz,
+                noise_mm=noise_mm,
+                noise_deg=noise_deg,
+                seed=seed + i,
+                base=self.base,
+                rotmat=rotmat,
+                congestion_control=congestion_control,
+                extra_sinks=(extra_sinks or {}).get(tracker_id, ()),
+            )
+            for i, tracker_id in enumerate(tracker_ids)
+        }
+
+    def move_base(self, offset: BaseOffset) -> dict[str, int]:
+        """Put F_b at ``offset`` from where it began; the first ``seq`` per tracker."""
+        return self.base.move(offset)
+
+    def start(self) -> SimulatedCell:
+        """Start every tracker's publishing."""
+        for tracker in self.trackers.values():
+            tracker.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop every tracker (idempotent)."""
+        for tracker in self.trackers.values():
+            tracker.stop()
+
+    def __enter__(self) -> SimulatedCell:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+
 def _as_vec3(v: Sequence[float] | FloatArray) -> Vec3:
     x, y, z = (float(c) for c in v)
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
@@ -561,18 +759,33 @@ def _as_vec3(v: Sequence[float] | FloatArray) -> Vec3:
     return (x, y, z)
 
 
-def parse_pose_json(payload: bytes) -> tuple[Vec3, Quat]:
-    """Parse a ``sim/goto`` payload: ``{"position": {x,y,z}, "orientation": {x,y,z,w}}`` in F_c.
-
-    ``orientation`` may be left out (identity) or replaced by ``"rotmat": [[...]]``.
-    Raises ValueError with a message for a person.
-    """
+def _json_object(payload: bytes, shape: str) -> dict[str, Any]:
     try:
         doc = json.loads(payload)
     except (ValueError, UnicodeDecodeError) as exc:
         raise ValueError(f"payload is not JSON: {exc}") from exc
-    if not isinstance(doc, dict) or not isinstance(doc.get("position"), dict):
-        raise ValueError('expected {"position": {"x": .., "y": .., "z": ..}, "orientation": ..}')
+    if not isinstance(doc, dict):
+        raise ValueError(f"expected {shape}")
+    return doc
+
+
+def _rpy(doc: Any) -> Vec3:
+    if not isinstance(doc, dict):
+        raise TypeError('expected {"roll": .., "pitch": .., "yaw": ..} in degrees')
+    return _as_vec3((doc["roll"], doc["pitch"], doc["yaw"]))
+
+
+def parse_pose_json(payload: bytes) -> tuple[Vec3, Quat]:
+    """Parse a ``sim/goto`` payload: ``{"position": {x,y,z}, "orientation": {x,y,z,w}}`` in F_c.
+
+    ``orientation`` may be left out (identity) or replaced by ``"rotmat": [[...]]`` or by
+    ``"rpy_deg": {"roll", "pitch", "yaw"}`` (R_c,tr = Rz(yaw) Ry(pitch) Rx(roll)).
+    Raises ValueError with a message for a person.
+    """
+    shape = '{"position": {"x": .., "y": .., "z": ..}, "orientation": ..}'
+    doc = _json_object(payload, shape)
+    if not isinstance(doc.get("position"), dict):
+        raise ValueError(f"expected {shape}")
     try:
         pos = doc["position"]
         position = _as_vec3((pos["x"], pos["y"], pos["z"]))
@@ -581,8 +794,32 @@ def parse_pose_json(payload: bytes) -> tuple[Vec3, Quat]:
             rotation: Rotation = (float(o["w"]), float(o["x"]), float(o["y"]), float(o["z"]))
         elif doc.get("rotmat") is not None:
             rotation = np.asarray(doc["rotmat"], dtype=np.float64)
+        elif doc.get("rpy_deg") is not None:
+            roll, pitch, yaw = _rpy(doc["rpy_deg"])
+            rotation = np.asarray(zyx_deg_to_matrix(yaw, pitch, roll), dtype=np.float64)
         else:
             rotation = IDENTITY_QUAT
         return position, as_quat(rotation)
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"bad pose: {exc!r}") from exc
+
+
+def parse_base_json(payload: bytes) -> BaseOffset:
+    """Parse a ``sim/base`` payload: ``{"translate_mm": {x,y,z}, "rotate_deg": {roll,pitch,yaw}}``.
+
+    Either may be left out (zero). At most :data:`MAX_BASE_SHIFT_MM` per axis; ValueError
+    with a message for a person.
+    """
+    doc = _json_object(payload, '{"translate_mm": {"x": ..}, "rotate_deg": {"roll": ..}}')
+    unknown = sorted(set(doc) - {"translate_mm", "rotate_deg"})
+    if unknown:
+        raise ValueError(f"unknown field(s) {', '.join(unknown)}: use translate_mm, rotate_deg")
+    try:
+        shift = doc.get("translate_mm") or {"x": 0.0, "y": 0.0, "z": 0.0}
+        translate = _as_vec3((shift["x"], shift["y"], shift["z"]))
+        rotate = _rpy(doc.get("rotate_deg") or {"roll": 0.0, "pitch": 0.0, "yaw": 0.0})
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"bad base offset: {exc!r}") from exc
+    if max(abs(v) for v in translate) > MAX_BASE_SHIFT_MM:
+        raise ValueError(f"translate_mm must be within ±{MAX_BASE_SHIFT_MM:g} mm per axis")
+    return BaseOffset(translate_mm=translate, rotate_deg=rotate)

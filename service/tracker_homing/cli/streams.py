@@ -1,0 +1,181 @@
+"""The long-running client commands: ``watch`` (the live homed pose) and ``mavlink-bridge``.
+
+Both stop within a fraction of a second of SIGINT/SIGTERM or at ``--duration``, in every
+state (connecting included), and exit 0 then; 3 when Zenoh cannot be reached within
+``--timeout`` (or ``--duration`` ends first); 2 for a usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import orjson
+import zenoh
+
+from ..contract.keys import TrackerKeys
+from ..io.mavlink_udp import MavlinkReceiver, parse_tracker_map
+from .client import Interrupted, client_config, open_session
+from .commands import check_target, say, where
+from .exit_codes import CommandFailed, ExitCode
+
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def _ends(args: argparse.Namespace) -> float | None:
+    return None if args.duration is None else time.monotonic() + args.duration
+
+
+def _open(
+    args: argparse.Namespace, stop: threading.Event, ends: float | None
+) -> zenoh.Session | None:
+    """The session (reconnecting after a restart of its peer), or None when stopped first."""
+    check_target(args)
+    timeout = args.timeout if ends is None else min(args.timeout, ends - time.monotonic())
+    timeout = max(0.0, timeout)
+    config = client_config(args.connect, timeout, args.zenoh_config, reconnect=True)
+    try:
+        return open_session(config, timeout_s=timeout, stop=stop, where=where(args))
+    except Interrupted:
+        return None
+
+
+def _wait(stop: threading.Event, ends: float | None, interval_s: float | None = None) -> bool:
+    """Wait for ``interval_s`` (None: until the end); False once it is time to stop."""
+    if ends is not None:
+        remaining = ends - time.monotonic()
+        interval_s = remaining if interval_s is None else min(interval_s, remaining)
+    if interval_s is not None and interval_s <= 0.0:
+        return False
+    return not stop.wait(interval_s)
+
+
+def format_pose(doc: dict[str, Any], rate_hz: float) -> str:
+    """One ``watch`` line: rate, position [mm], ZYX [deg], flags [Homed Zeroed order Avg]."""
+    p = doc["position"]
+    gamma, beta, alpha = doc["zyx_deg"]
+    flags = "".join(
+        (
+            "H" if doc["home_done"] else "-",
+            "Z" if doc["zero_done"] else "-",
+            str(doc["teach_point_order"]),
+            "A" if doc["waiting_for_avg"] else "-",
+        )
+    )
+    return (
+        f"{doc['tracker']} {doc['frame']:5} {rate_hz:7.1f} Hz  "
+        f"x {p['x'] * 1000:9.2f} y {p['y'] * 1000:9.2f} z {p['z'] * 1000:9.2f} mm  "
+        f"zyx {gamma:8.2f} {beta:7.2f} {alpha:8.2f} deg  [{flags}] seq {doc['seq']}"
+    )
+
+
+def _decode(payload: bytes) -> Any:
+    try:
+        return orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        return None
+
+
+def run_watch(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
+    """Show the live homed pose, one line refreshed in place on a terminal (else one per 0.1 s)."""
+    ends = _ends(args)
+    session = _open(args, stop, ends)
+    if session is None:
+        return ExitCode.OK
+    latest: list[bytes] = []
+    arrivals: deque[float] = deque(maxlen=10_000)
+
+    def on_pose(sample: zenoh.Sample) -> None:
+        latest[:] = [sample.payload.to_bytes()]
+        arrivals.append(time.monotonic())
+
+    tty = sys.stdout.isatty()
+    key = TrackerKeys(args.prefix, args.tracker).homed
+    with session:
+        session.declare_subscriber(key, on_pose)
+        while _wait(stop, ends, 0.1):
+            now = time.monotonic()
+            rate = sum(1 for t in list(arrivals) if now - t <= 1.0)
+            doc = _decode(latest[0]) if latest else None
+            line = (
+                format_pose(doc, float(rate)) if isinstance(doc, dict) else f"waiting for {key} ..."
+            )
+            sys.stdout.write(f"\r\033[K{line}" if tty else line + "\n")
+            sys.stdout.flush()
+    if tty:
+        sys.stdout.write("\n")
+    return ExitCode.OK
+
+
+def run_bridge(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
+    """MAVLink VISION_POSITION_ESTIMATE in, raw samples out on ``{prefix}/{id}/raw``.
+
+    The UDP port is bound before the Zenoh session opens, so a bad endpoint or mapping
+    fails at once (exit 2). ``seq`` counts per tracker from 1; ``stamp`` is the message's
+    usec / 1e6 (receive time when usec is 0).
+    """
+    ends = _ends(args)
+    publishers: dict[str, zenoh.Publisher] = {}
+    seqs: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+    session_box: list[zenoh.Session] = []
+
+    def on_pose(tracker: str, position: Any, quat: Any, stamp: float) -> None:
+        if not session_box:
+            return
+        pub = publishers.get(tracker)
+        if pub is None:
+            pub = publishers[tracker] = session_box[0].declare_publisher(
+                TrackerKeys(args.prefix, tracker).raw, encoding=JSON
+            )
+        w, x, y, z = quat
+        seq = seqs[tracker] = seqs.get(tracker, 0) + 1
+        pub.put(
+            orjson.dumps(
+                {
+                    "position": dict(zip("xyz", position, strict=True)),
+                    "orientation": {"x": x, "y": y, "z": z, "w": w},
+                    "stamp": stamp,
+                    "seq": seq,
+                }
+            )
+        )
+
+    def on_reject(_tracker: str | None, reason: str) -> None:
+        rejected[reason] = rejected.get(reason, 0) + 1
+
+    check_target(args)
+    try:
+        receiver = MavlinkReceiver(
+            args.mavlink_in,
+            on_pose,
+            on_reject,
+            convention=args.convention,
+            default_tracker=args.tracker,
+            tracker_map=parse_tracker_map(args.mavlink_tracker),
+        )
+    except ValueError as exc:
+        raise CommandFailed(str(exc), ExitCode.USAGE) from None
+    try:
+        session = _open(args, stop, ends)
+        if session is None:
+            return ExitCode.OK
+        with session:
+            session_box.append(session)
+            host, port = receiver.address
+            with receiver:
+                say(
+                    f"bridging {args.mavlink_in} (bound {host}:{port}, {args.convention} "
+                    f"convention) to {args.prefix}/*/raw"
+                )
+                _wait(stop, ends)
+            session_box.clear()
+    finally:
+        receiver.stop()
+    if rejected:
+        say(f"dropped datagrams by reason: {rejected}")
+    return ExitCode.OK

@@ -1,0 +1,79 @@
+"""`make demo` runs on a port of its own and never commands a service it did not start."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from support.service import ServiceProcess
+from support.sessions import get_json_when_ready, open_session
+from tracker_homing.sim.demo import DemoFailed, demo_service
+
+DEMO = [sys.executable, "-m", "tracker_homing.sim.demo"]
+OLD_DEFAULT_PORT = 7447
+
+
+def _run_demo() -> tuple[int, str, str]:
+    done = subprocess.run(DEMO, capture_output=True, text=True, timeout=180, check=False)
+    return done.returncode, done.stdout, done.stderr
+
+
+def _assert_demo_passed(code: int, stdout: str, stderr: str) -> None:
+    assert code == 0, stderr
+    assert "P3 stored; homing done" in stdout and "service stopped (exit code 0)" in stdout
+    assert "tcp/127.0.0.1:7447" not in stdout + stderr
+
+
+@pytest.fixture
+def silent_listener() -> Iterator[socket.socket]:
+    """A process-local TCP listener on 7447 that accepts nothing and sends nothing."""
+    listener = socket.socket()
+    try:
+        listener.bind(("127.0.0.1", OLD_DEFAULT_PORT))
+    except OSError:
+        listener.close()
+        pytest.skip("port 7447 is taken by something else on this machine")
+    listener.listen()
+    listener.setblocking(False)
+    yield listener
+    listener.close()
+
+
+def test_demo_passes_while_something_silent_holds_7447(silent_listener: socket.socket) -> None:
+    _assert_demo_passed(*_run_demo())
+    with pytest.raises(BlockingIOError):  # nobody even tried to connect there
+        silent_listener.accept()
+
+
+def test_demo_never_commands_another_service_on_7447(tmp_path: Path) -> None:
+    try:
+        other = ServiceProcess(tmp_path, port=OLD_DEFAULT_PORT).start()
+    except AssertionError:
+        pytest.skip("port 7447 is taken by something else on this machine")
+    try:
+        _assert_demo_passed(*_run_demo())
+        with open_session("client", connect=[other.endpoint]) as session:
+            [(ok, status)] = get_json_when_ready(session, "tracker/vive1/status")
+    finally:
+        other.stop()
+    assert ok and status["teach_point_order"] == 0 and status["home_done"] is False
+    assert status["last_result"] is None and status["last_error"] is None
+    assert status["samples"]["accepted"] == 0
+    assert not [line for line in other.lines if "teach" in line or "reset" in line]
+
+
+def test_a_service_that_does_not_start_fails_the_demo_in_one_line(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        endpoint = f"tcp/127.0.0.1:{busy.getsockname()[1]}"
+        with pytest.raises(DemoFailed) as caught, demo_service(tmp_path, endpoint):
+            pytest.fail("the demo went on with a service that did not start")
+    message = str(caught.value)
+    assert message.startswith(f"the service on {endpoint} did not start: tracker-homing: ")
+    assert "cannot listen there" in message and "\n" not in message

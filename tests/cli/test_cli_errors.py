@@ -1,0 +1,145 @@
+"""Every user mistake is one line naming the bad input and what to do, and exit 2; an
+unreachable endpoint is exit 3 within the command's timeout. Real processes throughout."""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from support.cli import CliProcess, assert_clean_error, run
+from support.sessions import free_port, tcp_endpoint
+from tracker_homing.cli.client import OPEN_GRACE_S
+
+BAD_ENDPOINT = "127.0.0.1:7447"
+
+
+@pytest.fixture
+def files(tmp_path: Path) -> dict[str, str]:
+    bad_json5 = tmp_path / "bad.json5"
+    bad_json5.write_text('{ mode: "clent" }')
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text("avg_samples = [\n")
+    return {
+        "missing": str(tmp_path / "missing.json5"),
+        "bad_json5": str(bad_json5),
+        "bad_toml": str(bad_toml),
+        "cal": str(tmp_path / "{id}.json"),
+    }
+
+
+USAGE_CASES: list[tuple[list[str], str]] = [
+    (["status", "--connect", BAD_ENDPOINT], "use tcp/HOST:PORT"),
+    (["teach", "--connect", BAD_ENDPOINT], "use tcp/HOST:PORT"),
+    (["watch", "--connect", BAD_ENDPOINT], "use tcp/HOST:PORT"),
+    (["sim", "--connect", BAD_ENDPOINT], "use tcp/HOST:PORT"),
+    (["sim", "goto", "--connect", BAD_ENDPOINT, "0", "0", "0"], "use tcp/HOST:PORT"),
+    (["serve", "--connect", BAD_ENDPOINT], "--connect: endpoint '127.0.0.1:7447' names no"),
+    (["serve", "--listen", "tcp/127.0.0.1"], "use tcp/HOST:PORT with a port"),
+    (
+        ["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0", "--connect", BAD_ENDPOINT],
+        "use tcp/HOST:PORT",
+    ),
+    (["status", "--zenoh-config", "{missing}"], "missing.json5: no such file"),
+    (["serve", "--zenoh-config", "{missing}"], "missing.json5: no such file"),
+    (["serve", "--zenoh-config", "{bad_json5}"], "not a valid Zenoh config"),
+    (["sim", "--zenoh-config", "{bad_json5}"], "not a valid Zenoh config"),
+    (["watch", "--zenoh-config", "{bad_json5}"], "not a valid Zenoh config"),
+    (["serve", "--config", "{bad_toml}"], "bad.toml: not valid TOML"),
+    (["serve", "--config", "{missing}"], "missing.json5: no such file"),
+    (["sim", "--rate", "0"], "--rate: must be > 0 (got 0)"),
+    (["sim", "--rate", "fast"], "--rate: must be a number (got 'fast')"),
+    (["sim", "--noise-mm", "nan"], "--noise-mm: must be finite"),
+    (["sim", "--tracker", "a.b"], "--tracker: invalid tracker id 'a.b'"),
+    (["sim", "--position-of", "ghost", "0", "0", "0"], "--position-of ghost: not a simulated"),
+    (["sim", "--tracker", "a", "--tracker", "b", "--mavlink-out", "udpout:127.0.0.1:9"], "one"),
+    (["serve", "--avg-samples", "200000"], "--avg-samples: must be <= 100000 (got 200000)"),
+    (["serve", "--loss-timeout-s", "1e-6"], "--loss-timeout-s: must be >= 0.05 (got 1e-6)"),
+    (["serve", "--avg-samples", "many"], "--avg-samples: must be a whole number (got many)"),
+    (["serve", "--tracker", "a/b"], "--tracker: invalid tracker id 'a/b'"),
+    (["serve", "--mode", "clent"], "--mode: invalid choice: 'clent'"),
+    (["teach", "--samples", "0"], "--samples: must be >= 1 (got 0)"),
+    (["teach", "--timeout", "-1"], "--timeout: must be > 0 (got -1)"),
+    (["status", "--timeout", "soon"], "--timeout: must be a number (got 'soon')"),
+    (["verify"], "one of the arguments --point --expected is required"),
+    (["verify", "--point", "4"], "--point: must be <= 3 (got 4)"),
+    (["status", "--tracker", "../etc"], "--tracker: invalid tracker id '../etc'"),
+    (["watch", "--tracker", "a b"], "--tracker: invalid tracker id 'a b'"),
+    (["sim", "goto", "--tracker", "x.y", "0", "0", "0"], "--tracker: invalid tracker id"),
+    (["sim", "goto", "0", "0"], "the following arguments are required"),
+    (["sim", "base", "--rotate-deg", "0", "0", "x"], "--rotate-deg: must be a number"),
+    (["mavlink-bridge", "--mavlink-in", "bogus"], "udpin"),
+    (["dance"], "invalid choice: 'dance'"),
+]
+
+
+@pytest.mark.parametrize(("argv", "words"), USAGE_CASES, ids=[" ".join(a) for a, _ in USAGE_CASES])
+def test_user_errors_are_one_line_and_exit_2(
+    argv: list[str], words: str, files: dict[str, str]
+) -> None:
+    args = [a.format(**files) for a in argv]
+    if args[0] == "serve":
+        args += ["--calibration-path", files["cal"]]
+    code, stdout, stderr, _ = run(*args)
+    assert code == 2, (code, stdout, stderr)
+    assert stdout == ""
+    assert_clean_error(stderr)
+    assert words in stderr, stderr
+    assert stderr.startswith("tracker-homing")
+
+
+@pytest.fixture
+def busy_port() -> Iterator[int]:
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        yield listener.getsockname()[1]
+
+
+def test_serve_on_a_taken_port_is_one_line_and_exit_2(busy_port: int, tmp_path: Path) -> None:
+    code, _, stderr, _ = run(
+        "serve", "--listen", tcp_endpoint(busy_port), "--calibration-path", str(tmp_path / "x")
+    )
+    assert code == 2
+    assert_clean_error(stderr)
+    assert f"--listen tcp/127.0.0.1:{busy_port}: cannot listen there" in stderr
+    assert "choose another --listen" in stderr
+
+
+UNREACHABLE: list[list[str]] = [
+    ["teach"],
+    ["zero"],
+    ["verify", "--point", "1"],
+    ["verify", "--expected", "0.1", "0", "0"],
+    ["cancel"],
+    ["reset"],
+    ["load"],
+    ["status"],
+    ["calibration"],
+    ["sim", "goto", "0.1", "0", "0"],
+    ["sim", "base", "--translate-mm", "20", "0", "0"],
+    ["watch"],
+    ["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0"],
+]
+
+
+@pytest.mark.parametrize("argv", UNREACHABLE, ids=[" ".join(a) for a in UNREACHABLE])
+def test_an_unreachable_endpoint_is_exit_3_within_the_timeout(argv: list[str]) -> None:
+    endpoint = tcp_endpoint(free_port())  # nobody listens there
+    timeout_s = 1.0
+    cli = CliProcess("-v", *argv, "--connect", endpoint, "--timeout", str(timeout_s))
+    cli.wait_stderr("opening a Zenoh session")
+    opening = time.monotonic()
+    code, _, stderr = cli.finish()
+    took = time.monotonic() - opening
+    print(f"{' '.join(argv)}: exit {code} {took:.2f} s after opening (timeout {timeout_s:g} s)")
+    assert code == 3, (code, stderr)
+    [line] = [x for x in stderr.splitlines() if x.startswith("tracker-homing:")]
+    assert_clean_error(line)
+    assert f"cannot reach Zenoh at {endpoint} within 1 s" in line
+    assert "is `tracker-homing serve` running" in line and "client mode" in line
+    # zenoh gives up at the timeout; OPEN_GRACE_S later the CLI would give up anyway.
+    assert took < timeout_s + OPEN_GRACE_S + 1.0
