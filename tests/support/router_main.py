@@ -1,9 +1,9 @@
 """A Zenoh router for tests: a zenoh-python session in router mode.
 
 Usage: ``python tests/support/router_main.py --listen tcp/127.0.0.1:PORT [--listen ...]
-[--config F.json5] [--set PATH=JSON5]... [--stop-on-stdin-eof]``
+[--config F.json5] [--set PATH=JSON]... [--stop-on-stdin-eof]``
 
-Multicast scouting is off. Each ``--set`` is applied with ``Config.insert_json5`` after the
+Multicast scouting is off. Each ``--set`` (a JSON value) is applied after the
 file, the way ``zenohd --cfg PATH:VALUE`` does, so committed configs stay production-shaped
 while a test moves a listener to a free port. Prints ``ROUTER READY <zid>`` on stdout (flushed) once
 the session is open, or ``ROUTER FAILED <error>`` and exits 1; serves until SIGTERM
@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
-from types import FrameType
 
 import zenoh
+
+from tracker_homing.io.signals import stop_on_signals
+from tracker_homing.io.zenoh_config import build_config
 
 READY = "ROUTER READY"
 FAILED = "ROUTER FAILED"
@@ -39,13 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
 
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop = stop_on_signals()
     if args.stop_on_stdin_eof:
 
         def watch_stdin() -> None:
@@ -55,15 +50,11 @@ def main(argv: list[str] | None = None) -> int:
         threading.Thread(target=watch_stdin, daemon=True).start()
 
     try:
-        config = zenoh.Config.from_file(args.config) if args.config else zenoh.Config()
-        config.insert_json5("mode", '"router"')
-        config.insert_json5("scouting/multicast/enabled", "false")
-        if args.listen:
-            config.insert_json5("listen/endpoints", json.dumps(args.listen))
+        overrides = {}
         for item in args.overrides:
             path, _, value = item.partition("=")
-            config.insert_json5(path, value)
-        session = zenoh.open(config)
+            overrides[path] = json.loads(value)
+        session = zenoh.open(build_config("router", args.listen, (), args.config, extra=overrides))
     except Exception as exc:
         print(f"{FAILED} {exc}", flush=True)
         return 1

@@ -42,7 +42,6 @@ from .exit_codes import CommandFailed, ExitCode
 
 log = logging.getLogger("tracker_homing.cli")
 JSON = zenoh.Encoding.APPLICATION_JSON
-AVERAGING_COMMANDS = ("teach", "zero", "verify")
 REPLY_MARGIN_S = 2.0
 """The service's averaging window ends this long before the client's timeout [s]."""
 DEFAULT_TIMEOUT_S = 5.0
@@ -543,7 +542,6 @@ def _cancel_outcome(cancel: Reply | None) -> str:
 
 
 __all__ = [
-    "AVERAGING_COMMANDS",
     "CANCEL_TIMEOUT_S",
     "DEFAULT_AVERAGING_TIMEOUT_S",
     "DEFAULT_TIMEOUT_S",
