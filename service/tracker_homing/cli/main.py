@@ -3,215 +3,26 @@
 Exit codes (:class:`~tracker_homing.cli.exit_codes.ExitCode`, the same for every command):
 0 ok, 1 refused by the service, 2 usage or configuration error, 3 no reply / cannot reach
 Zenoh / more than one service answered. A failure prints one line on stderr, never a
-traceback. SIGINT and SIGTERM stop every command within a second, in every state.
+traceback. SIGINT and SIGTERM stop every command within a second, in every state: the
+handlers are installed before anything heavy is imported.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import sys
-import threading
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Sequence
 
-from .. import __version__
-from ..core.mavlink_codec import CONVENTIONS
-from ..io.settings import SettingsError
 from ..io.signals import stop_on_signals
-from ..io.zenoh_config import ZenohConfigError
-from .arguments import (
-    Parser,
-    add_connection_options,
-    add_duration_option,
-    add_tracker_options,
-    number,
-)
-from .exit_codes import CommandFailed, ExitCode
-
-Run = Callable[[argparse.Namespace, threading.Event], int]
-
-QUICK = {
-    "status": "print the status (a summary on a terminal, JSON with --json or in a pipe)",
-    "calibration": "print the calibration in force (JSON)",
-    "reset": "forget homing and zeroing (in memory; the file stays)",
-    "load": "load the calibration file again",
-    "cancel": "end a teach, zero or verify that is averaging (ok when none is)",
-}
-AVERAGING = {
-    "teach": "teach the next point P1, P2 or P3 (held until its window is averaged)",
-    "zero": "zero the pose at the current position and orientation",
-    "verify": "compare a window with a taught point (--point) or a known one (--expected)",
-}
-
-
-def _client(args: argparse.Namespace, stop: threading.Event) -> int:
-    from .commands import run_client_command
-
-    return run_client_command(args, stop)
-
-
-def _watch(args: argparse.Namespace, stop: threading.Event) -> int:
-    from .streams import run_watch
-
-    return run_watch(args, stop)
-
-
-def _bridge(args: argparse.Namespace, stop: threading.Event) -> int:
-    from .streams import run_bridge
-
-    return run_bridge(args, stop)
-
-
-def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
-    from .serve import run_serve
-
-    return run_serve(args, stop)
-
-
-def _sim(args: argparse.Namespace, stop: threading.Event) -> int:
-    from ..sim.cli import run_sim
-
-    return run_sim(args, stop)
-
-
-def _add_client(
-    commands: argparse._SubParsersAction[Any],
-    name: str,
-    text: str,
-    timeout_s: float,
-) -> argparse.ArgumentParser:
-    sub: argparse.ArgumentParser = commands.add_parser(name, help=text, description=text)
-    add_tracker_options(sub)
-    add_connection_options(sub, timeout_s, "give up after S seconds")
-    sub.set_defaults(run=_client, client_command=name)
-    return sub
-
-
-def _add_averaging_options(sub: argparse.ArgumentParser) -> None:
-    sub.add_argument(
-        "--samples",
-        type=number(int, ge=1, le=100_000),
-        metavar="N",
-        help="samples to average (default: the service's avg_samples)",
-    )
-
-
-def _add_sim(commands: argparse._SubParsersAction[Any]) -> None:
-    from ..sim.cli import add_sim_arguments
-    from .client import DEFAULT_TIMEOUT_S
-
-    sim = commands.add_parser(
-        "sim",
-        help="run simulated trackers, or move one (sim goto) or their base (sim base)",
-        description="Without a sub-command: simulate trackers that share one hidden base "
-        "frame, publishing raw samples until SIGINT/SIGTERM.",
-    )
-    add_sim_arguments(sim)
-    sim.set_defaults(run=_sim)
-    controls = sim.add_subparsers(dest="sim_control", metavar="{goto,base}")
-    goto = _add_client(
-        controls, "goto", "move a simulated tracker to a pose in F_c", DEFAULT_TIMEOUT_S
-    )
-    for axis in "XYZ":  # three positionals: argparse cannot name a tuple metavar in errors
-        goto.add_argument(axis.lower(), type=number(), metavar=axis, help=f"{axis}_c [m]")
-    goto.add_argument(
-        "--rpy-deg",
-        type=number(),
-        nargs=3,
-        default=(0.0, 0.0, 0.0),
-        metavar=("ROLL", "PITCH", "YAW"),
-        help="orientation in F_c: R = Rz(yaw) Ry(pitch) Rx(roll) (default 0 0 0)",
-    )
-    base = _add_client(
-        controls,
-        "base",
-        "move the hidden base frame F_b of a sim (all its trackers), from where it began",
-        DEFAULT_TIMEOUT_S,
-    )
-    base.add_argument(
-        "--translate-mm",
-        type=number(),
-        nargs=3,
-        default=(0.0, 0.0, 0.0),
-        metavar=("X", "Y", "Z"),
-        help="shift of F_b after the rotation [mm] (default 0 0 0)",
-    )
-    base.add_argument(
-        "--rotate-deg",
-        type=number(),
-        nargs=3,
-        default=(0.0, 0.0, 0.0),
-        metavar=("ROLL", "PITCH", "YAW"),
-        help="rotation of F_b about its origin, R = Rz(yaw) Ry(pitch) Rx(roll) (default 0 0 0)",
-    )
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every sub-command."""
-    from .client import DEFAULT_AVERAGING_TIMEOUT_S, DEFAULT_TIMEOUT_S
-    from .serve import add_serve_arguments
-
-    parser = Parser(
-        prog="tracker-homing",
-        description="Pose of a 6-DoF tracker in a frame taught with three points, over Zenoh. "
-        "Exit codes: 0 ok, 1 refused by the service, 2 usage or configuration error, "
-        "3 no reply, cannot reach Zenoh, or more than one service answered.",
-    )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    serve = commands.add_parser(
-        "serve",
-        help="run the service",
-        description="Serve trackers over Zenoh until SIGINT/SIGTERM. Options override "
-        "TRACKER_HOMING_* environment variables, which override --config.",
-    )
-    add_serve_arguments(serve)
-    serve.set_defaults(run=_serve)
-    for name, text in AVERAGING.items():
-        sub = _add_client(commands, name, text, DEFAULT_AVERAGING_TIMEOUT_S)
-        _add_averaging_options(sub)
-        if name == "verify":
-            target = sub.add_mutually_exclusive_group(required=True)
-            target.add_argument(
-                "--point", type=number(int, ge=1, le=3), metavar="N", help="taught point 1, 2, 3"
-            )
-            target.add_argument(
-                "--expected",
-                type=number(),
-                nargs=3,
-                metavar=("X", "Y", "Z"),
-                help="a known point in F_c [m]",
-            )
-    for name, text in QUICK.items():
-        sub = _add_client(commands, name, text, DEFAULT_TIMEOUT_S)
-        if name == "status":
-            sub.add_argument("--json", action="store_true", help="JSON even on a terminal")
-    watch = commands.add_parser("watch", help="show the live homed pose")
-    add_tracker_options(watch)
-    add_connection_options(watch, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")
-    add_duration_option(watch)
-    watch.set_defaults(run=_watch)
-    _add_sim(commands)
-    bridge = commands.add_parser("mavlink-bridge", help="MAVLink in, raw samples out on Zenoh")
-    add_tracker_options(bridge)
-    add_connection_options(bridge, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")
-    add_duration_option(bridge)
-    bridge.add_argument("--mavlink-in", required=True, metavar="udpin:HOST:PORT")
-    bridge.add_argument("--convention", choices=CONVENTIONS, default=CONVENTIONS[0])
-    bridge.add_argument("--mavlink-tracker", action="append", default=[], metavar="SYSID:COMPID=ID")
-    bridge.set_defaults(run=_bridge)
-    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `tracker-homing` console script; returns the exit code."""
     code = _main(argv)
-    from .client import abandoned_open
-
-    if abandoned_open():  # a thread is still inside zenoh.open: leave without finalising
+    client = sys.modules.get("tracker_homing.cli.client")
+    if client is not None and client.abandoned_open():  # a thread is inside zenoh.open:
+        # leave without finalising, or the process aborts when that thread returns
         sys.stdout.flush()
         sys.stderr.flush()
         logging.shutdown()
@@ -221,6 +32,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _main(argv: Sequence[str] | None) -> int:
     stop = stop_on_signals()
+    from ..io.settings import SettingsError
+    from ..io.zenoh_config import ZenohConfigError
+    from .exit_codes import CommandFailed, ExitCode
+    from .parser import Run, build_parser
+
     try:
         args = build_parser().parse_args(argv)
         if args.verbose and args.command != "serve":  # serve configures its own logging
@@ -237,9 +53,6 @@ def _main(argv: Sequence[str] | None) -> int:
     except CommandFailed as exc:
         print(f"tracker-homing: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("tracker-homing: interrupted", file=sys.stderr)
-        return ExitCode.NO_REPLY
 
 
 if __name__ == "__main__":

@@ -37,9 +37,10 @@ from ..core.rotations import (
     quat_multiply,
     zyx_deg_to_matrix,
 )
+from ..io.settings import DEFAULT_TRACKER
 from .simulator import SimulatedTracker
 
-TRACKER = "vive1"
+TRACKER = DEFAULT_TRACKER
 READY = " under "  # the service's "serving vive1 under tracker/": every queryable declared
 START_TIMEOUT_S = 30.0
 
