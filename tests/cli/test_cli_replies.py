@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import pty
+import re
 import select
 import threading
 import time
@@ -162,7 +163,8 @@ def test_on_its_own_timeout_the_cli_cancels_and_exits_3(peer: tuple[str, zenoh.S
         assert code == 3 and stdout == "", stderr
         assert mimic.wait_for("cancel") is not None
     [line] = stderr.splitlines()
-    assert line.startswith("tracker-homing: no reply to zero of tracker/vive1 within 1 s")
+    # within what was left of the second after connecting
+    assert re.match(r"tracker-homing: no reply to zero of tracker/vive1 within 0?\.?\d+ s", line)
     assert line.endswith("sent cancel: cancelled zero")
 
 

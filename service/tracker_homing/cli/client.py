@@ -142,18 +142,6 @@ def unreachable_message(where: str, timeout_s: float) -> str:
     )
 
 
-_abandoned_opens = threading.Event()
-
-
-def abandoned_open() -> bool:
-    """True once :func:`open_session` gave up on a thread still inside ``zenoh.open``.
-
-    Such a process must end with ``os._exit``: a thread that leaves zenoh while the
-    interpreter finalises aborts the process ("FATAL: exception not rethrown").
-    """
-    return _abandoned_opens.is_set()
-
-
 def open_session(
     config: zenoh.Config,
     *,
@@ -169,6 +157,8 @@ def open_session(
     gives up first (``grace_s`` later this gives up anyway). Unreachable when it
     fails or does not open in time (``timeout_s`` None: as long as it takes), Interrupted
     when ``stop`` is set first. A session that opens after the caller gave up is closed.
+    A process that gave up on an open must end with ``os._exit`` (as ``tracker-homing``
+    does): the thread left inside ``zenoh.open`` aborts a normal interpreter exit.
     """
     lock = threading.Lock()
     opened: list[zenoh.Session] = []
@@ -200,8 +190,7 @@ def open_session(
             with lock:
                 if opened:  # it opened at the last moment
                     return opened[0]
-                abandoned = True
-                _abandoned_opens.set()
+                abandoned = True  # the process must end with os._exit (see cli.main)
             if timed_out:
                 raise Unreachable(unreachable_message(where, timeout_s or 0.0))
             raise Interrupted(f"interrupted while connecting to Zenoh at {where}")
@@ -555,7 +544,6 @@ __all__ = [
     "Reply",
     "TrackerClient",
     "Unreachable",
-    "abandoned_open",
     "choose_reply",
     "client_config",
     "open_session",

@@ -13,24 +13,28 @@ import logging
 import os
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from ..io.signals import stop_on_signals
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the `tracker-homing` console script; returns the exit code."""
-    code = _main(argv)
-    client = sys.modules.get("tracker_homing.cli.client")
-    if client is not None and client.abandoned_open():  # a thread is inside zenoh.open:
-        # leave without finalising, or the process aborts when that thread returns
-        sys.stdout.flush()
-        sys.stderr.flush()
-        logging.shutdown()
-        os._exit(code)
-    return code
+def main(argv: Sequence[str] | None = None) -> NoReturn:
+    """Entry point of the `tracker-homing` console script: runs and ends the process.
+
+    Every session is closed and every output flushed by then; the process leaves with
+    ``os._exit``, without the interpreter's teardown of zenoh and numpy (a tenth of a second
+    that a loaded machine stretches), and safely even when a thread is still inside
+    ``zenoh.open`` (a normal exit would abort when that thread returns).
+    """
+    code = run(argv)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(code)
 
 
-def _main(argv: Sequence[str] | None) -> int:
+def run(argv: Sequence[str] | None = None) -> int:
+    """Run one `tracker-homing` command in this process; returns its exit code."""
     stop = stop_on_signals()
     from ..io.settings import SettingsError
     from ..io.zenoh_config import ZenohConfigError
@@ -56,4 +60,4 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -20,7 +20,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import orjson
 import zenoh
@@ -382,12 +382,12 @@ def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = 
     return ExitCode.OK
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> NoReturn:
     """``python -m tracker_homing.sim.cli``: the same as ``tracker-homing sim``."""
     from ..cli.main import main as cli_main
 
-    return cli_main(["sim", *(sys.argv[1:] if argv is None else argv)])
+    cli_main(["sim", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()
