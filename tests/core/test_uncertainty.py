@@ -19,9 +19,9 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from support.strategies import PROPERTY_SETTINGS, FloatArray, ThreePoints, three_point_sets
+from tracker_homing.contract.payloads import FrameUncertainty
 from tracker_homing.core.geometry import frame_from_points
 from tracker_homing.core.uncertainty import (
-    FrameUncertainty,
     frame_covariance,
     frame_jacobian,
     frame_uncertainty,

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import socket
 import sys
 import threading
@@ -22,13 +21,13 @@ from collections import Counter
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import orjson
 import zenoh
 
 from .. import __version__
+from ..contract.exit_codes import ExitCode
 from ..contract.keys import TrackerKeys, is_tracker_id, split_key
 from ..contract.payloads import ServiceInfo
 from ..core.homing import failure
@@ -40,11 +39,11 @@ from .health import HealthFile
 from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
 from .reference_feed import ReferenceFeed
 from .settings import ServiceSettings
+from .signals import stop_on_signals
 from .tracker_server import JSON, TrackerServer, ZenohReply, reply
-from .zenoh_config import service_config
+from .zenoh_config import service_config, zenoh_error_text
 
 log = logging.getLogger("tracker_homing")
-EXIT_OK, EXIT_USAGE = 0, 2
 _PEER_QUERY_S = 1.0  # how long start-up waits for another service's token or status
 _DROP_WAIT_US = 50  # a DROP put waits at most this long for a congested link
 _OVERSIZE_COUNTED = 64  # payloads up to this many times max_payload_bytes are counted
@@ -476,21 +475,16 @@ def _session_config(settings: ServiceSettings) -> zenoh.Config:
     return config
 
 
-def run_service(settings: ServiceSettings) -> int:
-    """Serves until SIGINT/SIGTERM; returns the exit code (2: cannot start)."""
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("%s received: stopping", signal.Signals(signum).name, extra={"tracker": "-"})
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
+    """Serves until ``stop`` is set (SIGINT/SIGTERM); returns the exit code (2: cannot start)."""
+    stop_on_signals(
+        stop, lambda name: log.info("%s received: stopping", name, extra={"tracker": "-"})
+    )
     try:
         check_calibration_folders(settings)
     except ServiceError as exc:
         log.error("cannot serve: %s", exc, extra={"tracker": "-"})
-        return EXIT_USAGE
+        return ExitCode.USAGE
     config = _session_config(settings)
     opened: list[zenoh.Session] = []
     failures: list[Exception] = []
@@ -509,12 +503,16 @@ def run_service(settings: ServiceSettings) -> int:
     while not ready.wait(0.1) and not stop.is_set():
         pass
     if failures:
-        log.error("cannot open the Zenoh session: %s", failures[0], extra={"tracker": "-"})
-        return EXIT_USAGE
+        log.error(
+            "cannot open the Zenoh session: %s",
+            zenoh_error_text(failures[0]),
+            extra={"tracker": "-"},
+        )
+        return ExitCode.USAGE
     if not opened:
         log.info("stopped before the Zenoh session opened", extra={"tracker": "-"})
         logging.shutdown()
-        os._exit(EXIT_OK)  # the opening thread is blocked inside zenoh; do not wait for it
+        os._exit(ExitCode.OK)  # the opening thread is blocked inside zenoh; do not wait for it
     with opened[0] as session:
         info = ServiceInfo(
             zid=str(session.info.zid()),
@@ -530,7 +528,7 @@ def run_service(settings: ServiceSettings) -> int:
         except (ServiceError, ValueError) as exc:
             log.error("cannot serve: %s", exc, extra={"tracker": "-"})
             service.close()
-            return EXIT_USAGE
+            return ExitCode.USAGE
         log.info(
             "serving %s under %s/ (Zenoh id %s)",
             ", ".join(service.trackers),
@@ -543,4 +541,4 @@ def run_service(settings: ServiceSettings) -> int:
         finally:
             service.close()
     log.info("stopped", extra={"tracker": "-"})
-    return EXIT_OK
+    return ExitCode.OK
