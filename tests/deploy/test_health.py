@@ -150,7 +150,7 @@ def test_unwritable_health_file_fails_the_start(tmp_path: Path, router: RouterPr
     args += ["--health-file", str(blocked / "health.json")]
     process = LoggedProcess(ServiceProcess(tmp_path, args, listen=False).command_line())
     line = process.wait_for_log("cannot serve", WAIT_S)
-    assert process.proc.wait(WAIT_S) == 1
+    assert process.proc.wait(WAIT_S) == 2  # a configuration error
     assert "not-a-folder" in line
     assert "Traceback" not in process.log()
 

@@ -34,10 +34,9 @@ from tracker_homing.core.mavlink_codec import (
     decode_vision_position_estimate,
     ned_to_enu,
 )
+from tracker_homing.core.pacing import CLOCK_RESET_S, WALL_BURST
 from tracker_homing.core.rotations import Quat, Vec3, quat_to_matrix
 from tracker_homing.io.mavlink_udp import (
-    CLOCK_RESET_S,
-    WALL_BURST,
     MavlinkReceiver,
     MavlinkSender,
     parse_endpoint,

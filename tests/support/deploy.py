@@ -7,10 +7,6 @@ the dictionary path) are overridden, the way ``zenohd --cfg`` would.
 
 from __future__ import annotations
 
-import json
-import queue
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -22,57 +18,16 @@ import zenoh
 
 from tracker_homing.io.zenoh_config import build_config
 
-from .sessions import free_port
+from .sessions import RouterProcess
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 ZENOH_DIR = DEPLOY / "zenoh"
 SECURE_DIR = ZENOH_DIR / "secure"
-ROUTER_MAIN = Path(__file__).with_name("router_main.py")
 CREDENTIALS = SECURE_DIR / "credentials.txt"
 
 WAIT_S = 5.0
 """Upper bound of every wait in these tests, seconds (they normally take milliseconds)."""
-
-
-class RouterProcess:
-    """A router subprocess listening on ``endpoint``; stop it with :meth:`stop`."""
-
-    def __init__(self, config: Path, endpoint: str, overrides: dict[str, Any]) -> None:
-        args = [sys.executable, str(ROUTER_MAIN), "--config", str(config), "--stop-on-stdin-eof"]
-        settings: dict[str, Any] = {"listen/endpoints": [endpoint], **overrides}
-        for path, value in settings.items():
-            args += ["--set", f"{path}={json.dumps(value)}"]
-        self.endpoint = endpoint
-        self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        lines: queue.Queue[str] = queue.Queue()
-        assert self.proc.stdout is not None
-        stdout = self.proc.stdout
-
-        def read_first_line() -> None:
-            lines.put(stdout.readline())
-
-        threading.Thread(target=read_first_line, daemon=True).start()
-        try:
-            first = lines.get(timeout=3 * WAIT_S)
-        except queue.Empty:
-            self.stop()
-            raise RuntimeError("router did not report READY in time") from None
-        if not first.startswith("ROUTER READY"):
-            self.stop()
-            raise RuntimeError(f"router failed to start: {first.strip()}")
-
-    def stop(self) -> None:
-        """Close stdin (the router then closes its session) and reap the process."""
-        if self.proc.stdin is not None and not self.proc.stdin.closed:
-            self.proc.stdin.close()
-        try:
-            self.proc.wait(timeout=WAIT_S)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=WAIT_S)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
 
 
 @contextmanager
@@ -80,11 +35,8 @@ def router(
     config: Path, overrides: dict[str, Any] | None = None, scheme: str = "tcp"
 ) -> Iterator[RouterProcess]:
     """Run ``config`` as a router on a free port of 127.0.0.1 for the ``with`` block."""
-    proc = RouterProcess(config, f"{scheme}/127.0.0.1:{free_port()}", overrides or {})
-    try:
+    with RouterProcess(scheme=scheme, config_file=config, overrides=overrides) as proc:
         yield proc
-    finally:
-        proc.stop()
 
 
 def secure_router_overrides() -> dict[str, Any]:

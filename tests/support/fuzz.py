@@ -24,6 +24,7 @@ from tracker_homing.contract.keys import COMMANDS, is_tracker_id
 from .robust import PoseChecker, RawStreamer, assert_no_tracebacks, raw_payload, status
 from .service import ServiceProcess
 from .sessions import wait_until
+from .strategies import unit_quaternions
 
 TRACKER = "vive1"
 BARRIER_SEQ = 2**62 + 12_345
@@ -60,18 +61,6 @@ ANY_JSON = st.recursive(
     ),
     max_leaves=30,
 )
-
-
-@st.composite
-def unit_quaternions(draw: st.DrawFn) -> tuple[float, float, float, float]:
-    """A random unit quaternion (w, x, y, z), either sign."""
-    q = draw(
-        st.tuples(*[st.floats(-1.0, 1.0, allow_nan=False)] * 4).filter(
-            lambda c: sum(v * v for v in c) > 1e-3
-        )
-    )
-    n = math.sqrt(sum(v * v for v in q))
-    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
 def _matrix(q: tuple[float, float, float, float]) -> list[list[float]]:

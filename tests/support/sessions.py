@@ -148,14 +148,18 @@ class RouterProcess:
         port: int | None = None,
         *,
         host: str = "127.0.0.1",
+        scheme: str = "tcp",
         config_file: str | Path | None = None,
+        overrides: Mapping[str, Any] | None = None,
         ready_timeout_s: float = 20.0,
         stop_timeout_s: float = 5.0,
         env: Mapping[str, str] | None = None,
     ) -> None:
         self.port = port if port is not None else free_port(host)
         self.host = host
+        self.scheme = scheme
         self.config_file = config_file
+        self.overrides = dict(overrides or {})
         self.ready_timeout_s = ready_timeout_s
         self.stop_timeout_s = stop_timeout_s
         self.env = dict(env) if env is not None else None
@@ -167,8 +171,8 @@ class RouterProcess:
 
     @property
     def endpoint(self) -> str:
-        """``tcp/127.0.0.1:PORT``."""
-        return tcp_endpoint(self.port, self.host)
+        """``SCHEME/127.0.0.1:PORT`` (``tcp`` unless told otherwise, e.g. ``tls``)."""
+        return f"{self.scheme}/{self.host}:{self.port}"
 
     @property
     def pid(self) -> int | None:
@@ -184,6 +188,8 @@ class RouterProcess:
         cmd = [sys.executable, str(ROUTER_MAIN), "--listen", self.endpoint, "--stop-on-stdin-eof"]
         if self.config_file is not None:
             cmd += ["--config", str(self.config_file)]
+        for path, value in self.overrides.items():
+            cmd += ["--set", f"{path}={json.dumps(value)}"]
         return cmd
 
     def start(self) -> RouterProcess:

@@ -27,6 +27,7 @@ import zenoh
 
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import DEFAULT_PREFIX, DEFAULT_TRACKER, TrackerKeys, check_tracker_id
+from ..contract.payloads import quaternion_json, vector_json
 from ..core.mavlink_codec import CONVENTIONS, DEFAULT_COMPID, DEFAULT_SYSID
 from ..io.client import Interrupted, open_session
 from ..io.signals import stop_on_signals
@@ -282,14 +283,13 @@ def _declare_for(
     def goto(query: zenoh.Query) -> None:
         position, q = parse_pose_json(_payload(query, "goto"))
         sim.move_to(position, q)
-        w, x, y, z = q
         _reply_json(
             query,
             {
                 "ok": True,
                 "tracker": tracker,
-                "position": {"x": position[0], "y": position[1], "z": position[2]},
-                "orientation": {"x": x, "y": y, "z": z, "w": w},
+                "position": vector_json(position),
+                "orientation": quaternion_json(q),
                 "seq": sim.samples_sent,
             },
         )

@@ -19,6 +19,7 @@ import zenoh
 
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import TrackerKeys
+from ..contract.payloads import quaternion_json, vector_json
 from ..io.client import Interrupted, client_config, open_session
 from ..io.mavlink_udp import MavlinkReceiver, parse_tracker_map
 from .commands import check_target, say, where
@@ -132,13 +133,12 @@ def run_bridge(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
             pub = publishers[tracker] = session_box[0].declare_publisher(
                 TrackerKeys(args.prefix, tracker).raw, encoding=JSON
             )
-        w, x, y, z = quat
         seq = seqs[tracker] = seqs.get(tracker, 0) + 1
         pub.put(
             orjson.dumps(
                 {
-                    "position": dict(zip("xyz", position, strict=True)),
-                    "orientation": {"x": x, "y": y, "z": z, "w": w},
+                    "position": vector_json(position),
+                    "orientation": quaternion_json(quat),
                     "stamp": stamp,
                     "seq": seq,
                 }

@@ -125,6 +125,17 @@ class Quaternion(BaseModel):
         return (self.w, self.x, self.y, self.z)
 
 
+def vector_json(v: Sequence[float]) -> dict[str, float]:
+    """``{"x", "y", "z"}`` of an ``(x, y, z)`` tuple, for the per-sample paths (no model)."""
+    return {"x": v[0], "y": v[1], "z": v[2]}
+
+
+def quaternion_json(q: Sequence[float]) -> dict[str, float]:
+    """``{"x", "y", "z", "w"}`` (the wire's order) of a ``(w, x, y, z)`` tuple, for the
+    per-sample paths; :class:`Quaternion` does the same for everything else."""
+    return {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}
+
+
 # --- raw sample (in) ----------------------------------------------------------------------
 
 

@@ -8,21 +8,20 @@ from __future__ import annotations
 
 import orjson
 
+from ..contract.payloads import quaternion_json, vector_json
 from .homing import OutputPose
 
 
 def encode_pose(tracker: str, pose: OutputPose) -> bytes:
     """The ``homed`` JSON of one output pose (orientation as x, y, z, w)."""
-    w, x, y, z = pose.orientation
-    px, py, pz = pose.position
     return orjson.dumps(
         {
             "tracker": tracker,
             "seq": pose.seq,
             "stamp": pose.stamp,
             "frame": pose.frame,
-            "position": {"x": px, "y": py, "z": pz},
-            "orientation": {"x": x, "y": y, "z": z, "w": w},
+            "position": vector_json(pose.position),
+            "orientation": quaternion_json(pose.orientation),
             "rotmat": pose.rotmat,
             "zyx_deg": pose.zyx_deg,
             "home_done": pose.home_done,

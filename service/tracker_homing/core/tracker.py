@@ -180,7 +180,7 @@ class TrackerCore:
         if error is None:
             result = self.homing.accept(proposal)
             self._in_force = self._calibration_of(proposal, wall)
-            effects.calibration_changed = True
+            self._homing_changed(wall, effects)
             effects.logs.append(("info", f"calibration saved to {self.calibration_path}"))
         else:
             effects.logs.append(("error", f"calibration not saved: {error}"))
@@ -234,7 +234,7 @@ class TrackerCore:
             if ended is not None:
                 self._finish(ended, self._take_holder(), wall, effects)
             self._in_force = None
-            effects.calibration_changed = True
+            self._homing_changed(wall, effects)
             self._finish(result, holder, wall, effects)
         elif request.name == "cancel":
             ended, cancelled = homing.cancel()
@@ -259,7 +259,7 @@ class TrackerCore:
             result = self.homing.load(loaded, loaded.parameters)
             if result.ok:
                 self._in_force = loaded
-                effects.calibration_changed = True
+                self._homing_changed(wall, effects)
         self._finish(result, holder, wall, effects)
         return effects
 
@@ -273,7 +273,7 @@ class TrackerCore:
             result = self.homing.load(loaded, loaded.parameters)
             if result.ok:
                 self._in_force = loaded
-                effects.calibration_changed = True
+                self._homing_changed(wall, effects)
                 effects.logs.append(("info", f"calibration loaded from {self.calibration_path}"))
                 return effects
         self._finish(result, None, wall, effects)
@@ -312,6 +312,13 @@ class TrackerCore:
         return effects
 
     # --- the reference tracker --------------------------------------------------------
+
+    def _homing_changed(self, wall: float, effects: Effects) -> None:
+        """Homing or zeroing in force changed: tell the adapter, and judge the reference
+        against the new homing at once (not only at the next tick)."""
+        effects.calibration_changed = True
+        if self.reference is not None:
+            self._judge_reference(wall, effects)
 
     def _reference_now(self) -> StoredReference | None:
         """REF's averaged raw pose for a homing that completes now (None: REF not usable)."""

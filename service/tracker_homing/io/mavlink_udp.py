@@ -42,20 +42,16 @@ from ..core.mavlink_codec import (
     encode_heartbeat,
     encode_vision_position_estimate,
 )
+from ..core.pacing import OutputPacer
 from ..core.rotations import Quat, Vec3
 
 log = logging.getLogger(__name__)
 
 UNKNOWN_SENDER = "unknown_sender"
 DEFAULT_OUT_RATE_HZ = 30.0
-CLOCK_RESET_S = 1.0
-"""A stamp this much [s] older than the last one sent is a reset of the sender's clock."""
-WALL_BURST = 2
-"""Messages the wall-clock guard of :class:`MavlinkSender` lets out back to back."""
 HEARTBEAT_PERIOD_S = 1.0
 _UINT64_MAX = 2**64 - 1
-_GRID_EPS_S = 1e-6  # a pose within 1 µs (the resolution of usec) of its slot is on it
-_TOKEN_EPS = 1e-6  # rounding of the token bucket's sums
+
 _MAX_DATAGRAM = 65_535
 _RCVBUF_BYTES = 1 << 20  # ask for 1 MiB (the kernel caps it at net.core.rmem_max)
 _POLL_S = 0.1  # the receiver thread checks its stop flag this often (stop joins well within 1 s)
@@ -250,33 +246,9 @@ class MavlinkSender:
     """Sends homed poses to ``udpout:HOST:PORT`` as standard ``VISION_POSITION_ESTIMATE``,
     and a 1 Hz ``HEARTBEAT`` while open.
 
-    ``offer`` is called for every pose; what goes out follows these rules, in order:
-
-    1. **Newest only.** A pose whose ``usec`` is not above the last one sent is
-       dropped (``out_of_order``): the autopilot never gets a message older than
-       one it already has, and ``usec`` strictly increases. One exception: the
-       sender's clock was reset. That is two poses in a row both more than
-       ``CLOCK_RESET_S`` (1 s) older than the last one sent, the second newer
-       than the first (a lone straggler is only out of order); at the second
-       the grid restarts (``clock_resets``) and the pose goes on to rule 2.
-       Nothing else changes (``reset_counter`` is about the estimate, not the
-       clock); ``usec`` goes backwards there and nowhere else.
-    2. **Rate on stamp time.** Slots lie on a fixed grid of period 1/max_rate_hz
-       of the poses' own clock; a pose before the next slot is dropped
-       (``dropped``). The grid only moves forward, and restarts at the next pose
-       after a gap of more than a period. Each message takes its own slot, so k
-       messages sent span more than (k - 2)/max_rate_hz of stamp time (each slot
-       is one period wide: two messages can be closer than a period only across
-       a slot boundary), whatever the order or scheduling, and 250 Hz in gives
-       30 Hz out (not 1/ceil(...)).
-    3. **Rate on wall time.** A token bucket on ``clock()`` (monotonic seconds,
-       injectable) refills at max_rate_hz and holds at most ``WALL_BURST`` (2)
-       messages: over any T seconds of wall time at most max_rate_hz·T + 2
-       messages go out. A feed replayed faster than real time (or a backlog
-       delivered at once) therefore goes out at max_rate_hz of wall time, the
-       stamp grid still choosing which poses; a real-time feed is not touched
-       by it unless its latency varies by more than about one period. A pose
-       refused here is counted in ``dropped`` and leaves the stamp grid as it was.
+    ``offer`` is called for every pose; what goes out follows the pacing rules of
+    :class:`~tracker_homing.core.pacing.OutputPacer` (newest only, rate on stamp time, rate on
+    wall time).
 
     Dropped poses are never queued: every message sent is the pose offered at
     that moment. ``stamp_s`` is the sensor's time (seconds); a pose offered
@@ -305,34 +277,39 @@ class MavlinkSender:
         parse_endpoint(endpoint, "udpout")
         if not (math.isfinite(max_rate_hz) and max_rate_hz > 0.0):
             raise ValueError(f"MAVLink output rate must be > 0 Hz, got {max_rate_hz!r}")
+        self._pacer = OutputPacer(max_rate_hz, clock())
         if covariance is not None and len(covariance) != 21:
             raise ValueError(f"MAVLink covariance needs 21 entries, got {len(covariance)}")
         self.frame = check_out_frame(frame)
-        self._rate_hz = max_rate_hz
-        self._period = 1.0 / max_rate_hz
         self._covariance = covariance
         self._sysid = sysid
         self._compid = compid
         self._clock = clock
         self._lock = threading.Lock()
-        self._next_due = -math.inf  # the stamp grid's next slot [s]
-        self._last_t = -math.inf  # stamp time of the last message sent [s]
-        self._last_usec = -1  # usec of the last stamped message sent
-        self._reset_from: float | None = None  # a pose > CLOCK_RESET_S older than the last one
-        self._tokens = float(WALL_BURST)
-        self._tokens_at = clock()
         self._seq = 0
         self._reset_counter = 0
         self.sent = 0
-        self.dropped = 0
-        self.out_of_order = 0
-        self.clock_resets = 0
         self.heartbeats = 0
         self.errors = 0
         self._sock, self._addr = open_udpout(endpoint)
         self._closing = threading.Event()
         self._heartbeat = threading.Thread(target=self._beat, name="mavlink-heartbeat", daemon=True)
         self._heartbeat.start()
+
+    @property
+    def dropped(self) -> int:
+        """Poses refused by the rate rules."""
+        return self._pacer.dropped
+
+    @property
+    def out_of_order(self) -> int:
+        """Poses refused for being older than the last one sent."""
+        return self._pacer.out_of_order
+
+    @property
+    def clock_resets(self) -> int:
+        """Resets of the sender's clock seen."""
+        return self._pacer.clock_resets
 
     @property
     def reset_counter(self) -> int:
@@ -361,29 +338,8 @@ class MavlinkSender:
                 t = usec * 1e-6
             else:
                 usec, t = 0, wall
-            reset = t < self._last_t - CLOCK_RESET_S
-            if reset and (self._reset_from is None or t <= self._reset_from):
-                self._reset_from = t  # a reset of the sender's clock, or a straggler?
-                self.out_of_order += 1
+            if not self._pacer.admit(usec if stamped else None, t, wall):
                 return False
-            self._reset_from = None
-            if not reset and stamped and usec <= self._last_usec:
-                self.out_of_order += 1
-                return False
-            next_due = -math.inf if reset else self._next_due  # a reset: a new grid
-            if t < next_due - _GRID_EPS_S or not self._take_token(wall):
-                if reset:
-                    self._reset_from = t  # confirmed: the next newer pose restarts the grid
-                self.dropped += 1
-                return False
-            if reset:
-                self.clock_resets += 1
-            next_due += self._period
-            if next_due <= t:  # late by a period or more (a gap): the grid restarts here
-                next_due = t + self._period
-            self._next_due, self._last_t = next_due, t
-            if stamped:
-                self._last_usec = usec
             try:
                 frame = encode_vision_position_estimate(
                     position_m,
@@ -404,16 +360,6 @@ class MavlinkSender:
             self._seq = (self._seq + 1) & 0xFF
             self.sent += 1
             return True
-
-    def _take_token(self, wall: float) -> bool:
-        """The wall-clock guard (rule 3): refill the bucket to ``wall``, take a token if any."""
-        elapsed = max(0.0, wall - self._tokens_at)
-        self._tokens = min(float(WALL_BURST), self._tokens + elapsed * self._rate_hz)
-        self._tokens_at = wall
-        if self._tokens < 1.0 - _TOKEN_EPS:
-            return False
-        self._tokens -= 1.0
-        return True
 
     def _beat(self) -> None:
         """The heartbeat thread: one HEARTBEAT now and every HEARTBEAT_PERIOD_S until close."""
@@ -444,7 +390,7 @@ class MavlinkSender:
                 "heartbeats": self.heartbeats,
                 "errors": self.errors,
                 "reset_counter": self._reset_counter,
-                "max_rate_hz": self._rate_hz,
+                "max_rate_hz": self._pacer.rate_hz,
                 "frame": self.frame,
             }
 

@@ -525,7 +525,7 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
             refuse_if_served(session, settings.prefix, settings.trackers)
             service.start(session)
             give_way_if_second(session, service)
-        except (ServiceError, ValueError) as exc:
+        except (ServiceError, ValueError, OSError) as exc:
             log.error("cannot serve: %s", exc, extra={"tracker": "-"})
             service.close()
             return ExitCode.USAGE

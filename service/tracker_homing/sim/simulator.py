@@ -47,6 +47,7 @@ import orjson
 import zenoh
 
 from ..contract.keys import DEFAULT_PREFIX
+from ..contract.payloads import quaternion_json, vector_json
 from ..core.mavlink_codec import (
     DEFAULT_COMPID,
     DEFAULT_SYSID,
@@ -146,11 +147,10 @@ class SimTruth:
 
     def to_json(self) -> dict[str, Any]:
         """The ``sim/truth`` reply: ``{"r_bc": [[...]], "p_bc": {x,y,z}, "q_bc": {x,y,z,w}}``."""
-        w, x, y, z = self.q_bc
         return {
             "r_bc": [list(row) for row in self.r_bc],
-            "p_bc": {"x": self.p_bc[0], "y": self.p_bc[1], "z": self.p_bc[2]},
-            "q_bc": {"x": x, "y": y, "z": z, "w": w},
+            "p_bc": vector_json(self.p_bc),
+            "q_bc": quaternion_json(self.q_bc),
         }
 
 
@@ -263,13 +263,11 @@ class SampleSink(Protocol):
 
 def sample_to_json(sample: SimSample, rotmat: bool = False) -> bytes:
     """The raw-sample JSON (contract §5) of a sample (``rotmat`` instead of ``orientation``)."""
-    px, py, pz = sample.position
-    doc: dict[str, Any] = {"position": {"x": px, "y": py, "z": pz}}
+    doc: dict[str, Any] = {"position": vector_json(sample.position)}
     if rotmat:
         doc["rotmat"] = quat_to_matrix(sample.orientation)
     else:
-        w, x, y, z = sample.orientation
-        doc["orientation"] = {"x": x, "y": y, "z": z, "w": w}
+        doc["orientation"] = quaternion_json(sample.orientation)
     doc["stamp"] = sample.stamp
     doc["seq"] = sample.seq
     return orjson.dumps(doc)

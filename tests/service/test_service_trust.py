@@ -1,0 +1,206 @@
+"""Keeping the frame true through Zenoh (contract §9): verify, and a reference tracker that
+watches or compensates a bumped base station, against a real service process.
+
+One simulated cell (:class:`SimulatedCell`) holds vive1 and, where a reference is used, ref1
+fixed at ``REF_C``, on one hidden base frame F_b. "Bumping a base station" moves that F_b:
+rotated about its origin by ``BUMP_DEG`` of yaw, then shifted by ``BUMP_MM``. The expected
+figures are computed here from the simulator's hidden truth with scipy, never taken from
+the service.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+from scipy.spatial.transform import Rotation
+
+from support.service import ServiceProcess, gather
+from support.sessions import Collector, get_json, open_session, wait_until
+from tracker_homing.sim.simulator import BaseOffset, SimulatedCell
+
+FloatArray = npt.NDArray[np.float64]
+N = 50  # samples per window
+NOISE_MM = 0.3
+TEACH = [(0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (0.2, 0.4, 0.0)]
+REF_C = (0.8, 0.1, 0.0)
+BUMP_MM = (20.0, 0.0, 0.0)
+BUMP_DEG = (0.0, 0.0, 2.0)  # roll, pitch, yaw
+WAIT_S = 20.0
+
+
+@dataclass
+class Rig:
+    """A served cell: the service, the test's session, the simulated cell, homed poses."""
+
+    service: ServiceProcess
+    session: Any
+    cell: SimulatedCell
+    homed: Collector
+
+    def command(self, name: str, params: str = "") -> tuple[bool, Any]:
+        key = f"tracker/vive1/cmd/{name}" + (f"?{params}" if params else "")
+        replies = get_json(self.session, key, timeout_s=WAIT_S)
+        assert len(replies) == 1, replies
+        return replies[0]
+
+    def status(self) -> dict[str, Any]:
+        replies = get_json(self.session, "tracker/vive1/status", timeout_s=5.0)
+        assert replies and replies[0][0], replies
+        doc: dict[str, Any] = replies[0][1]
+        return doc
+
+    def goto(self, p_c: tuple[float, float, float]) -> list[dict[str, Any]]:
+        """Moves vive1 to ``p_c`` (identity orientation) and returns N homed poses of it."""
+        sim = self.cell.trackers["vive1"]
+        sim.move_to(p_c)
+        first = sim.samples_sent
+        return gather(self.homed, lambda d: d["seq"] >= first, N, what="homed poses")
+
+    def home(self) -> None:
+        for p in TEACH:
+            self.goto(p)
+            ok, reply = self.command("teach")
+            assert ok, reply
+        assert reply["point"] == 3
+
+    def bump(self, offset: BaseOffset) -> None:
+        """Moves F_b; returns once vive1's samples reflect it."""
+        first = self.cell.move_base(offset)["vive1"]
+        gather(self.homed, lambda d: d["seq"] >= first, 1, what="a pose of the moved base")
+
+    def p_b(self, p_c: tuple[float, float, float]) -> FloatArray:
+        """Where a point of F_c is in the (moved) F_b now, noise-free [m]."""
+        truth = self.cell.base.truth
+        p_b: FloatArray = np.array(truth.p_bc) + np.array(truth.r_bc) @ np.array(p_c)
+        return p_b
+
+
+@contextlib.contextmanager
+def rig(folder: Path, trackers: list[str], *args: str) -> Iterator[Rig]:
+    serve_args = [a for t in trackers for a in ("--tracker", t)]
+    serve_args += ["--avg-samples", str(N), *args]
+    with (
+        ServiceProcess(folder, serve_args) as service,
+        open_session("client", connect=[service.endpoint]) as session,
+    ):
+        cell = SimulatedCell(session, trackers, rate_hz=500.0, noise_mm=NOISE_MM, seed=3)
+        if "ref1" in trackers:
+            cell.trackers["ref1"].move_to(REF_C)
+        with Collector(session, "tracker/vive1/homed") as homed, cell:
+            homed.wait_for(1, WAIT_S)
+            yield Rig(service, session, cell, homed)
+
+
+def _bump() -> BaseOffset:
+    return BaseOffset(translate_mm=BUMP_MM, rotate_deg=BUMP_DEG)
+
+
+def _moved_by_bump(p_b: FloatArray) -> FloatArray:
+    """Where the bump puts a point of F_b (rotated about F_b's origin, then shifted) [m]."""
+    roll, pitch, yaw = BUMP_DEG
+    r_d = Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True)
+    moved: FloatArray = r_d.apply(p_b) + np.array(BUMP_MM) / 1000.0
+    return moved
+
+
+def _settled(status: dict[str, Any], expected_mm: float) -> dict[str, Any] | None:
+    """The status once REF's mean shows the whole bump: its window is past the move (the
+    mean of 0.3 mm noise over N samples is then well within 0.5 mm and 0.05 deg)."""
+    ref = status["reference"]
+    if ref["state"] != "drifted" or ref["drift_mm"] is None:
+        return None
+    whole = abs(ref["drift_mm"] - expected_mm) < 0.5 and abs(ref["drift_deg"] - BUMP_DEG[2]) < 0.05
+    return status if whole else None
+
+
+def test_verify_at_the_taught_points_then_after_a_bump(tmp_path: Path) -> None:
+    with rig(tmp_path, ["vive1"]) as r:
+        r.home()
+        # Two independent window means differ by sigma * sqrt(2/N) per axis: a 3-sigma bound.
+        bound_mm = 3.0 * math.sqrt(3.0) * NOISE_MM * math.sqrt(2.0 / N)
+        for point, p_c in enumerate(TEACH, 1):
+            r.goto(p_c)
+            ok, reply = r.command("verify", f"point={point}")
+            assert ok and reply["within_tolerance"], reply
+            assert reply["deviation_mm"] < bound_mm, (reply, bound_mm)
+        truth_r_bc = np.array(r.cell.base.truth.r_bc)
+        before = {p: r.p_b(p) for p in TEACH}
+        r.bump(_bump())
+        for point, p_c in enumerate(TEACH, 1):
+            r.goto(p_c)
+            ok, reply = r.command("verify", f"point={point}")
+            assert ok, reply
+            expected_c_mm = truth_r_bc.T @ (r.p_b(p_c) - before[p_c]) * 1000.0
+            got = np.array([reply["deviation_c_mm"][k] for k in "xyz"])
+            np.testing.assert_allclose(got, expected_c_mm, atol=1.0)  # noise and taught frame
+            assert reply["deviation_mm"] > 15.0 and reply["within_tolerance"] is False
+        assert r.status()["verify"]["point"] == 3
+
+
+def test_watch_mode_reports_a_bumped_base_and_invalidates_poses(tmp_path: Path) -> None:
+    with rig(tmp_path, ["vive1", "ref1"], "--reference-tracker", "ref1") as r:
+        r.home()
+        status = r.status()
+        assert status["reference"]["state"] == "ok", status["reference"]
+        assert status["reference"]["drift_mm"] < 0.5 and status["frame_valid"] is True
+        ref_before = r.p_b(REF_C)
+        r.bump(_bump())
+        expected_mm = float(np.linalg.norm(_moved_by_bump(ref_before) - ref_before)) * 1000.0
+        drifted = wait_until(  # REF's window holds only samples after the bump
+            lambda: _settled(r.status(), expected_mm),
+            WAIT_S,
+            0.05,
+            f"the reference to see the whole bump ({expected_mm:.1f} mm, {BUMP_DEG[2]} deg)",
+        )
+        assert isinstance(drifted, dict)
+        assert drifted["frame_valid"] is False and drifted["last_error"]["error"] == "frame_drift"
+        assert all(p["frame_valid"] is False for p in r.goto((0.1, 0.1, 0.0)))
+        r.bump(BaseOffset())  # the base station back where it was
+        wait_until(
+            lambda: r.status()["reference"]["state"] == "ok" or None,
+            WAIT_S,
+            0.05,
+            "the reference back within the limits",
+        )
+        assert all(p["frame_valid"] for p in r.goto((0.1, 0.1, 0.0)))
+
+
+def test_compensate_mode_keeps_poses_in_the_cell_frame_after_a_bump(tmp_path: Path) -> None:
+    args = ["--reference-tracker", "ref1", "--reference-mode", "compensate"]
+    with rig(tmp_path, ["vive1", "ref1"], *args) as r:
+        r.home()
+        truth = r.cell.base.truth
+        taught_r_bc, taught_p1 = np.array(truth.r_bc), np.array(truth.p_bc)
+        ref_before = r.p_b(REF_C)
+        r.bump(_bump())
+        expected_mm = float(np.linalg.norm(_moved_by_bump(ref_before) - ref_before)) * 1000.0
+        wait_until(
+            lambda: _settled(r.status(), expected_mm),
+            WAIT_S,
+            0.05,
+            "the correction of the whole bump in force",
+        )
+        for probe in [(0.3, 0.2, 0.1), (-0.4, 0.6, 0.0)]:
+            poses = r.goto(probe)
+            mean = np.mean([[p["position"][k] for k in "xyz"] for p in poses], axis=0)
+            error_mm = float(np.linalg.norm(mean - np.array(probe))) * 1000.0
+            rotations = Rotation.from_quat(
+                [[p["orientation"][k] for k in "xyzw"] for p in poses]
+            ).mean()
+            assert error_mm < 1.0, (probe, error_mm)
+            assert math.degrees(rotations.magnitude()) < 0.1
+            assert all(p["frame_valid"] for p in poses)
+            # Without the correction the same raw samples would be this far off.
+            uncorrected = taught_r_bc.T @ (r.p_b(probe) - taught_p1)
+            assert float(np.linalg.norm(uncorrected - np.array(probe))) * 1000.0 > 15.0
+        status = r.status()
+        assert status["reference"]["state"] == "drifted" and status["last_error"] is None
+        assert status["reference"]["correction"]["rotation_deg"] == pytest.approx(2.0, abs=0.05)
