@@ -6,13 +6,13 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck pytest bench bench-core soak schemas clean
+.PHONY: demo test lint typecheck pytest test-ui screenshots bench bench-core soak schemas clean
 
 # The environment is rebuilt when it is missing or older than pyproject.toml.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test,ui-test]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -28,7 +28,15 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 pytest: $(STAMP)
-	$(BIN)/pytest
+	$(BIN)/pytest --ignore=tests/ui
+
+# The operator console in headless Chromium (Debian's chromium + chromium-driver).
+test-ui: $(STAMP)
+	$(BIN)/pytest tests/ui
+
+# docs/console.png, taken by the console's test with a homed simulated tracker.
+screenshots: $(STAMP)
+	TRACKER_HOMING_SCREENSHOTS=$(CURDIR)/docs $(BIN)/pytest tests/ui -k homes_the_tracker
 
 bench-core: $(STAMP)
 	$(BIN)/python bench/bench_core.py

@@ -91,6 +91,7 @@ def _add_client_options(parser: argparse.ArgumentParser, timeout: float) -> None
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
+    from ..console.cli import add_console_arguments
     from ..sim.cli import add_sim_arguments
 
     parser = argparse.ArgumentParser(
@@ -110,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_client_options(watch, timeout=5.0)
     watch.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     add_sim_arguments(commands.add_parser("sim", help="run a simulated tracker"))
+    add_console_arguments(commands.add_parser("console", help="the operator console (web page)"))
     bridge = commands.add_parser("mavlink-bridge", help="MAVLink in, raw samples out on Zenoh")
     _add_client_options(bridge, timeout=5.0)
     bridge.add_argument("--mavlink-in", required=True, metavar="udpin:HOST:PORT")
@@ -147,6 +149,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from ..sim.cli import run_sim
 
         return run_sim(args)
+    if args.command == "console":
+        from ..console.cli import run_console
+
+        return run_console(args)
     from .client import run_bridge, run_client_command, run_watch
 
     if args.command == "watch":

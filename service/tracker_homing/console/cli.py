@@ -1,0 +1,119 @@
+"""`tracker-homing console`: the operator console's options and process.
+
+Serves the page on ``--host``/``--port`` (127.0.0.1:8080 by default) until SIGINT/SIGTERM;
+the Zenoh session is a client of ``--connect`` (or of the ``--zenoh-config`` file, e.g. an
+operator's credentials). Logs go to stderr; stdout stays empty.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ipaddress
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+
+import zenoh
+
+from ..contract.keys import check_prefix
+from ..io.settings import DEFAULT_ENDPOINT
+from ..io.zenoh_config import client_config
+
+EXIT_OK, EXIT_USAGE = 0, 2
+READY = "console: serving"  # the line that tells the page is up (tests wait for it)
+log = logging.getLogger("tracker_homing.console")
+
+
+def add_console_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The ``tracker-homing console`` options."""
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh router or service to connect to (repeatable; default {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument("--prefix", default="tracker", help="key prefix (default tracker)")
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="Zenoh JSON5 config (e.g. an operator's credentials); client mode is forced",
+    )
+    parser.add_argument("--host", default="127.0.0.1", help="address of the page (127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8080, help="port of the page (8080)")
+    return parser
+
+
+def is_loopback(host: str) -> bool:
+    """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def run_console(args: argparse.Namespace) -> int:
+    """Serves the console until SIGINT/SIGTERM; exit 0, or 2 for bad options."""
+    logging.basicConfig(
+        level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(message)s",
+    )
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    try:
+        import viser
+    except ImportError:
+        print(
+            "tracker-homing console: needs the console extra: "
+            "pip install 'tracker-homing[console]'",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    from .link import ServiceLink, console_config
+    from .page import ConsolePage, run_page_loop
+
+    try:
+        prefix = check_prefix(args.prefix)
+        if not 0 < args.port < 65536:
+            raise ValueError(f"invalid port {args.port}")
+        config = console_config(client_config(args.connect, 5.0, args.zenoh_config, wait=True))
+    except (ValueError, zenoh.ZError, OSError) as exc:
+        print(f"tracker-homing console: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if not is_loopback(args.host):
+        print(
+            f"tracker-homing console: WARNING: the page listens on {args.host}: anyone who "
+            "can reach this machine on the network can teach, zero and reset the trackers",
+            file=sys.stderr,
+        )
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    where = ", ".join(args.connect or ([str(args.zenoh_config)] if args.zenoh_config else []))
+    link = ServiceLink(config, prefix, where or DEFAULT_ENDPOINT)
+    with contextlib.redirect_stdout(sys.stderr):  # viser's banner
+        server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
+    try:
+        page = ConsolePage(server, link)
+        port = server.get_port()
+        if port != args.port:
+            log.warning("console: port %d is taken; using %d", args.port, port)
+        link.start()
+        log.info("%s http://%s:%d/ (prefix %s)", READY, args.host, port, prefix)
+        run_page_loop(page, stop)
+    finally:
+        link.close()
+        with contextlib.redirect_stdout(sys.stderr):
+            server.stop()
+    log.info("console: stopped")
+    return EXIT_OK

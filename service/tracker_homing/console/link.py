@@ -1,0 +1,376 @@
+"""The console's Zenoh side: what the service says about each tracker, and its commands.
+
+One client-mode session (connect timeout -1 and fast retry, so it waits for the router
+and comes back after a restart), opened on a thread of its own so that the page is
+served meanwhile. Trackers are discovered from the ``{prefix}/*/alive`` liveliness
+tokens (present while a service serves the tracker) and from ``{prefix}/*/status``.
+Zenoh callbacks only store what arrived; queries (status, calibration, commands) run on
+worker threads, never on the page's thread: a teach is held until its averaging ends.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import orjson
+import zenoh
+
+from ..cli.client import pick_reply, query
+from ..contract.keys import TrackerKeys, is_tracker_id, split_key
+from ..io.zenoh_config import RECONNECT
+from .poses import NOT_TAUGHT, PoseSample, Taught, parse_calibration, parse_pose
+from .words import StatusView, describe_outcome, parse_status
+
+log = logging.getLogger("tracker_homing.console")
+
+MAX_TRACKERS = 256  # tokens or statuses of more ids than this are ignored
+MAX_PAYLOAD_BYTES = 1 << 20
+QUERY_TIMEOUT_S = 5.0
+HELD_MARGIN_S = 5.0  # a held command's reply may come this long after avg_timeout_s
+OUTCOMES_KEPT = 3
+AVERAGING_COMMANDS = ("teach", "zero", "verify")
+
+
+def console_config(base: zenoh.Config) -> zenoh.Config:
+    """``base`` (a client config) made to wait for its router forever and reconnect quickly."""
+    base.insert_json5("connect/timeout_ms", "-1")
+    base.insert_json5("connect/exit_on_failure", "false")
+    base.insert_json5("connect/retry", json.dumps(RECONNECT))
+    return base
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """A command's result as shown: ok or not, the sentence, when it arrived (monotonic)."""
+
+    ok: bool
+    text: str
+    at: float
+
+
+@dataclass
+class _Tracker:
+    alive: bool = False
+    status: StatusView | None = None
+    taught: Taught = NOT_TAUGHT
+    pose_payload: bytes | None = None
+    pose_count: int = 0
+    pose_at: float | None = None
+    outcomes: list[tuple[bytes, Outcome]] = field(default_factory=list)
+    running: str | None = None  # the console's own command in flight
+    seen_outcome_at: tuple[Any, Any] = (None, None)
+
+
+@dataclass(frozen=True)
+class TrackerSnapshot:
+    """One tracker as the page draws it."""
+
+    tracker: str
+    alive: bool
+    status: StatusView | None
+    taught: Taught
+    pose: PoseSample | None
+    pose_count: int
+    pose_at: float | None
+    outcomes: tuple[Outcome, ...]
+    running: str | None
+
+
+class ServiceLink:
+    """The Zenoh session of the console and everything it heard, thread-safe."""
+
+    def __init__(self, config: zenoh.Config, prefix: str, where: str) -> None:
+        self.prefix = prefix
+        self.where = where
+        self._config = config
+        self._lock = threading.Lock()
+        self._trackers: dict[str, _Tracker] = {}
+        self._session: zenoh.Session | None = None
+        self._open_error: str | None = None
+        self._closing = False
+        self._subscribers: list[Any] = []
+        self._homed: dict[str, zenoh.Subscriber[None]] = {}
+        self._in_flight: set[tuple[str, str]] = set()
+        self._queries = ThreadPoolExecutor(max_workers=4, thread_name_prefix="console-query")
+        self._commands = ThreadPoolExecutor(max_workers=8, thread_name_prefix="console-command")
+        self._opener = threading.Thread(target=self._open, name="console-zenoh", daemon=True)
+
+    # --- session --------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Opens the session in the background (it waits for a router or peer)."""
+        self._opener.start()
+
+    def _open(self) -> None:
+        try:
+            session = zenoh.open(self._config)
+        except zenoh.ZError as exc:
+            self._open_error = str(exc)
+            log.error("cannot open the Zenoh session: %s", exc)
+            return
+        with self._lock:
+            if self._closing:
+                session.close()
+                return
+            self._session = session
+        alive_key = f"{self.prefix}/*/alive"
+        self._subscribers = [
+            session.liveliness().declare_subscriber(alive_key, self._on_alive, history=True),
+            session.declare_subscriber(f"{self.prefix}/*/status", self._on_status),
+        ]
+        log.info("console: Zenoh session open (%s), watching %s", self.where, alive_key)
+
+    def connection(self) -> tuple[str, str]:
+        """``(state, sentence)``: state is connecting, connected, disconnected or failed."""
+        if self._open_error is not None:
+            return "failed", f"Cannot open the Zenoh session: {self._open_error}"
+        session = self._session
+        if session is None:
+            return "connecting", f"Connecting to Zenoh at {self.where}…"
+        try:
+            linked = any(True for _ in session.info.routers_zid()) or any(
+                True for _ in session.info.peers_zid()
+            )
+        except zenoh.ZError:
+            linked = False
+        if linked:
+            return "connected", f"Zenoh: connected to {self.where}"
+        return "disconnected", f"Zenoh: NO connection to {self.where}: retrying…"
+
+    def close(self) -> None:
+        """Undeclares everything and closes the session; held commands are dropped."""
+        with self._lock:
+            self._closing = True
+            session, self._session = self._session, None
+        self._queries.shutdown(wait=False, cancel_futures=True)
+        self._commands.shutdown(wait=False, cancel_futures=True)
+        if session is not None:
+            session.close()
+
+    # --- what arrives -----------------------------------------------------------------
+
+    def _entry(self, tracker: str) -> _Tracker | None:
+        """The tracker's entry (created when there is room); call with the lock held."""
+        entry = self._trackers.get(tracker)
+        if entry is None and len(self._trackers) < MAX_TRACKERS and is_tracker_id(tracker):
+            entry = self._trackers[tracker] = _Tracker()
+        return entry
+
+    def _tracker_of(self, key: str) -> str | None:
+        split = split_key(self.prefix, key)
+        return None if split is None or not is_tracker_id(split[0]) else split[0]
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        tracker = self._tracker_of(str(sample.key_expr))
+        if tracker is None:
+            return
+        alive = sample.kind != zenoh.SampleKind.DELETE
+        with self._lock:
+            entry = self._entry(tracker)
+            if entry is None:
+                return
+            if alive and not entry.alive:
+                entry.outcomes = []  # a service (re)started: its results only
+            entry.alive = alive
+        log.info("console: %s %s", tracker, "served" if alive else "no longer served")
+        if alive:
+            self.refresh(tracker)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        tracker = self._tracker_of(str(sample.key_expr))
+        payload = sample.payload.to_bytes()
+        if tracker is None or len(payload) > MAX_PAYLOAD_BYTES:
+            return
+        self._store_status(tracker, payload)
+
+    def _store_status(self, tracker: str, payload: bytes) -> None:
+        try:
+            status = parse_status(orjson.loads(payload))
+        except orjson.JSONDecodeError:
+            return
+        if status is None or status.tracker != tracker:
+            return
+        with self._lock:
+            entry = self._entry(tracker)
+            if entry is None:
+                return
+            previous, entry.status = entry.status, status
+            outcome = status.newest_outcome()
+            outcome_at = (
+                None if status.last_result is None else status.last_result.get("at"),
+                None if status.last_error is None else status.last_error.get("at"),
+            )
+            if outcome is not None and outcome_at != entry.seen_outcome_at:
+                self._add_outcome(entry, *outcome)
+            entry.seen_outcome_at = outcome_at
+        if previous is None or previous.signature != status.signature:
+            self._submit_query("calibration", tracker, self._fetch_calibration)
+
+    def _on_homed(self, sample: zenoh.Sample) -> None:
+        tracker = self._tracker_of(str(sample.key_expr))
+        if tracker is None:
+            return
+        entry = self._trackers.get(tracker)
+        if entry is not None:  # only the latest is kept: the page reads it at its own rate
+            entry.pose_payload = sample.payload.to_bytes()
+            entry.pose_count += 1
+            entry.pose_at = time.monotonic()
+
+    @staticmethod
+    def _add_outcome(entry: _Tracker, ok: bool, doc: dict[str, Any]) -> None:
+        """Adds a result to the tracker's list, once (its reply and its status record match)."""
+        key = orjson.dumps(
+            {k: v for k, v in doc.items() if k not in ("at", "tracker")},
+            option=orjson.OPT_SORT_KEYS,
+        )
+        kept = [(k, o) for k, o in entry.outcomes if k != key]
+        outcome = Outcome(ok, describe_outcome(ok, doc), time.monotonic())
+        entry.outcomes = [(key, outcome), *kept][:OUTCOMES_KEPT]
+
+    # --- what the page asks for -------------------------------------------------------
+
+    def trackers(self) -> list[str]:
+        """Every tracker heard of, sorted."""
+        with self._lock:
+            return sorted(self._trackers)
+
+    def snapshot(self, tracker: str) -> TrackerSnapshot:
+        """A copy of what is known about ``tracker`` (its latest pose decoded)."""
+        with self._lock:
+            entry = self._trackers.get(tracker) or _Tracker()
+            payload = entry.pose_payload
+            snapshot = TrackerSnapshot(
+                tracker=tracker,
+                alive=entry.alive,
+                status=entry.status,
+                taught=entry.taught,
+                pose=None,
+                pose_count=entry.pose_count,
+                pose_at=entry.pose_at,
+                outcomes=tuple(o for _k, o in entry.outcomes),
+                running=entry.running,
+            )
+        if payload is None or len(payload) > MAX_PAYLOAD_BYTES:
+            return snapshot
+        try:
+            pose = parse_pose(orjson.loads(payload))
+        except orjson.JSONDecodeError:
+            return snapshot
+        return TrackerSnapshot(**{**snapshot.__dict__, "pose": pose})
+
+    def watch_poses(self, trackers: set[str]) -> None:
+        """Subscribes to the homed poses of exactly these trackers."""
+        session = self._session
+        if session is None:
+            return
+        for tracker in set(self._homed) - trackers:
+            self._homed.pop(tracker).undeclare()
+        for tracker in trackers - set(self._homed):
+            key = TrackerKeys(self.prefix, tracker).homed
+            self._homed[tracker] = session.declare_subscriber(key, self._on_homed)
+
+    def refresh(self, tracker: str) -> None:
+        """Re-reads the status and the calibration of ``tracker`` (in the background)."""
+        self._submit_query("status", tracker, self._fetch_status)
+        self._submit_query("calibration", tracker, self._fetch_calibration)
+
+    def refresh_status(self, tracker: str) -> None:
+        """Re-reads the status (e.g. the samples collected while averaging)."""
+        self._submit_query("status", tracker, self._fetch_status)
+
+    def _submit_query(self, kind: str, tracker: str, fetch: Callable[[str], None]) -> None:
+        with self._lock:
+            if (kind, tracker) in self._in_flight or self._closing:
+                return
+            self._in_flight.add((kind, tracker))
+
+        def run() -> None:
+            try:
+                fetch(tracker)
+            except Exception:
+                log.exception("console: %s query for %s failed", kind, tracker)
+            finally:
+                with self._lock:
+                    self._in_flight.discard((kind, tracker))
+
+        self._queries.submit(run)
+
+    def _get(self, selector: str, timeout_s: float) -> list[tuple[bool, Any]]:
+        session = self._session
+        if session is None:
+            return []
+        return query(session, selector, timeout_s)
+
+    def _fetch_status(self, tracker: str) -> None:
+        chosen = pick_reply(self._get(TrackerKeys(self.prefix, tracker).status, QUERY_TIMEOUT_S))
+        if chosen is not None and chosen[0]:
+            self._store_status(tracker, orjson.dumps(chosen[1]))
+
+    def _fetch_calibration(self, tracker: str) -> None:
+        key = TrackerKeys(self.prefix, tracker).calibration
+        chosen = pick_reply(self._get(key, QUERY_TIMEOUT_S))
+        if chosen is None or not chosen[0]:
+            return
+        taught = parse_calibration(chosen[1])
+        with self._lock:
+            entry = self._trackers.get(tracker)
+            if entry is not None:
+                entry.taught = taught
+
+    # --- commands ---------------------------------------------------------------------
+
+    def command(self, tracker: str, name: str, parameters: str = "") -> None:
+        """Runs ``cmd/<name>[?parameters]`` on a worker; its outcome joins the tracker's list."""
+        with self._lock:
+            entry = self._trackers.get(tracker)
+            if entry is None or self._closing:
+                return
+            status = entry.status
+            entry.running = name
+        held = name in AVERAGING_COMMANDS
+        timeout_s = (status.avg_timeout_s if status is not None else 10.0) + HELD_MARGIN_S
+        timeout_s = timeout_s if held else QUERY_TIMEOUT_S
+        key = TrackerKeys(self.prefix, tracker).cmd(name)
+        selector = f"{key}?{parameters}" if parameters else key
+        log.info("console: %s on %s", selector, tracker)
+        self._commands.submit(self._run_command, tracker, name, selector, timeout_s)
+
+    def _run_command(self, tracker: str, name: str, selector: str, timeout_s: float) -> None:
+        try:
+            replies = self._get(selector, timeout_s)
+            owned = [r for r in replies if not _unknown_tracker(r[1])]
+            chosen = pick_reply(replies)
+            ok: bool
+            doc: dict[str, Any]
+            if len(owned) > 1:
+                ok, doc = False, _local_error(name, f"{len(owned)} services answered for {tracker}")
+            elif chosen is None:
+                ok, doc = False, _local_error(name, f"no reply within {timeout_s:g} s")
+            else:
+                ok, reply = chosen
+                doc = reply if isinstance(reply, dict) else _local_error(name, "a reply not JSON")
+        except Exception as exc:
+            log.exception("console: %s failed", selector)
+            ok, doc = False, _local_error(name, f"{type(exc).__name__}: {exc}")
+        with self._lock:
+            entry = self._trackers.get(tracker)
+            if entry is None:
+                return
+            entry.running = None
+            self._add_outcome(entry, ok, doc)
+        self.refresh(tracker)
+
+
+def _unknown_tracker(doc: Any) -> bool:
+    return isinstance(doc, dict) and doc.get("error") == "unknown_tracker"
+
+
+def _local_error(command: str, message: str) -> dict[str, Any]:
+    return {"ok": False, "command": command, "error": "no_reply", "message": message}
