@@ -17,6 +17,7 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -96,6 +97,7 @@ class ConsolePage:
         self._last_poll = 0.0
         self._aim_key: tuple[Any, ...] | None = None
         self._frame_key: tuple[Any, ...] | None = None
+        self._failures: set[str] = set()
         self._aim: tuple[FloatArray, FloatArray] = (np.zeros(3), np.array([1.2, -1.6, 1.0]))
         server.gui.configure_theme(
             control_layout="fixed", control_width="large", show_share_button=False
@@ -127,12 +129,11 @@ class ConsolePage:
         self.load.on_click(lambda _e: self._command("load"))
         self.reset = gui.add_button("Reset", color="red", hint="forget homing and zero")
         self.reset.on_click(self._confirm_reset)
-        self.verify = gui.add_button_group(
-            "Verify", ("P1", "P2", "P3"), hint="hold the tracker at a taught point"
-        )
-        self.verify.on_click(
-            lambda event: self._command("verify", f"point={event.target.value[1]}")
-        )
+        self.verify = []
+        for point in (1, 2, 3):
+            button = gui.add_button(f"Verify P{point}", color="indigo", hint=f"held at P{point}")
+            button.on_click(self._verify_callback(point))
+            self.verify.append(button)
         self.results = _Text(gui, "results")
         self.reference = _Text(gui, "reference", visible=False)
         self.numbers = _Text(gui, "numbers", "font-family:monospace;white-space:pre")
@@ -200,6 +201,9 @@ class ConsolePage:
             self._aim_key = None
             self.link.refresh(tracker)
 
+    def _verify_callback(self, point: int) -> Callable[[viser.GuiEvent[Any]], None]:
+        return lambda _event: self._command("verify", f"point={point}")
+
     def _command(self, name: str, parameters: str = "") -> None:
         if self._selected is not None:
             self.link.command(self._selected, name, parameters)
@@ -230,8 +234,10 @@ class ConsolePage:
         """Redraws the page; never raises (a bad payload must not stop the page)."""
         try:
             self._tick(now)
-        except Exception:
-            log.exception("console: page update failed")
+        except Exception as exc:
+            if repr(exc) not in self._failures:  # each distinct failure once, not 20 times a second
+                self._failures.add(repr(exc))
+                log.exception("console: page update failed")
 
     def _tick(self, now: float) -> None:
         state, sentence = self.link.connection()
@@ -299,7 +305,8 @@ class ConsolePage:
         for button in (self.teach, self.zero, self.load, self.reset):
             button.disabled = not live or status is None or (busy and button is not self.reset)
         self.cancel.disabled = not live or pending is None
-        self.verify.disabled = not live or status is None or busy or not status.home_done
+        for button in self.verify:
+            button.disabled = not live or status is None or busy or not status.home_done
         rows = [(o.text, OK_COLOUR if o.ok else BAD_COLOUR) for o in snap.outcomes]
         self.results.rows(rows or [("No result yet.", NOTE_COLOUR)])
 

@@ -1,0 +1,1 @@
+"""The operator console tested in a real browser (`make test-ui`)."""
