@@ -6,6 +6,8 @@ served meanwhile. Trackers are discovered from the ``{prefix}/*/alive`` liveline
 tokens (present while a service serves the tracker) and from ``{prefix}/*/status``.
 Zenoh callbacks only store what arrived; queries (status, calibration, commands) run on
 worker threads, never on the page's thread: a teach is held until its averaging ends.
+Homed poses arrive into a ring of one (Zenoh keeps the newest, in Rust): the console runs
+no Python per pose, only once per page update.
 """
 
 from __future__ import annotations
@@ -61,8 +63,7 @@ class _Tracker:
     status: StatusView | None = None
     taught: Taught = NOT_TAUGHT
     pose_payload: bytes | None = None
-    pose_count: int = 0
-    pose_at: float | None = None
+    pose_at: float | None = None  # when the page last found a new pose (monotonic)
     outcomes: list[tuple[bytes, Outcome]] = field(default_factory=list)
     running: str | None = None  # the console's own command in flight
     seen_outcome_at: tuple[Any, Any] = (None, None)
@@ -77,7 +78,6 @@ class TrackerSnapshot:
     status: StatusView | None
     taught: Taught
     pose: PoseSample | None
-    pose_count: int
     pose_at: float | None
     outcomes: tuple[Outcome, ...]
     running: str | None
@@ -96,7 +96,7 @@ class ServiceLink:
         self._open_error: str | None = None
         self._closing = False
         self._subscribers: list[Any] = []
-        self._homed: dict[str, zenoh.Subscriber[None]] = {}
+        self._homed: dict[str, zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]] = {}
         self._in_flight: set[tuple[str, str]] = set()
         self._queries = ThreadPoolExecutor(max_workers=4, thread_name_prefix="console-query")
         self._commands = ThreadPoolExecutor(max_workers=8, thread_name_prefix="console-command")
@@ -213,16 +213,6 @@ class ServiceLink:
         if previous is None or previous.signature != status.signature:
             self._submit_query("calibration", tracker, self._fetch_calibration)
 
-    def _on_homed(self, sample: zenoh.Sample) -> None:
-        tracker = self._tracker_of(str(sample.key_expr))
-        if tracker is None:
-            return
-        entry = self._trackers.get(tracker)
-        if entry is not None:  # only the latest is kept: the page reads it at its own rate
-            entry.pose_payload = sample.payload.to_bytes()
-            entry.pose_count += 1
-            entry.pose_at = time.monotonic()
-
     @staticmethod
     def _add_outcome(entry: _Tracker, ok: bool, doc: dict[str, Any]) -> None:
         """Adds a result to the tracker's list, once (its reply and its status record match)."""
@@ -242,9 +232,15 @@ class ServiceLink:
             return sorted(self._trackers)
 
     def snapshot(self, tracker: str) -> TrackerSnapshot:
-        """A copy of what is known about ``tracker`` (its latest pose decoded)."""
+        """A copy of what is known about ``tracker``, its newest pose decoded (call it from one
+        thread: it takes the pose out of the subscriber's ring)."""
+        subscriber = self._homed.get(tracker)
+        newest = None if subscriber is None else subscriber.try_recv()
         with self._lock:
             entry = self._trackers.get(tracker) or _Tracker()
+            if newest is not None and tracker in self._trackers:
+                entry.pose_payload = newest.payload.to_bytes()
+                entry.pose_at = time.monotonic()
             payload = entry.pose_payload
             snapshot = TrackerSnapshot(
                 tracker=tracker,
@@ -252,7 +248,6 @@ class ServiceLink:
                 status=entry.status,
                 taught=entry.taught,
                 pose=None,
-                pose_count=entry.pose_count,
                 pose_at=entry.pose_at,
                 outcomes=tuple(o for _k, o in entry.outcomes),
                 running=entry.running,
@@ -274,7 +269,7 @@ class ServiceLink:
             self._homed.pop(tracker).undeclare()
         for tracker in trackers - set(self._homed):
             key = TrackerKeys(self.prefix, tracker).homed
-            self._homed[tracker] = session.declare_subscriber(key, self._on_homed)
+            self._homed[tracker] = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
 
     def refresh(self, tracker: str) -> None:
         """Re-reads the status and the calibration of ``tracker`` (in the background)."""

@@ -277,11 +277,7 @@ class ConsolePage:
             sentence = f"{snap.running.capitalize()} sent: waiting for the averaging to start…"
         self.state.show(sentence)
         self.flags.show("" if status is None else flags_line(status))
-        self._counts.append((now, snap.pose_count))
-        while self._counts and now - self._counts[0][0] > RATE_WINDOW_S:
-            self._counts.popleft()
-        first_t, first_count = self._counts[0]
-        rate = (snap.pose_count - first_count) / (now - first_t) if now > first_t else 0.0
+        rate = self._rate(snap, now)
         silence = (
             None
             if snap.pose_at is not None and now - snap.pose_at < SILENCE_S
@@ -309,6 +305,18 @@ class ConsolePage:
             button.disabled = not live or status is None or busy or not status.home_done
         rows = [(o.text, OK_COLOUR if o.ok else BAD_COLOUR) for o in snap.outcomes]
         self.results.rows(rows or [("No result yet.", NOTE_COLOUR)])
+
+    def _rate(self, snap: TrackerSnapshot, now: float) -> float:
+        """Poses per second over the last second, from the poses' seq (one per raw sample)."""
+        seq = None if snap.pose is None else snap.pose.seq
+        if seq is None or (self._counts and seq < self._counts[-1][1]):
+            self._counts.clear()  # no seq, or a new source counting from the start
+            return 0.0
+        self._counts.append((now, seq))
+        while now - self._counts[0][0] > RATE_WINDOW_S:
+            self._counts.popleft()
+        first_t, first_seq = self._counts[0]
+        return (seq - first_seq) / (now - first_t) if now > first_t else 0.0
 
     def _draw_scene(
         self, snap: TrackerSnapshot, ref_snap: TrackerSnapshot | None, now: float

@@ -36,6 +36,7 @@ class PoseSample:
     zero_done: bool
     zyx_deg: tuple[float, float, float]
     frame_valid: bool | None  # None when the service does not send it
+    seq: int | None
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,7 @@ def parse_pose(doc: Any) -> PoseSample | None:
         zero_done=doc.get("zero_done") is True,
         zyx_deg=(gamma, beta, alpha),
         frame_valid=valid if isinstance(valid, bool) else None,
+        seq=seq if isinstance(seq := doc.get("seq"), int) and not isinstance(seq, bool) else None,
     )
 
 

@@ -1,0 +1,285 @@
+"""The console's pure parts: payloads back into F_b and F_c (scipy as reference), and its words."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tracker_homing.console.poses import (
+    NOT_TAUGHT,
+    base_pose,
+    frame_b_in_c,
+    frame_c_in_b,
+    parse_calibration,
+    parse_pose,
+    unzeroed,
+)
+from tracker_homing.console.words import (
+    describe_outcome,
+    next_teach_point,
+    parse_status,
+    pose_numbers,
+    state_sentence,
+)
+
+RNG = np.random.default_rng(14)
+
+
+def _xyz(v: Any) -> dict[str, float]:
+    return dict(zip("xyz", map(float, v), strict=True))
+
+
+def _quat(r: Rotation) -> dict[str, float]:
+    x, y, z, w = r.as_quat()
+    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
+
+
+def _pose_doc(frame: str, zero_done: bool, p: Any, r: Rotation) -> dict[str, Any]:
+    return {
+        "tracker": "vive1",
+        "seq": 1,
+        "stamp": 0.0,
+        "frame": frame,
+        "position": _xyz(p),
+        "orientation": _quat(r),
+        "rotmat": r.as_matrix().tolist(),
+        "zyx_deg": r.as_euler("ZYX", degrees=True).tolist(),
+        "home_done": frame == "homed",
+        "zero_done": zero_done,
+        "teach_point_order": 3 if frame == "homed" else 0,
+        "waiting_for_avg": False,
+    }
+
+
+def _calibration_doc(r_bc: Rotation, points: list[Any], zero: Any = None) -> dict[str, Any]:
+    window = {"samples": 50, "spread_mm": 0.3, "spread_deg": 0.05}
+    homing = {
+        **{
+            f"p{n}": {"position": _xyz(p), "orientation": _quat(r_bc), **window}
+            for n, p in zip((1, 2, 3), points, strict=True)
+        },
+        "r_bc": r_bc.as_matrix().tolist(),
+        "quality": {"p1_p2_m": 0.5, "p1_p3_m": 0.45, "angle_deg": 63.4},
+    }
+    return {"tracker": "vive1", "homing": homing, "zero": zero}
+
+
+@pytest.mark.parametrize("trial", range(20))
+def test_a_zeroed_homed_pose_reads_back_in_f_b_and_f_c(trial: int) -> None:
+    r_bc = Rotation.random(random_state=100 + trial)
+    p1 = RNG.uniform(-3, 3, 3)
+    points = [p1, p1 + r_bc.apply([0.5, 0, 0]), p1 + r_bc.apply([0.2, 0.4, 0])]
+    p_b, r_b = RNG.uniform(-3, 3, 3), Rotation.random(random_state=200 + trial)
+    p0, r0 = RNG.uniform(-1, 1, 3), Rotation.random(random_state=300 + trial)
+    # SPEC 3, computed here with scipy: homed, then zeroed
+    p_c, r_c = r_bc.inv().apply(p_b - p1), r_bc.inv() * r_b
+    p_out, r_out = p_c - p0, r_c * r0.inv()
+    zero = {
+        "frame": "homed",
+        "position": _xyz(p0),
+        "orientation": _quat(r0),
+        "samples": 50,
+        "spread_mm": 0.3,
+        "spread_deg": 0.05,
+    }
+    taught = parse_calibration(_calibration_doc(r_bc, points, zero))
+    sample = parse_pose(_pose_doc("homed", True, p_out, r_out))
+    assert sample is not None
+    in_c = unzeroed(sample, taught)
+    in_b = base_pose(sample, taught)
+    assert in_c is not None and in_b is not None
+    np.testing.assert_allclose(in_c.position, p_c, atol=1e-9)
+    np.testing.assert_allclose(in_c.rotation, r_c.as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(in_b.position, p_b, atol=1e-9)
+    np.testing.assert_allclose(in_b.rotation, r_b.as_matrix(), atol=1e-9)
+    f_c, f_b = frame_c_in_b(taught), frame_b_in_c(taught)
+    assert f_c is not None and f_b is not None
+    np.testing.assert_allclose(f_b.rotation @ f_c.rotation, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(f_b.rotation @ f_c.position + f_b.position, 0.0, atol=1e-9)
+    x, y, z, gamma, beta, alpha = pose_numbers(in_c)
+    np.testing.assert_allclose([x, y, z], p_c * 1000.0, atol=1e-6)
+    np.testing.assert_allclose([gamma, beta, alpha], r_c.as_euler("ZYX", degrees=True), atol=1e-7)
+
+
+def test_a_raw_zeroed_pose_reads_back_in_f_b() -> None:
+    p_b, r_b = np.array([1.0, 2.0, 0.5]), Rotation.from_euler("xyz", [10, 20, 30], degrees=True)
+    p0, r0 = np.array([0.1, -0.2, 0.3]), Rotation.from_euler("z", 40, degrees=True)
+    zero = {
+        "frame": "raw",
+        "position": _xyz(p0),
+        "orientation": _quat(r0),
+        "samples": 5,
+        "spread_mm": 0.1,
+        "spread_deg": 0.01,
+    }
+    sample = parse_pose(_pose_doc("raw", True, p_b - p0, r_b * r0.inv()))
+    assert sample is not None
+    in_b = base_pose(sample, parse_calibration({"tracker": "vive1", "homing": None, "zero": zero}))
+    assert in_b is not None
+    np.testing.assert_allclose(in_b.position, p_b, atol=1e-12)
+    np.testing.assert_allclose(in_b.rotation, r_b.as_matrix(), atol=1e-12)
+
+
+def test_a_pose_the_calibration_shown_cannot_explain_reads_as_none() -> None:
+    homed = parse_pose(_pose_doc("homed", False, [0.1, 0.2, 0.3], Rotation.identity()))
+    zeroed = parse_pose(_pose_doc("raw", True, [0.1, 0.2, 0.3], Rotation.identity()))
+    assert homed is not None and zeroed is not None
+    assert base_pose(homed, NOT_TAUGHT) is None  # homed, but no frame read yet
+    assert base_pose(zeroed, NOT_TAUGHT) is None  # zeroed, but no zero read yet
+
+
+@pytest.mark.parametrize(
+    "junk",
+    [
+        None,
+        1,
+        "x",
+        [],
+        {},
+        {"position": {"x": 0, "y": 0, "z": 0}},
+        {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "frame": "moon"},
+        {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "rotmat": [[2, 0, 0]] * 3},
+        {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "position": {"x": "1"}},
+        {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "zyx_deg": [1, 2]},
+        {
+            **_pose_doc("raw", False, [0, 0, 0], Rotation.identity()),
+            "rotmat": [[1, 0, 0], [0, 1, 0], [0, 0, -1]],
+        },
+    ],
+)
+def test_hostile_poses_read_as_nothing(junk: Any) -> None:
+    assert parse_pose(junk) is None
+    assert parse_calibration(junk) == NOT_TAUGHT
+
+
+@pytest.mark.parametrize(
+    "junk", [None, 1, "x", [], {}, {"tracker": "../etc"}, {"tracker": 5}, {"tracker": "a/b"}]
+)
+def test_a_status_without_a_valid_tracker_reads_as_nothing(junk: Any) -> None:
+    assert parse_status(junk) is None
+
+
+def test_a_status_with_bad_fields_reads_as_their_defaults() -> None:
+    status = parse_status(
+        _status(
+            teach_point_order="3",
+            home_done="yes",
+            pending="busy",
+            tracking=5,
+            parameters={"avg_timeout_s": -1},
+            last_result=[1],
+            reference={"tracker": "a b"},
+        )
+    )
+    assert status is not None
+    assert (status.teach_point_order, status.home_done, status.pending) == (0, False, None)
+    assert (status.tracking, status.avg_timeout_s, status.last_result) == ("unknown", 10.0, None)
+    assert status.reference is None
+
+
+def _status(**fields: Any) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "tracker": "vive1",
+        "frame": "raw",
+        "home_done": False,
+        "zero_done": False,
+        "teach_point_order": 0,
+        "waiting_for_avg": False,
+        "pending": None,
+        "tracking": "ok",
+        "last_sample_age_s": 0.004,
+        "parameters": {"avg_timeout_s": 10.0},
+        "last_result": None,
+        "last_error": None,
+    }
+    return {**doc, **fields}
+
+
+@pytest.mark.parametrize(
+    ("fields", "sentence"),
+    [
+        ({}, "Move the tracker to P1, the origin of the frame, and press Teach P1."),
+        (
+            {"teach_point_order": 1},
+            "Move the tracker to P2, a point on the +X axis, and press Teach P2.",
+        ),
+        (
+            {"teach_point_order": 2},
+            "Move the tracker to P3, any point on the +Y side of the X axis, and press Teach P3.",
+        ),
+        (
+            {"teach_point_order": 3, "home_done": True},
+            "Homing done: poses are in the taught "
+            "frame F_c. Verify a point, Zero, or press Teach P1 to teach the frame again.",
+        ),
+        (
+            {"teach_point_order": 1, "home_done": True},
+            "Re-teaching (the previous homing stays in "
+            "force until P3 is stored): move the tracker to P2, a point on the +X axis, and press "
+            "Teach P2.",
+        ),
+        (
+            {
+                "pending": {
+                    "command": "teach",
+                    "point": 2,
+                    "collected": 37,
+                    "target": 100,
+                    "source": "query",
+                }
+            },
+            "Averaging P2: hold the tracker still (37 of 100 samples).",
+        ),
+        (
+            {"tracking": "lost"},
+            "Tracking lost: bring the tracker back into view of the base stations.",
+        ),
+    ],
+)
+def test_the_state_in_words(fields: dict[str, Any], sentence: str) -> None:
+    status = parse_status(_status(**fields))
+    assert status is not None
+    assert state_sentence("vive1", status, alive=True) == sentence
+
+
+def test_the_next_point_and_a_tracker_nobody_serves() -> None:
+    orders = {0: 1, 1: 2, 2: 3, 3: 1}
+    for order, point in orders.items():
+        assert next_teach_point(parse_status(_status(teach_point_order=order))) == point
+    assert state_sentence("vive1", None, alive=False).startswith("No service is serving vive1")
+
+
+def test_results_in_words() -> None:
+    homed = {
+        "ok": True,
+        "command": "teach",
+        "point": 3,
+        "message": "P3 stored; homing done",
+        "samples": 100,
+        "spread_mm": 0.31,
+        "spread_deg": 0.052,
+        "quality": {"p1_p2_m": 0.5, "p1_p3_m": 0.4472, "angle_deg": 63.43},
+    }
+    assert describe_outcome(True, homed) == (
+        "P3 stored; homing done (|P1P2| 500.0 mm, |P1P3| 447.2 mm, angle 63.4°; "
+        "100 samples, spread 0.31 mm / 0.052°)"
+    )
+    refusal = {"ok": False, "command": "teach", "error": "too_close", "message": "P2 is 5.0 mm"}
+    assert describe_outcome(False, refusal) == "Teach refused (too_close): P2 is 5.0 mm"
+    verify = {
+        "ok": True,
+        "command": "verify",
+        "point": 2,
+        "message": "P2 verified",
+        "deviation_mm": 4.02,
+        "deviation_c_mm": {"x": 4.0, "y": -0.3, "z": 0.25},
+        "tolerance_mm": 2.0,
+        "within_tolerance": False,
+    }
+    assert describe_outcome(True, verify) == (
+        "Verify P2: deviation 4.02 mm (x +4.00, y -0.30, z +0.25 mm along F_c): "
+        "OUTSIDE the 2 mm tolerance"
+    )
