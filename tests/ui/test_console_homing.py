@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
@@ -67,7 +68,11 @@ def _position_mm(numbers: str) -> tuple[float, float, float]:
 
 
 def _document(cell: Cell, tmp_path: Path) -> None:
-    """The screenshot of a homed tracker: in the test's folder, and in docs/ when asked."""
+    """The screenshot of a homed tracker (moved along an arc for its trail): in the test's
+    folder, and in docs/ when asked."""
     cell.page.dismiss_notifications()
+    for step in range(12):
+        angle = math.radians(90.0 * step / 11)
+        cell.goto((0.2 + 0.15 * math.cos(angle), 0.05 + 0.15 * math.sin(angle), 0.05))
     folder = screenshot_folder() or tmp_path
     cell.page.screenshot(folder / "console.png")

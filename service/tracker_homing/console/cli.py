@@ -12,6 +12,7 @@ import contextlib
 import ipaddress
 import logging
 import signal
+import socket
 import sys
 import threading
 from pathlib import Path
@@ -58,6 +59,20 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def check_bindable(host: str, port: int) -> None:
+    """OSError with a sentence when the page cannot listen on ``host``:``port``."""
+    try:
+        family, kind, proto, _name, address = socket.getaddrinfo(host, port, 0, socket.SOCK_STREAM)[
+            0
+        ]
+        with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind(address)
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise OSError(f"cannot serve the page on {host}:{port}: {reason}") from None
+
+
 def run_console(args: argparse.Namespace) -> int:
     """Serves the console until SIGINT/SIGTERM; exit 0, or 2 for bad options."""
     logging.basicConfig(
@@ -78,20 +93,21 @@ def run_console(args: argparse.Namespace) -> int:
     from .link import ServiceLink, console_config
     from .page import ConsolePage, run_page_loop
 
-    try:
-        prefix = check_prefix(args.prefix)
-        if not 0 < args.port < 65536:
-            raise ValueError(f"invalid port {args.port}")
-        config = console_config(client_config(args.connect, 5.0, args.zenoh_config, wait=True))
-    except (ValueError, zenoh.ZError, OSError) as exc:
-        print(f"tracker-homing console: {exc}", file=sys.stderr)
-        return EXIT_USAGE
     if not is_loopback(args.host):
         print(
             f"tracker-homing console: WARNING: the page listens on {args.host}: anyone who "
             "can reach this machine on the network can teach, zero and reset the trackers",
             file=sys.stderr,
         )
+    try:
+        prefix = check_prefix(args.prefix)
+        if not 0 < args.port < 65536:
+            raise ValueError(f"invalid port {args.port}")
+        config = console_config(client_config(args.connect, 5.0, args.zenoh_config, wait=True))
+        check_bindable(args.host, args.port)
+    except (ValueError, zenoh.ZError, OSError) as exc:
+        print(f"tracker-homing console: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame: FrameType | None) -> None:
@@ -105,9 +121,7 @@ def run_console(args: argparse.Namespace) -> int:
         server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
     try:
         page = ConsolePage(server, link)
-        port = server.get_port()
-        if port != args.port:
-            log.warning("console: port %d is taken; using %d", args.port, port)
+        port = server.get_port()  # viser moves on to the next port if it was taken meanwhile
         link.start()
         log.info("%s http://%s:%d/ (prefix %s)", READY, args.host, port, prefix)
         run_page_loop(page, stop)

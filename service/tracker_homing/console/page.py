@@ -146,7 +146,7 @@ class ConsolePage:
                 viser.uplot.Series(label="z", stroke="blue", width=1.5),
             ),
             title="position [mm], last 10 s",
-            scales={"x": viser.uplot.Scale(time=False)},
+            scales={"x": viser.uplot.Scale(time=False, auto=False, range=(-PLOT_SECONDS, 0.0))},
             aspect=2.5,
         )
 
@@ -160,7 +160,7 @@ class ConsolePage:
         scene.add_frame("/fb/axes", axes_length=0.12, axes_radius=0.003)
         scene.add_label("/fb/axes/label", "F_b", position=(0.0, 0.0, -0.02))
         self.frame_c = scene.add_frame("/fb/fc", axes_length=0.25, axes_radius=0.006, visible=False)
-        scene.add_label("/fb/fc/label", "F_c", position=(0.0, 0.0, -0.03))
+        scene.add_label("/fb/fc/label", "F_c", position=(-0.05, -0.05, 0.0))
         self.markers = []
         self.marker_labels = []
         for n, colour in zip((1, 2, 3), POINT_COLOURS, strict=True):
@@ -171,9 +171,9 @@ class ConsolePage:
         self.tracker_frame = scene.add_frame(
             "/fb/tracker", axes_length=0.06, axes_radius=0.004, visible=False
         )
-        self.tracker_label = scene.add_label("/fb/tracker/label", "", position=(0.0, 0.0, 0.03))
+        self.tracker_label = scene.add_label("/fb/tracker/label", "", position=(0.0, 0.0, 0.07))
         self.trail = scene.add_line_segments(
-            "/fb/trail", np.zeros((1, 2, 3)), (90, 90, 200), thickness=0.003, visible=False
+            "/fb/trail", np.zeros((1, 2, 3)), (90, 90, 200), thickness=0.005, visible=False
         )
         self.ref_frame = scene.add_frame(
             "/fb/ref",
@@ -278,11 +278,8 @@ class ConsolePage:
         self.state.show(sentence)
         self.flags.show("" if status is None else flags_line(status))
         rate = self._rate(snap, now)
-        silence = (
-            None
-            if snap.pose_at is not None and now - snap.pose_at < SILENCE_S
-            else (None if snap.pose_at is None else now - snap.pose_at)
-        )
+        quiet_s = None if snap.pose_at is None else now - snap.pose_at
+        silence = None if quiet_s is None or quiet_s < SILENCE_S else quiet_s
         tracking = tracking_line(status, rate, silence) if live else "Tracking: unknown"
         if snap.pose_at is None and live and (status is None or status.tracking == "ok"):
             tracking = "No pose received yet"
@@ -448,7 +445,7 @@ class ConsolePage:
         target = (points.min(axis=0) + points.max(axis=0)) / 2.0
         radius = max(0.3, float(np.max(np.linalg.norm(points - target, axis=1))))
         direction = np.array([0.9, -1.3, 0.9]) / math.sqrt(0.81 + 1.69 + 0.81)
-        self._aim = (target, target + direction * radius * 2.4)
+        self._aim = (target, target + direction * radius * 1.8)
         self.server.initial_camera.position = self._aim[1]
         self.server.initial_camera.look_at = target
         for client in self.server.get_clients().values():
