@@ -44,6 +44,18 @@ LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]", "::1")
 # schemes that never leave the browser (inline data, the page's own blobs, Chromium's pages)
 LOCAL_SCHEMES = ("data", "blob", "chrome", "about", "chrome-extension", "devtools")
 WAIT_S = 20.0
+CHANGES_JS = """
+const [selector, duration, done] = arguments;
+let last = null, changes = -1;
+const read = () => {
+  const block = document.querySelector(selector);
+  const text = block ? block.innerText : null;
+  if (text !== last) { changes += 1; last = text; }
+};
+read();
+const timer = setInterval(read, 5);
+setTimeout(() => { clearInterval(timer); done(changes); }, duration);
+"""
 
 
 def request_urls(performance_log: list[dict[str, Any]]) -> list[str]:
@@ -207,6 +219,13 @@ class Browser:
 
         self.wait(f"{needle!r} in {role}", contains, timeout_s)
         return found[0]
+
+    def changes_per_second(self, role: str, seconds: float) -> float:
+        """How often the ``role`` block's text changed, watched in the page for ``seconds``."""
+        changes: int = self.driver.execute_async_script(
+            CHANGES_JS, f'[data-console="{role}"]', int(seconds * 1000)
+        )
+        return changes / seconds
 
     def button(self, label: str) -> WebElement:
         """The (single) button whose text is ``label``."""

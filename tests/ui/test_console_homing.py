@@ -36,10 +36,20 @@ def test_teach_three_times_homes_the_tracker(cell: Cell, tmp_path: Path) -> None
         # the live numbers are in F_c: the tracker at a probe point reads it (noise 0.3 mm)
         probe = (0.3, 0.2, 0.1)
         cell.goto(probe)
-        numbers = page.wait_text("numbers", "in F_c")
-        measured = _position_mm(page.wait_text("numbers", "x "))
-        for got, want in zip(measured, probe, strict=True):
-            assert abs(got - want * 1000.0) < 3.0, (numbers, measured, probe)
+        page.wait(
+            "the live numbers to show the probe point in F_c",
+            lambda: (
+                "in F_c" in (text := page.text("numbers"))
+                and all(
+                    abs(got - want * 1000.0) < 3.0
+                    for got, want in zip(_position_mm(text), probe, strict=True)
+                )
+            ),
+        )
+        # live: the numbers follow the sensor's noise (the rate is a figure: the browser draws)
+        rate = page.changes_per_second("numbers", 3.0)
+        print(f"live numbers: {rate:.1f} updates per second in the page (sent at 20 Hz)")
+        assert rate > 1.0, "the live numbers do not change"
         _document(cell, tmp_path)
 
 
@@ -61,8 +71,10 @@ def test_a_too_close_p2_shows_the_refusal(cell: Cell, tmp_path: Path) -> None:
 
 
 def _position_mm(numbers: str) -> tuple[float, float, float]:
+    """x, y, z [mm] of the numbers block (NaN when it shows none)."""
     match = re.search(r"x\s+(-?[\d.]+)\s+y\s+(-?[\d.]+)\s+z\s+(-?[\d.]+) mm", numbers)
-    assert match, numbers
+    if match is None:
+        return math.nan, math.nan, math.nan
     x, y, z = (float(v) for v in match.groups())
     return x, y, z
 

@@ -13,18 +13,6 @@ from PIL import Image
 from .browser import Browser, leaves_loopback, net_log_requests, page_requests, request_urls
 from .cell import Cell
 
-CHANGES_JS = """
-const [role, duration, done] = arguments;
-let last = null, changes = 0;
-const read = () => {
-  const block = document.querySelector(`[data-console="${role}"]`);
-  const text = block ? block.innerText : null;
-  if (text !== last) { changes += 1; last = text; }
-};
-const timer = setInterval(read, 5);
-setTimeout(() => { clearInterval(timer); done(changes - 1); }, duration);
-"""
-
 
 def _rect(page: Browser, css: str) -> tuple[int, int, int, int]:
     """(left, top, right, bottom) of the first element matching ``css``, in screenshot pixels."""
@@ -60,10 +48,6 @@ def test_the_page_loads_with_no_request_leaving_loopback(cell: Cell, tmp_path: P
             assert any(u.startswith(cell.url) for u in urls), urls  # the page itself
             assert [u for u in urls if leaves_loopback(u)] == []
             print(f"CDP: {len(urls)} requests logged, none to a host but 127.0.0.1")
-
-            changes = page.driver.execute_async_script(CHANGES_JS, "numbers", 2000)
-            print(f"live numbers: {changes / 2.0:.1f} updates per second in the page")
-            assert changes >= 4, "the live numbers do not change"
 
             page.dismiss_notifications()
             picture = np.asarray(Image.open(page.screenshot(tmp_path / "page.png")).convert("RGB"))

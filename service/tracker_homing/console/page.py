@@ -45,8 +45,13 @@ PLOT_SECONDS = 10.0
 PLOT_PERIOD_S = 0.1  # the plot is redrawn at 10 Hz, the numbers at every tick
 TRAIL_SECONDS = 2.0
 STATUS_POLL_S = 0.25  # while averaging: the status says how many samples are in
-SILENCE_S = 1.0  # no pose for this long: the page says so
+SILENCE_S = 1.0
+REDRAW_STEP_M, REDRAW_TURN_DEG = (
+    0.001,
+    0.5,
+)  # the scene follows moves larger than these  # no pose for this long: the page says so
 RATE_WINDOW_S = 1.0
+RATE_SHOWN_S = 0.5
 POINT_COLOURS = ((230, 160, 0), (200, 40, 40), (40, 150, 40))
 OK_COLOUR, BAD_COLOUR, NOTE_COLOUR = "#1a7f37", "#c62828", "#555"
 IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
@@ -91,10 +96,12 @@ class ConsolePage:
         self._selected: str | None = None
         self._counts: deque[tuple[float, int]] = deque()
         self._plot: deque[tuple[float, float, float, float]] = deque()
-        self._trail: deque[FloatArray] = deque()
+        self._trail: deque[tuple[float, FloatArray]] = deque()  # (monotonic s, p_b)
+        self._drawn: Pose | None = None  # the tracker's pose as the scene shows it
         self._sequence: dict[int, FloatArray] = {}  # P1/P2 stored in the sequence under way
         self._last_plot = 0.0
         self._last_poll = 0.0
+        self._rate_at, self._rate_shown = 0.0, 0.0
         self._aim_key: tuple[Any, ...] | None = None
         self._frame_key: tuple[Any, ...] | None = None
         self._failures: set[str] = set()
@@ -197,6 +204,7 @@ class ConsolePage:
             self._counts.clear()
             self._plot.clear()
             self._trail.clear()
+            self._drawn = None
             self._sequence.clear()
             self._aim_key = None
             self.link.refresh(tracker)
@@ -278,9 +286,11 @@ class ConsolePage:
         self.state.show(sentence)
         self.flags.show("" if status is None else flags_line(status))
         rate = self._rate(snap, now)
+        if now - self._rate_at >= RATE_SHOWN_S:  # the rate's text changes twice a second
+            self._rate_at, self._rate_shown = now, rate
         quiet_s = None if snap.pose_at is None else now - snap.pose_at
         silence = None if quiet_s is None or quiet_s < SILENCE_S else quiet_s
-        tracking = tracking_line(status, rate, silence) if live else "Tracking: unknown"
+        tracking = tracking_line(status, self._rate_shown, silence) if live else "Tracking: unknown"
         if snap.pose_at is None and live and (status is None or status.tracking == "ok"):
             tracking = "No pose received yet"
         bad = tracking.startswith(("Tracking LOST", "No pose")) or not live
@@ -334,13 +344,14 @@ class ConsolePage:
         fresh = snap.pose_at is not None and now - snap.pose_at < SILENCE_S
         self.tracker_frame.visible = pose_b is not None and fresh
         self.tracker_label.text = snap.tracker
-        if pose_b is not None and fresh:
+        if pose_b is not None and fresh and _moved(self._drawn, pose_b):
+            self._drawn = pose_b
             self.tracker_frame.position = pose_b.position
             self.tracker_frame.wxyz = wxyz(pose_b.rotation)
-            self._trail.append(pose_b.position)
-        while len(self._trail) > TRAIL_SECONDS * 20:
+            self._trail.append((now, pose_b.position))
+        while self._trail and now - self._trail[0][0] > TRAIL_SECONDS:
             self._trail.popleft()
-        trail = list(self._trail)
+        trail = [position for _t, position in self._trail]
         self.trail.visible = len(trail) >= 2
         if len(trail) >= 2:
             self.trail.points = np.stack([np.array(trail[:-1]), np.array(trail[1:])], axis=1)
@@ -388,6 +399,7 @@ class ConsolePage:
             self._frame_key = frame_key
             self._plot.clear()
             self._trail.clear()
+            self._drawn = None
         frame = "in F_c" if sample.frame == "homed" else "raw, in F_b (not homed)"
         rows = [(f"Pose {frame}", NOTE_COLOUR), *((t, "#000") for t in numbers_lines(measured))]
         if sample.zero_done:
@@ -450,6 +462,19 @@ class ConsolePage:
         self.server.initial_camera.look_at = target
         for client in self.server.get_clients().values():
             self._on_client(client)
+
+
+def _moved(drawn: Pose | None, pose: Pose) -> bool:
+    """Whether the scene should move the tracker: it moved more than the noise since drawn.
+
+    A still scene costs the browser nothing; redrawing it for every sample's noise keeps a
+    browser without a GPU busy (it renders the 3-D scene in software).
+    """
+    if drawn is None:
+        return True
+    step_m = float(np.linalg.norm(pose.position - drawn.position))
+    turn = float(np.clip((np.trace(drawn.rotation.T @ pose.rotation) - 1.0) / 2.0, -1.0, 1.0))
+    return step_m > REDRAW_STEP_M or math.degrees(math.acos(turn)) > REDRAW_TURN_DEG
 
 
 def run_page_loop(page: ConsolePage, stop: Any, period_s: float = 0.05) -> None:
