@@ -12,6 +12,7 @@ no Python per pose, only once per page update.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -258,7 +259,7 @@ class ServiceLink:
             pose = parse_pose(orjson.loads(payload))
         except orjson.JSONDecodeError:
             return snapshot
-        return TrackerSnapshot(**{**snapshot.__dict__, "pose": pose})
+        return dataclasses.replace(snapshot, pose=pose)
 
     def watch_poses(self, trackers: set[str]) -> None:
         """Subscribes to the homed poses of exactly these trackers."""
