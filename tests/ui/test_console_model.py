@@ -5,9 +5,12 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import orjson
 import pytest
+import zenoh
 from scipy.spatial.transform import Rotation
 
+from tracker_homing.console.link import ServiceLink
 from tracker_homing.console.poses import (
     NOT_TAUGHT,
     base_pose,
@@ -283,3 +286,21 @@ def test_results_in_words() -> None:
         "Verify P2: deviation 4.02 mm (x +4.00, y -0.30, z +0.25 mm along F_c): "
         "OUTSIDE the 2 mm tolerance"
     )
+
+
+def test_a_status_reply_older_than_a_publication_is_dropped() -> None:
+    """A query's reply (0 samples, tracking never) that lands after the publication it
+    predates (1 sample, ok) must not bring the old state back."""
+    link = ServiceLink(zenoh.Config(), "tracker", "nowhere")  # never started: no session
+    try:
+        newer = _status(tracking="ok", samples={"accepted": 1, "rejected": 0})
+        older = _status(tracking="never", samples={"accepted": 0, "rejected": 0})
+        link._store_status("vive1", orjson.dumps(newer))
+        link._store_status("vive1", orjson.dumps(older))
+        status = link.snapshot("vive1").status
+        assert status is not None and status.tracking == "ok"
+        link._store_status("vive1", orjson.dumps({**newer, "tracking": "lost"}))
+        status = link.snapshot("vive1").status
+        assert status is not None and status.tracking == "lost"  # as many samples: newer
+    finally:
+        link.close()

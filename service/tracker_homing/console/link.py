@@ -177,8 +177,9 @@ class ServiceLink:
             entry = self._entry(tracker)
             if entry is None:
                 return
-            if alive and not entry.alive:
-                entry.outcomes = []  # a service (re)started: its results only
+            if alive and not entry.alive:  # a service (re)started: its status and results only
+                entry.outcomes, entry.seen_outcome_at = [], (None, None)
+                entry.status = None
             entry.alive = alive
         log.info("console: %s %s", tracker, "served" if alive else "no longer served")
         if alive:
@@ -200,7 +201,7 @@ class ServiceLink:
             return
         with self._lock:
             entry = self._entry(tracker)
-            if entry is None:
+            if entry is None or _older(status, entry.status):
                 return
             previous, entry.status = entry.status, status
             outcome = status.newest_outcome()
@@ -362,6 +363,14 @@ class ServiceLink:
             entry.running = None
             self._add_outcome(entry, ok, doc)
         self.refresh(tracker)
+
+
+def _older(status: StatusView, than: StatusView | None) -> bool:
+    """True for a status older than the one kept: a query's reply that arrives after a newer
+    publication (fewer samples accepted by the same service process)."""
+    if than is None or status.accepted is None or than.accepted is None:
+        return False
+    return status.accepted < than.accepted
 
 
 def _unknown_tracker(doc: Any) -> bool:

@@ -75,6 +75,7 @@ class StatusView:
     last_result: dict[str, Any] | None
     last_error: dict[str, Any] | None
     reference: Reference | None
+    accepted: int | None  # samples accepted so far: grows while one service process runs
 
     @property
     def signature(self) -> tuple[Any, ...]:
@@ -148,6 +149,7 @@ def parse_status(doc: Any) -> StatusView | None:
         last_result=_dict(status.get("last_result")),
         last_error=_dict(status.get("last_error")),
         reference=_reference(status.get("reference")),
+        accepted=_count((_dict(status.get("samples")) or {}).get("accepted")),
     )
 
 
