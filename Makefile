@@ -9,7 +9,8 @@ BIN     := $(VENV)/bin
 RUNTIME := $(VENV)/.runtime
 STAMP   := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck pytest bench bench-core soak schemas lock test-docker clean
+.PHONY: demo test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
+	test-docker clean
 
 # Two stamps: the runtime dependencies (enough for `make demo`), and the test extras on top
 # (everything else). Each is redone when it is missing or older than pyproject.toml, so
@@ -22,7 +23,7 @@ $(RUNTIME): pyproject.toml
 	touch $(RUNTIME)
 
 $(STAMP): $(RUNTIME)
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test,ui-test]'
 	touch $(STAMP)
 
 demo: $(RUNTIME)
@@ -39,7 +40,15 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 pytest: $(STAMP)
-	$(BIN)/pytest
+	$(BIN)/pytest --ignore=tests/ui
+
+# The operator console in headless Chromium (Debian's chromium + chromium-driver).
+test-ui: $(STAMP)
+	$(BIN)/pytest tests/ui
+
+# docs/console.png, taken by the console's test with a homed simulated tracker.
+screenshots: $(STAMP)
+	TRACKER_HOMING_SCREENSHOTS=$(CURDIR)/docs $(BIN)/pytest tests/ui -k homes_the_tracker
 
 bench-core: $(STAMP)
 	$(BIN)/python bench/bench_core.py

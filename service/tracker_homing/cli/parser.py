@@ -45,6 +45,12 @@ def _watch(args: argparse.Namespace, stop: threading.Event) -> int:
     return run_watch(args, stop)
 
 
+def _console(args: argparse.Namespace, stop: threading.Event) -> int:
+    from ..console.cli import run_console
+
+    return run_console(args, stop)
+
+
 def _health(args: argparse.Namespace, _stop: threading.Event) -> int:
     from .health import run_health
 
@@ -143,6 +149,7 @@ def _add_sim(commands: argparse._SubParsersAction[Any]) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
+    from ..console.cli import add_console_arguments
     from ..io.client import DEFAULT_AVERAGING_TIMEOUT_S, DEFAULT_TIMEOUT_S
     from .health import add_health_arguments
     from .serve import add_serve_arguments
@@ -197,6 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
     bridge.add_argument("--convention", choices=CONVENTIONS, default=CONVENTIONS[0])
     bridge.add_argument("--mavlink-tracker", action="append", default=[], metavar="SYSID:COMPID=ID")
     bridge.set_defaults(run=_bridge)
+    console = commands.add_parser(
+        "console", help="the operator console (a web page)", description="The operator console."
+    )
+    add_console_arguments(console)
+    console.set_defaults(run=_console)
     health = commands.add_parser("health", help="check the service's health file")
     add_health_arguments(health)
     health.set_defaults(run=_health)
