@@ -48,10 +48,10 @@ def test_verify_each_point_shows_its_deviation(cell: Cell, tmp_path: Path) -> No
             page.click(f"Verify P{n}")
             status = cell.wait_status(  # the first verify result recorded after the click
                 f"verify P{n}",
-                lambda d: (r := d["last_result"]) is not None and r["command"] == "verify",
+                lambda d: (r := d["verify"]) is not None and r.get("point") == n,
                 mark,
             )
-            result = status["last_result"]
+            result = status["verify"]
             # 50 samples of 0.3 mm noise against a point averaged the same way: well under 2 mm
             assert result["within_tolerance"] is True and result["deviation_mm"] < 1.0, result
             assert result.get("point", n) == n, result
@@ -64,13 +64,13 @@ def test_verify_each_point_shows_its_deviation(cell: Cell, tmp_path: Path) -> No
         status = cell.wait_status(
             "verify P2 moved",
             lambda d: (
-                (r := d["last_result"]) is not None
+                (r := d["verify"]) is not None
                 and r["command"] == "verify"
                 and r.get("within_tolerance") is False
             ),
             mark,
         )
-        result = status["last_result"]
+        result = status["verify"]
         assert abs(result["deviation_mm"] - 4.0) < 1.0, result
         assert abs(result["deviation_c_mm"]["x"] - 4.0) < 1.0, result
         page.wait_text("results", "OUTSIDE")

@@ -94,6 +94,13 @@ class StatusView:
         return (True, result) if newer else (False, failure)
 
 
+def _newest(*results: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The newest of results with an ``at`` (ISO times of one clock); verify results are kept
+    apart from the others in the status, the page shows whichever came last."""
+    present = [r for r in results if r is not None]
+    return max(present, key=lambda r: str(r.get("at")), default=None)
+
+
 def _pending(doc: Any) -> Pending | None:
     pending = _dict(doc)
     if pending is None or not isinstance(pending.get("command"), str):
@@ -146,7 +153,7 @@ def parse_status(doc: Any) -> StatusView | None:
         last_sample_age_s=_number(status.get("last_sample_age_s")),
         avg_timeout_s=timeout if timeout is not None and timeout > 0 else DEFAULT_AVG_TIMEOUT_S,
         parameters=parameters,
-        last_result=_dict(status.get("last_result")),
+        last_result=_newest(_dict(status.get("last_result")), _dict(status.get("verify"))),
         last_error=_dict(status.get("last_error")),
         reference=_reference(status.get("reference")),
         accepted=_count((_dict(status.get("samples")) or {}).get("accepted")),
