@@ -48,7 +48,7 @@ def test_verify_each_point_shows_its_deviation(cell: Cell, tmp_path: Path) -> No
             page.click(f"Verify P{n}")
             status = cell.wait_status(  # the first verify result recorded after the click
                 f"verify P{n}",
-                lambda d: (r := d["verify"]) is not None and r.get("point") == n,
+                lambda d, n=n: (r := d["verify"]) is not None and r.get("point") == n,
                 mark,
             )
             result = status["verify"]

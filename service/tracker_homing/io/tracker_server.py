@@ -12,6 +12,7 @@ lock (the core holds a proposal meanwhile); whatever it raises, the proposal is 
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import queue
 import threading
@@ -61,6 +62,22 @@ class ZenohReply:
 
     def send(self, tracker: str, result: CommandResult) -> None:
         reply(self.query, tracker, result)
+
+
+_RX_THREAD = threading.local()
+
+
+def keep_thread_state() -> None:
+    """Keeps this (Zenoh) thread's Python thread state alive between callbacks.
+
+    A callback on Zenoh's receiving thread (``indirect=False``) enters Python through
+    ``PyGILState_Ensure``/``Release``; when the thread has no thread state of its own, each call
+    creates one and destroys it again, and with it the frame stack it maps and unmaps: a few
+    mmap/munmap calls per sample, whose TLB shootdowns cost ~25 µs per sample on a 2-core VM.
+    One ``PyGILState_Ensure`` never released makes the thread's state permanent.
+    """
+    ctypes.pythonapi.PyGILState_Ensure()
+    _RX_THREAD.pinned = True
 
 
 _LOG_EVERY_S = 60.0  # a failure on the sample path is logged once per this period
@@ -150,6 +167,8 @@ class TrackerServer:
     # --- samples ------------------------------------------------------------------------
 
     def _on_raw(self, sample: zenoh.Sample) -> None:
+        if not getattr(_RX_THREAD, "pinned", False):
+            keep_thread_state()
         try:
             payload = sample.payload
             if len(payload) > self.max_payload_bytes:  # refused before it is copied
