@@ -47,6 +47,9 @@ _SERVE_OPTIONS: list[tuple[str, dict[str, Any]]] = [
     ("--mavlink-out-rate", {"type": float, "metavar": "HZ", "help": "default 30"}),
     ("--mavlink-out-tracker", {"metavar": "ID", "help": "default: the first --tracker"}),
     ("--health-file", {"type": Path, "metavar": "FILE", "help": "rewritten every second"}),
+    ("--ros2-domain", {"type": int, "metavar": "ID", "help": "default ROS_DOMAIN_ID or 0"}),
+    ("--ros2-frame", {"metavar": "FRAME", "help": "ROS frame id once homed (cell)"}),
+    ("--ros2-base-frame", {"metavar": "FRAME", "help": "ROS frame id while raw (tracker_base)"}),
 ]
 _SERVE_LISTS = [
     ("--tracker", "trackers", "ID", "tracker id (repeatable; default vive1)"),
@@ -73,6 +76,12 @@ def _add_serve(commands: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         action=argparse.BooleanOptionalAction,
         default=None,
         help="zero the orientation at P1 after homing (default off)",
+    )
+    serve.add_argument(
+        "--ros2",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also serve the trackers as the ROS 2 node /tracker_homing (default off)",
     )
 
 
@@ -130,7 +139,7 @@ def _serve(args: argparse.Namespace) -> int:
     configure_logging(logging.DEBUG if args.verbose else logging.INFO)
     fields = {dest for _flag, dest, _m, _h in _SERVE_LISTS}
     fields |= {flag[2:].replace("-", "_") for flag, _ in _SERVE_OPTIONS}
-    fields.add("zero_after_home")
+    fields |= {"zero_after_home", "ros2"}
     overrides = {f: getattr(args, f) for f in fields if getattr(args, f) is not None}
     try:
         settings = load_settings(args.config, **overrides)

@@ -11,6 +11,7 @@ two start at once the later one (by start time, then Zenoh id) gives way.
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import signal
@@ -23,7 +24,7 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import orjson
 import zenoh
@@ -41,6 +42,9 @@ from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
 from .settings import ServiceSettings
 from .tracker_server import JSON, TrackerServer, ZenohReply, reply
 from .zenoh_config import service_config
+
+if TYPE_CHECKING:
+    from .ros2_node import Ros2Node
 
 log = logging.getLogger("tracker_homing")
 EXIT_OK, EXIT_USAGE = 0, 2
@@ -94,6 +98,7 @@ class HomingService:
         self._command_puts: zenoh.Subscriber[None] | None = None
         self._ticker: threading.Thread | None = None
         self._health: HealthFile | None = None
+        self._ros2: Ros2Node | None = None
         self.trackers: dict[str, TrackerServer] = {}
 
     # --- life ---------------------------------------------------------------------------
@@ -113,6 +118,11 @@ class HomingService:
             else zenoh.CongestionControl.DROP
         )
         params = settings.homing_params()
+        if settings.ros2:
+            from .ros2_node import Ros2Node
+
+            self._ros2 = Ros2Node(session, settings)
+        ros2 = self._ros2
         for tracker in settings.trackers:
             path = calibration_path(settings.calibration_path, tracker, self.prefix)
             core = TrackerCore(
@@ -130,6 +140,8 @@ class HomingService:
                 max_payload_bytes=settings.max_payload_bytes,
                 homed_congestion=congestion,
                 mavlink_out=self._mavlink_out if tracker == self._out_tracker else None,
+                pose_listener=ros2,
+                on_calibration_changed=None if ros2 is None else ros2.on_calibration_changed,
             )
             self.trackers[tracker] = server
             server.start(session)
@@ -140,6 +152,8 @@ class HomingService:
             session.declare_queryable(f"{p}/*/calibration", _guarded(self._on_calibration_query)),
         ]
         self._command_puts = session.declare_subscriber(f"{p}/*/cmd/*", self._on_command_put)
+        if ros2 is not None:
+            ros2.serve(self.trackers)
         self._ticker = threading.Thread(target=self._tick_loop, name="tick", daemon=True)
         self._ticker.start()
         self._mavlink_in = self._start_mavlink_in()
@@ -168,6 +182,8 @@ class HomingService:
             queryable.undeclare()
         if self._command_puts is not None:
             self._command_puts.undeclare()
+        if self._ros2 is not None:
+            self._ros2.close()
         if self._ticker is not None:
             self._ticker.join(timeout=1.0)
         if self._mavlink_out is not None:
@@ -454,6 +470,18 @@ def check_calibration_folders(settings: ServiceSettings) -> None:
             ) from None
 
 
+def check_ros2_packages(settings: ServiceSettings) -> None:
+    """Raises :class:`ServiceError` when ros2 is on and its optional packages are missing."""
+    if not settings.ros2:
+        return
+    missing = [name for name in ("rosbags", "xxhash") if importlib.util.find_spec(name) is None]
+    if missing:
+        raise ServiceError(
+            f"ros2 needs the Python packages {' and '.join(missing)}: "
+            "pip install 'tracker-homing[ros2]'"
+        )
+
+
 def _session_config(settings: ServiceSettings) -> zenoh.Config:
     config = service_config(settings.mode, settings.listen, settings.connect, settings.zenoh_config)
     # A payload of up to 64 times the limit reaches the service and is counted as too_large
@@ -481,6 +509,7 @@ def run_service(settings: ServiceSettings) -> int:
     signal.signal(signal.SIGINT, on_signal)
     try:
         check_calibration_folders(settings)
+        check_ros2_packages(settings)
     except ServiceError as exc:
         log.error("cannot serve: %s", exc, extra={"tracker": "-"})
         return EXIT_USAGE

@@ -3,6 +3,8 @@ variables over a TOML config file over the embedded defaults (pydantic-settings)
 
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -18,6 +20,8 @@ from ..contract.keys import check_prefix, check_tracker_id
 from ..contract.params import HomingParams
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+_ROS_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # a token of a ROS topic name
+_FRAME_ID = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_./-]*")  # tf2 refuses a leading /
 
 
 class ServiceSettings(BaseSettings):
@@ -54,6 +58,20 @@ class ServiceSettings(BaseSettings):
     mavlink_out_rate: float = Field(30.0, gt=0.0)
     mavlink_out_tracker: str | None = None
     health_file: Path | None = Field(None, description="rewritten every second while serving")
+    ros2: bool = Field(
+        False, description="also serve the trackers as the ROS 2 node /tracker_homing"
+    )
+    ros2_domain: int | None = Field(
+        None, ge=0, le=232, description="ROS domain id; default ROS_DOMAIN_ID, else 0"
+    )
+    ros2_frame: str = Field(
+        "cell", max_length=128, description="ROS frame id of homed poses ({id}: the tracker id)"
+    )
+    ros2_base_frame: str = Field(
+        "tracker_base",
+        max_length=128,
+        description="ROS frame id of raw poses, the taught frame's parent ({id}: the tracker id)",
+    )
 
     @field_validator("trackers")
     @classmethod
@@ -75,6 +93,35 @@ class ServiceSettings(BaseSettings):
             raise ValueError("calibration_path must contain {id} when serving several trackers")
         return self
 
+    @model_validator(mode="after")
+    def _ros2_names(self) -> ServiceSettings:
+        if not self.ros2:
+            return self
+        if self.ros2_domain is None:
+            self.ros2_domain = ros_domain_id(os.environ.get("ROS_DOMAIN_ID", ""))
+        for tracker in self.trackers:
+            if not _ROS_TOKEN.fullmatch(tracker):
+                raise ValueError(
+                    f"with ros2, tracker id {tracker!r} is part of ROS topic names: use only "
+                    "A-Z a-z 0-9 _, not starting with a digit"
+                )
+            frames = (
+                self.ros2_frame.replace("{id}", tracker),
+                self.ros2_base_frame.replace("{id}", tracker),
+            )
+            for frame in frames:
+                if not _FRAME_ID.fullmatch(frame):
+                    raise ValueError(
+                        f"invalid ROS frame id {frame[:80]!r}: use A-Z a-z 0-9 _ - . /, "
+                        "not starting with /"
+                    )
+            if len({*frames, tracker}) < 3:
+                raise ValueError(
+                    f"ros2_frame, ros2_base_frame and the tracker id {tracker!r} must be three "
+                    "different frame ids"
+                )
+        return self
+
     def homing_params(self) -> HomingParams:
         """The homing parameters (SPEC 2) of these settings."""
         return HomingParams(
@@ -86,6 +133,16 @@ class ServiceSettings(BaseSettings):
             max_spread_deg=self.max_spread_deg,
             avg_timeout_s=self.avg_timeout_s,
         )
+
+
+def ros_domain_id(text: str) -> int:
+    """The domain id of a ``ROS_DOMAIN_ID`` value (0 when empty)."""
+    text = text.strip()
+    if not text:
+        return 0
+    if not text.isdecimal() or int(text) > 232:
+        raise ValueError(f"ROS_DOMAIN_ID must be a whole number from 0 to 232, not {text[:20]!r}")
+    return int(text)
 
 
 def load_settings(config_file: Path | None = None, **overrides: Any) -> ServiceSettings:
