@@ -8,7 +8,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck pytest bench bench-core soak schemas lock test-docker clean
+.PHONY: demo test lint typecheck pytest bench bench-core soak schemas lock test-docker test-interop clean
 
 # The environment is rebuilt when it is missing or older than pyproject.toml.
 $(STAMP): pyproject.toml
@@ -52,6 +52,14 @@ lock: $(STAMP)
 # Build the image and run the compose stack on a Docker engine (skips when none is reachable).
 test-docker: $(STAMP)
 	$(BIN)/pytest -s tests/deploy/docker_stack.py
+
+# Against independent peers through a real zenohd (tests/interop: ros2-peer, a Rust ROS 2 node);
+# zenohd and the Rust programs are built first (once, into $(CACHE): a cold build takes
+# longer than a test's timeout), then the tests find them warm.
+test-interop: $(STAMP)
+	bash tests/interop/zenohd.sh >/dev/null
+	bash tests/interop/build_rust.sh >/dev/null
+	$(BIN)/pytest tests/interop
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache
