@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import importlib.util
 import json
 import os
 import platform
@@ -69,6 +70,8 @@ THROUGHPUT_RATIO = 0.5
 MEDIAN_ADDED_US = 100.0
 P99_ADDED_US = 500.0
 SCRIPT = Path(__file__).resolve()
+ROS2_HUB = "service --ros2"
+ROS2_KEYS = ("0/tracker_homing/*/pose/**", "0/tf/**")  # the data keys of pose and /tf
 Int64Array = npt.NDArray[np.int64]
 
 
@@ -280,6 +283,12 @@ def role_receiver(args: argparse.Namespace) -> int:
 
     with zenoh.open(zenoh_config("client", [], [args.connect])) as session:
         subscriber = session.declare_subscriber(f"{PREFIX}/*/homed", on_sample)
+        # --ros2: a ROS 2 subscriber's share of the traffic (pose and /tf), delivered to this
+        # process and dropped in a Rust ring, so that the service's puts have a destination
+        ros2 = [
+            session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+            for key in (ROS2_KEYS if args.ros2 else ())
+        ]
         print("RECEIVER READY", flush=True)
         if not warm.wait(READY_TIMEOUT_S):
             print("RECEIVER NO WARM-UP", flush=True)
@@ -293,6 +302,8 @@ def role_receiver(args: argparse.Namespace) -> int:
                 break
             time.sleep(0.02)
         subscriber.undeclare()
+        for ros2_subscriber in ros2:
+            ros2_subscriber.undeclare()
     np.save(args.out, arrived)
     with lock:
         print(json.dumps({"received": state["received"], "duplicates": state["duplicates"]}))
@@ -420,8 +431,8 @@ def busiest_thread(
 
 @contextlib.contextmanager
 def start_hub(name: str, trackers: int, folder: Path, *, direct: bool = False) -> Iterator[Hub]:
-    """Starts the relay (``direct`` callbacks or not) or the service, waits until it
-    serves, stops it afterwards."""
+    """Starts the relay (``direct`` callbacks or not) or the service (``service --ros2``
+    with the ROS 2 node), waits until it serves, stops it afterwards."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     if name == "relay":
         cmd = role_command("relay", "--listen", endpoint, "--trackers", str(trackers))
@@ -431,6 +442,7 @@ def start_hub(name: str, trackers: int, folder: Path, *, direct: bool = False) -
         wait_line(proc.stdout, "RELAY READY", READY_TIMEOUT_S, "relay")
     else:
         cmd = [*service_command(), "--listen", endpoint, "--homed-congestion", "block"]
+        cmd += ["--ros2"] if name == ROS2_HUB else []
         cmd += ["--calibration-path", str(folder / "{id}.json")]
         for tracker in tracker_ids(trackers):
             cmd += ["--tracker", tracker]
@@ -461,8 +473,9 @@ def run_case(
     common = ["--connect", hub.endpoint, "--trackers", str(case.trackers)]
     common += ["--count", str(case.count)]
     pipes: dict[str, Any] = {"stdin": subprocess.PIPE, "stdout": subprocess.PIPE, "text": True}
+    ros2 = ["--ros2"] if hub.name == ROS2_HUB else []
     receiver = subprocess.Popen(
-        role_command("receiver", *common, "--out", str(arrived_file)), **pipes
+        role_command("receiver", *common, *ros2, "--out", str(arrived_file)), **pipes
     )
     publisher = subprocess.Popen(
         role_command("publisher", *common, "--rate", str(case.rate_hz), "--out", str(sent_file)),
@@ -644,6 +657,41 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
         finally:
             server.close()
     costs.append(("TrackerServer.ingest(parse_raw(...)), all", whole))
+    if importlib.util.find_spec("rosbags") is not None:
+        costs += ros2_stage_costs(poses, cost)
+    return costs
+
+
+def ros2_stage_costs(
+    poses: list[Any], cost: Callable[[Callable[[int], object]], float]
+) -> list[tuple[str, float]]:
+    """What ``--ros2`` adds per pose: the two CDR encodings, then the whole listener call."""
+    from tracker_homing.core import ros2_messages as ros
+    from tracker_homing.io.ros2_node import Ros2Node
+    from tracker_homing.io.settings import ServiceSettings
+
+    cdr = ros.PoseCdr("t0", "cell", "tracker_base")
+
+    def by_rosbags(i: int) -> object:
+        pose = poses[i]
+        stamped = ros.serialize(ros.pose_stamped(pose, "cell"), ros.POSE_STAMPED)
+        return stamped, ros.serialize(ros.pose_transform(pose, "cell", "t0"), ros.TF_MESSAGE)
+
+    costs = [
+        ("ROS 2: PoseStamped + TFMessage, PoseCdr", cost(lambda i: cdr.encode(poses[i], True))),
+        ("ROS 2: the same by rosbags (reference)", cost(by_rosbags)),
+    ]
+    with zenoh.open(zenoh_config("peer", [], [])) as session:
+        node = Ros2Node(session, ServiceSettings(ros2=True, trackers=["t0"], ros2_domain=0))
+        try:
+            costs.append(
+                (
+                    "ROS 2: Ros2Node.on_pose (encode, 2 puts)",
+                    cost(lambda i: node.on_pose("t0", poses[i], True)),
+                )
+            )
+        finally:
+            node.close()
     return costs
 
 
@@ -730,6 +778,37 @@ def report_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> s
     return "\n".join(lines)
 
 
+def ros2_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> str:
+    """``serve`` and ``serve --ros2`` side by side: what the ROS 2 node adds per pose."""
+    lines = [row("", "serve", "serve --ros2", "--ros2 adds")]
+    for case in cases:
+        plain, ros2 = results[case.label, "service"], results[case.label, ROS2_HUB]
+        lines.append(case.label)
+        lines.append(row("  sent/received/lost", counts(plain), counts(ros2)))
+        if case.rate_hz == 0:
+            ratio = ros2.rate / plain.rate if plain.rate else 0.0
+            lines.append(
+                row(
+                    "  throughput [samples/s]",
+                    f"{plain.rate:,.0f}",
+                    f"{ros2.rate:,.0f}",
+                    f"x {ratio:.2f}",
+                )
+            )
+        for name, q in (("median", 50.0), ("p99", 99.0)):
+            a, b = plain.percentile(q), ros2.percentile(q)
+            lines.append(row(f"  latency {name} [us]", f"{a:,.0f}", f"{b:,.0f}", f"{b - a:+,.0f}"))
+        lines.append(
+            row(
+                "  hub CPU per sample [us]",
+                f"{plain.cpu_us_per_sample:.1f}",
+                f"{ros2.cpu_us_per_sample:.1f}",
+                f"{ros2.cpu_us_per_sample - plain.cpu_us_per_sample:+.1f}",
+            )
+        )
+    return "\n".join(lines)
+
+
 def targets(
     results: dict[tuple[str, str], Result],
     throughput_cases: list[Case],
@@ -811,15 +890,16 @@ def main_bench(args: argparse.Namespace) -> int:
     print()
     results: dict[tuple[str, str], Result] = {}
     profile_lines: list[str] = []
+    ros2_hubs = (ROS2_HUB,) if args.ros2_cases and importlib.util.find_spec("rosbags") else ()
     with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
         folder = Path(tmp)
         write_calibrations(folder, tracker_ids(SUSTAINED_TRACKERS))
         for case in [*throughput_cases, *latency_cases]:
-            for hub_name in ("relay", "service"):
+            for hub_name in ("relay", "service", *ros2_hubs):
                 with start_hub(hub_name, case.trackers, folder, direct=case.relay_direct) as hub:
                     results[case.label, hub_name] = run_case(hub, case, folder)
                 done = results[case.label, hub_name]
-                print(f"  ran {case.label:<34} {hub_name:<8} {counts(done)}", flush=True)
+                print(f"  ran {case.label:<34} {hub_name:<14} {counts(done)}", flush=True)
         with start_hub("service", SUSTAINED_TRACKERS, folder) as hub:
             sustained_rss_start = hub.rss_start_mb
             every = max(sustained_s / 12.0, 0.5)
@@ -834,6 +914,11 @@ def main_bench(args: argparse.Namespace) -> int:
     print()
     print(report_table(results, [*throughput_cases, *latency_cases]))
     print()
+    if ros2_hubs:
+        print("ROS 2: `serve` vs `serve --ros2` (PoseStamped + TFMessage per pose, to a subscriber")
+        print("of each in the receiver process; same cases, run right after each other):")
+        print(ros2_table(results, [*throughput_cases, *latency_cases]))
+        print()
     print(f"{sustained_case.label}, service:")
     print(
         f"  sent/received/lost {counts(sustained)}; {sustained.rate:,.0f} samples/s; latency "
@@ -883,6 +968,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--py-spy", action="store_true", help="also profile the service in a flood (needs py-spy)"
     )
+    parser.add_argument(
+        "--no-ros2",
+        dest="ros2_cases",
+        action="store_false",
+        help="skip the `serve --ros2` cases (they need the ros2 extra)",
+    )
     hidden = argparse.SUPPRESS
     parser.add_argument("--role", choices=("relay", "publisher", "receiver"), help=hidden)
     parser.add_argument("--listen", help=hidden)
@@ -892,6 +983,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=20251214, help=hidden)
     parser.add_argument("--out", help=hidden)
     parser.add_argument("--direct", action="store_true", help=hidden)
+    parser.add_argument("--ros2", action="store_true", help=hidden)
     args = parser.parse_args(argv)
     if args.role == "relay":
         return role_relay(args)
