@@ -905,6 +905,11 @@ def main_bench(args: argparse.Namespace) -> int:
             every = max(sustained_s / 12.0, 0.5)
             sustained = run_case(hub, sustained_case, folder, rss_every_s=every)
         print(f"  ran {sustained_case.label} service {counts(sustained)}", flush=True)
+        sustained_ros2: Result | None = None
+        if ros2_hubs:
+            with start_hub(ROS2_HUB, SUSTAINED_TRACKERS, folder) as hub:
+                sustained_ros2 = run_case(hub, sustained_case, folder)
+            print(f"  ran {sustained_case.label} {ROS2_HUB} {counts(sustained_ros2)}", flush=True)
         if args.py_spy:
             profile = throughput_cases[0]
             with start_hub("service", profile.trackers, folder) as hub:
@@ -918,6 +923,14 @@ def main_bench(args: argparse.Namespace) -> int:
         print("ROS 2: `serve` vs `serve --ros2` (PoseStamped + TFMessage per pose, to a subscriber")
         print("of each in the receiver process; same cases, run right after each other):")
         print(ros2_table(results, [*throughput_cases, *latency_cases]))
+        if sustained_ros2 is not None:
+            print(
+                f"{sustained_case.label}, {ROS2_HUB}: sent/received/lost "
+                f"{counts(sustained_ros2)}; CPU {sustained_ros2.cpu_us_per_sample:.1f} us per "
+                f"sample (serve: {sustained.cpu_us_per_sample:.1f}); latency median "
+                f"{sustained_ros2.percentile(50):.0f} us, "
+                f"p99 {sustained_ros2.percentile(99):.0f} us"
+            )
         print()
     print(f"{sustained_case.label}, service:")
     print(

@@ -336,6 +336,9 @@ def test_pose_tf_and_tf_static_equal_the_homed_pose_and_the_taught_frame(
             return tf and _near(_stamp(event["transforms"][0]), last)
 
         cell.peer.wait(is_last, 10.0, "the last homed pose on /tf")
+        cell.peer.wait(
+            lambda e: e["event"] == "pose" and _near(_stamp(e), last), 10.0, "the last pose"
+        )
         poses = {_stamp(e): e for e in cell.peer.of("pose")}
         transforms = {
             _stamp(t): t for e in cell.peer.of("tf") if not e["static"] for t in e["transforms"]

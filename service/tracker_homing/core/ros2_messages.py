@@ -393,6 +393,7 @@ def tf_static_cdr(transforms: list[TransformStamped]) -> bytes:
 
 
 _CDR_HEADER = b"\x00\x01\x00\x00"  # CDR little endian, no options
+_CDR_HEADER_AND_ONE = _CDR_HEADER + struct.pack("<I", 1)  # then a sequence of one transform
 
 
 def _cdr_string(text: str, offset: int) -> tuple[bytes, int]:
@@ -438,8 +439,6 @@ class PoseCdr:
             _CDR_HEADER_AND_ONE + tf_layout.pack(sec, nanosec, tf_blob, px, py, pz, x, y, z, w),
         )
 
-
-_CDR_HEADER_AND_ONE = _CDR_HEADER + struct.pack("<I", 1)  # a sequence of one transform
 
 # --- diagnostics ------------------------------------------------------------------------
 
