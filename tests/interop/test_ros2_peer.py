@@ -343,7 +343,12 @@ def test_pose_tf_and_tf_static_equal_the_homed_pose_and_the_taught_frame(
         transforms = {
             _stamp(t): t for e in cell.peer.of("tf") if not e["static"] for t in e["transforms"]
         }
-        tokens = {t["entity"].get("name"): t["entity"] for t in cell.peer.of("token")}
+        zid = cell.zid
+        publishers = {
+            t["entity"]["name"]: t["entity"]
+            for t in service_tokens(cell.peer, zid, True)
+            if t["entity"]["kind"] == "publisher"
+        }
         for doc in homed:
             want = _ros_stamp(doc["stamp"])
             (stamp,) = [s for s in poses if _near(s, want)]  # one pose per sample, stamp as sent
@@ -357,7 +362,9 @@ def test_pose_tf_and_tf_static_equal_the_homed_pose_and_the_taught_frame(
                 q = Rotation.from_quat([got[k] for k in "xyzw"])
                 expected = Rotation.from_quat([doc["orientation"][k] for k in "xyzw"])
                 assert (q * expected.inv()).magnitude() <= 1e-9
-            assert pose["attachment"]["source_gid"] == tokens["/tracker_homing/vive1/pose"]["gid"]
+            assert (
+                pose["attachment"]["source_gid"] == publishers["/tracker_homing/vive1/pose"]["gid"]
+            )
         seqs = [e["attachment"]["sequence_number"] for e in cell.peer.of("pose")]
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # none lost, in order
 

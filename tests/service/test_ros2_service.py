@@ -82,6 +82,14 @@ def decode(cdr: bytes, type_name: str) -> Any:
     return ros.TYPESTORE.deserialize_cdr(cdr, type_name)
 
 
+def attachment_of(data: bytes | None) -> ros.Attachment:
+    """The rmw_zenoh attachment a sample must carry."""
+    assert data is not None, "a sample without an attachment"
+    attachment = ros.decode_attachment(data)
+    assert attachment is not None, data
+    return attachment
+
+
 def tokens(session: zenoh.Session, expr: str = "@ros2_lv/**") -> list[str]:
     return sorted(str(r.ok.key_expr) for r in session.liveliness().get(expr, timeout=2.0) if r.ok)
 
@@ -100,43 +108,53 @@ def test_without_ros2_nothing_of_ros2_is_declared(tmp_path: Path) -> None:
         assert not any("ROS 2" in line for line in cell.service.lines)
 
 
+def _by_stamp(samples: list[tuple[bytes, bytes | None]], type_name: str) -> dict[Any, Any]:
+    """``{(sec, nanosec): (message, attachment)}`` of decoded samples."""
+    found = {}
+    for cdr, attachment in samples:
+        message = decode(cdr, type_name)
+        header = message.header if type_name == ros.POSE_STAMPED else message.transforms[0].header
+        found[header.stamp.sec, header.stamp.nanosec] = (message, attachment)
+    return found
+
+
 def test_pose_and_tf_are_the_homed_pose(cell: Cell) -> None:
     cell.home()
     poses, transforms = RosSamples(cell.session, POSE_KEY), RosSamples(cell.session, TF_KEY)
-    first = cell.sim.samples_sent
-    homed = {d["stamp"]: d for d in cell.homed_after(200, first)}
-    pose_samples, tf_samples = poses.wait_for(200), transforms.wait_for(200)
+    poses.wait_for(1)
+    transforms.wait_for(1)
+    homed = cell.homed_after(200, cell.sim.samples_sent)  # all sent once both subscribed
+    last = ros.ros_time(homed[-1]["stamp"])
+    deadline = time.monotonic() + 10.0
+    while True:
+        pose_by_stamp = _by_stamp(list(poses.items), ros.POSE_STAMPED)
+        tf_by_stamp = _by_stamp(list(transforms.items), ros.TF_MESSAGE)
+        if last in pose_by_stamp and last in tf_by_stamp:
+            break
+        assert time.monotonic() < deadline, "the last homed pose did not come on ROS 2"
+        time.sleep(0.02)
     poses.close()
     transforms.close()
-    (pose_token,) = tokens(
-        cell.session, "@ros2_lv/0/*/0/*/MP/%/%/tracker_homing/%tracker_homing%vive1%pose/**"
+    publisher = "@ros2_lv/0/*/0/*/MP/%/%/tracker_homing"
+    ((pose_token,), (tf_token,)) = (
+        tokens(cell.session, f"{publisher}/%tracker_homing%vive1%pose/**"),
+        tokens(cell.session, f"{publisher}/%tf/**"),
     )
-    (tf_token,) = tokens(cell.session, "@ros2_lv/0/*/0/*/MP/%/%/tracker_homing/%tf/**")
-    matched = 0
-    for (pose_cdr, pose_att), (tf_cdr, tf_att) in zip(pose_samples, tf_samples, strict=False):
-        message, tf = decode(pose_cdr, ros.POSE_STAMPED), decode(tf_cdr, ros.TF_MESSAGE)
-        stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
-        doc = min(homed.values(), key=lambda d: abs(d["stamp"] - stamp))
-        if abs(doc["stamp"] - stamp) > 1e-6:
-            continue  # a pose from before the homed poses collected
-        matched += 1
-        assert (message.header.stamp.sec, message.header.stamp.nanosec) == ros.ros_time(
-            doc["stamp"]
-        )
+    for doc in homed:
+        message, pose_attachment = pose_by_stamp[ros.ros_time(doc["stamp"])]
+        tf, tf_attachment = tf_by_stamp[ros.ros_time(doc["stamp"])]
         assert message.header.frame_id == "cell"
         p, q = message.pose.position, message.pose.orientation
         assert (p.x, p.y, p.z) == tuple(doc["position"][k] for k in "xyz")
         assert (q.x, q.y, q.z, q.w) == tuple(doc["orientation"][k] for k in "xyzw")
         (t,) = tf.transforms
         assert (t.header.frame_id, t.child_frame_id) == ("cell", "vive1")
-        assert t.header.stamp == message.header.stamp
-        assert (t.transform.translation.x, t.transform.rotation.w) == (p.x, q.w)
-        assert pose_att is not None and tf_att is not None
-        assert ros.decode_attachment(pose_att).source_gid == ros.gid_of(pose_token)  # type: ignore[union-attr]
-        assert ros.decode_attachment(tf_att).source_gid == ros.gid_of(tf_token)  # type: ignore[union-attr]
-    assert matched >= 150
-    seqs = [ros.decode_attachment(a).sequence_number for _, a in pose_samples]  # type: ignore[arg-type,union-attr]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # consecutive, from 1 at start
+        assert (t.transform.translation.x, t.transform.translation.y) == (p.x, p.y)
+        assert (t.transform.translation.z, t.transform.rotation.w) == (p.z, q.w)
+        assert attachment_of(pose_attachment).source_gid == ros.gid_of(pose_token)
+        assert attachment_of(tf_attachment).source_gid == ros.gid_of(tf_token)
+    seqs = [attachment_of(a).sequence_number for _, a in poses.items]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # consecutive: none lost
 
 
 def test_raw_poses_are_in_the_base_frame(cell: Cell) -> None:
