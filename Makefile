@@ -10,7 +10,7 @@ RUNTIME := $(VENV)/.runtime
 STAMP   := $(VENV)/.installed
 
 .PHONY: demo test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
-	test-docker clean
+	test-docker test-interop clean
 
 # Two stamps: the runtime dependencies (enough for `make demo`), and the test extras on top
 # (everything else). Each is redone when it is missing or older than pyproject.toml, so
@@ -70,6 +70,14 @@ lock: $(STAMP)
 # Build the image and run the compose stack on a Docker engine (skips when none is reachable).
 test-docker: $(STAMP)
 	$(BIN)/pytest -s tests/deploy/docker_stack.py
+
+# Against independent peers through a real zenohd (tests/interop: ros2-peer, a Rust ROS 2 node);
+# zenohd and the Rust programs are built first (once, into $(CACHE): a cold build takes
+# longer than a test's timeout), then the tests find them warm.
+test-interop: $(STAMP)
+	bash tests/interop/zenohd.sh >/dev/null
+	bash tests/interop/build_rust.sh >/dev/null
+	$(BIN)/pytest tests/interop
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache

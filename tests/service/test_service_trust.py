@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from support.service import ServiceProcess, gather
 from support.sessions import Collector, get_json, open_session, wait_until
+from tracker_homing.core import ros2_messages as ros
 from tracker_homing.sim.simulator import BaseOffset, SimulatedCell
 
 FloatArray = npt.NDArray[np.float64]
@@ -204,3 +205,54 @@ def test_compensate_mode_keeps_poses_in_the_cell_frame_after_a_bump(tmp_path: Pa
         status = r.status()
         assert status["reference"]["state"] == "drifted" and status["last_error"] is None
         assert status["reference"]["correction"]["rotation_deg"] == pytest.approx(2.0, abs=0.05)
+
+
+def test_ros2_publishes_no_pose_while_the_frame_is_not_valid(tmp_path: Path) -> None:
+    """A ROS message has no frame_valid flag: the node leaves those poses out, and
+    /diagnostics says why; poses come back with the reference."""
+    args = ["--reference-tracker", "ref1", "--ros2", "--ros2-domain", "0"]
+    pose_key = ros.data_key(
+        0, ros.Endpoint("MP", "/tracker_homing/vive1/pose", ros.POSE_STAMPED, ros.Qos())
+    )
+    diagnostics_key = ros.data_key(
+        0, ros.Endpoint("MP", "/diagnostics", ros.DIAGNOSTIC_ARRAY, ros.Qos())
+    )
+    with rig(tmp_path, ["vive1", "ref1"], *args) as r:
+        r.home()
+        with (
+            Collector(r.session, pose_key) as ros_poses,
+            Collector(r.session, diagnostics_key) as diagnostics,
+        ):
+            ros_poses.wait_for(1, WAIT_S)
+            ref_before = r.p_b(REF_C)
+            r.bump(_bump())
+            expected_mm = float(np.linalg.norm(_moved_by_bump(ref_before) - ref_before)) * 1000.0
+            wait_until(lambda: _settled(r.status(), expected_mm), WAIT_S, 0.05, "the drift")
+            invalid = r.goto((0.1, 0.1, 0.0))
+            assert all(p["frame_valid"] is False for p in invalid)
+            start = diagnostics.count
+
+            def says_invalid(item: Any) -> bool:
+                message: Any = ros.TYPESTORE.deserialize_cdr(item.payload, ros.DIAGNOSTIC_ARRAY)
+                return any(
+                    s.hardware_id == "vive1" and s.level == ros.ERROR
+                    and s.message.startswith("homed frame not valid: reference ref1 drifted")
+                    for s in message.status
+                )  # fmt: skip
+
+            diagnostics.wait_for_match(says_invalid, WAIT_S, start=start, what="an ERROR")
+            r.bump(BaseOffset())
+            wait_until(
+                lambda: r.status()["reference"]["state"] == "ok" or None, WAIT_S, 0.05, "back"
+            )
+            valid = r.goto((0.2, 0.1, 0.0))
+            last = ros.ros_time(valid[-1]["stamp"])
+
+            def stamp(item: Any) -> tuple[int, int]:
+                message: Any = ros.TYPESTORE.deserialize_cdr(item.payload, ros.POSE_STAMPED)
+                return (message.header.stamp.sec, message.header.stamp.nanosec)
+
+            ros_poses.wait_for_match(lambda item: stamp(item) == last, WAIT_S, what="the last")
+            published = {stamp(item) for item in ros_poses.items()}
+        assert published.isdisjoint(ros.ros_time(p["stamp"]) for p in invalid)
+        assert {ros.ros_time(p["stamp"]) for p in valid} <= published

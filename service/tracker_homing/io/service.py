@@ -11,6 +11,7 @@ two start at once the later one (by start time, then Zenoh id) gives way.
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import socket
@@ -21,7 +22,7 @@ from collections import Counter
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import orjson
 import zenoh
@@ -42,6 +43,9 @@ from .settings import ServiceSettings
 from .signals import stop_on_signals
 from .tracker_server import JSON, TrackerServer, ZenohReply, reply
 from .zenoh_config import service_config, zenoh_error_text
+
+if TYPE_CHECKING:
+    from .ros2_node import Ros2Node
 
 log = logging.getLogger("tracker_homing")
 _PEER_QUERY_S = 1.0  # how long start-up waits for another service's token or status
@@ -94,6 +98,7 @@ class HomingService:
         self._command_puts: zenoh.Subscriber[None] | None = None
         self._ticker: threading.Thread | None = None
         self._health: HealthFile | None = None
+        self._ros2: Ros2Node | None = None
         self.trackers: dict[str, TrackerServer] = {}
 
     # --- life ---------------------------------------------------------------------------
@@ -115,6 +120,11 @@ class HomingService:
         params = settings.homing_params()
         ref = settings.reference_tracker
         feed = None if ref is None else ReferenceFeed(params.avg_samples, settings.loss_timeout_s)
+        if settings.ros2:
+            from .ros2_node import Ros2Node
+
+            self._ros2 = Ros2Node(session, settings)
+        ros2 = self._ros2
         for tracker in settings.trackers:
             path = calibration_path(settings.calibration_path, tracker, self.prefix)
             core = TrackerCore(
@@ -136,6 +146,8 @@ class HomingService:
                 homed_congestion=congestion,
                 mavlink_out=self._mavlink_out if tracker == self._out_tracker else None,
                 reference_feed=feed if tracker == ref else None,
+                pose_listener=ros2,
+                on_calibration_changed=None if ros2 is None else ros2.on_calibration_changed,
             )
             self.trackers[tracker] = server
             server.start(session)
@@ -146,6 +158,8 @@ class HomingService:
             session.declare_queryable(f"{p}/*/calibration", _guarded(self._on_calibration_query)),
         ]
         self._command_puts = session.declare_subscriber(f"{p}/*/cmd/*", self._on_command_put)
+        if ros2 is not None:
+            ros2.serve(self.trackers)
         self._ticker = threading.Thread(target=self._tick_loop, name="tick", daemon=True)
         self._ticker.start()
         self._mavlink_in = self._start_mavlink_in()
@@ -174,6 +188,8 @@ class HomingService:
             queryable.undeclare()
         if self._command_puts is not None:
             self._command_puts.undeclare()
+        if self._ros2 is not None:
+            self._ros2.close()
         if self._ticker is not None:
             self._ticker.join(timeout=1.0)
         if self._mavlink_out is not None:
@@ -460,6 +476,18 @@ def check_calibration_folders(settings: ServiceSettings) -> None:
             ) from None
 
 
+def check_ros2_packages(settings: ServiceSettings) -> None:
+    """Raises :class:`ServiceError` when ros2 is on and its optional packages are missing."""
+    if not settings.ros2:
+        return
+    missing = [name for name in ("rosbags", "xxhash") if importlib.util.find_spec(name) is None]
+    if missing:
+        raise ServiceError(
+            f"ros2 needs the Python packages {' and '.join(missing)}: "
+            "pip install 'tracker-homing[ros2]'"
+        )
+
+
 def _session_config(settings: ServiceSettings) -> zenoh.Config:
     config = service_config(settings.mode, settings.listen, settings.connect, settings.zenoh_config)
     # A payload of up to 64 times the limit reaches the service and is counted as too_large
@@ -482,6 +510,7 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
     )
     try:
         check_calibration_folders(settings)
+        check_ros2_packages(settings)
     except ServiceError as exc:
         log.error("cannot serve: %s", exc, extra={"tracker": "-"})
         return ExitCode.USAGE

@@ -35,6 +35,8 @@ from .mavlink_udp import DEFAULT_OUT_RATE_HZ
 from .zenoh_config import Mode, ZenohConfigError, check_endpoint
 
 ENV_PREFIX = "TRACKER_HOMING_"
+_ROS_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # a token of a ROS topic name
+_FRAME_ID = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_./-]*")  # tf2 refuses a leading /
 
 
 class CliOption(NamedTuple):
@@ -110,6 +112,20 @@ class ServiceSettings(HomingParams, BaseSettings):
     reference_mode: Literal["watch", "compensate"] = Field(
         "watch", description="watch: report a moved base frame; compensate: correct for it"
     )
+    ros2: bool = Field(
+        False, description="also serve the trackers as the ROS 2 node /tracker_homing"
+    )
+    ros2_domain: Annotated[int | None, CliOption("ID")] = Field(
+        None, ge=0, le=232, description="ROS domain id; default ROS_DOMAIN_ID, else 0"
+    )
+    ros2_frame: Annotated[str, CliOption("FRAME")] = Field(
+        "cell", max_length=128, description="ROS frame id of homed poses ({id}: the tracker id)"
+    )
+    ros2_base_frame: Annotated[str, CliOption("FRAME")] = Field(
+        "tracker_base",
+        max_length=128,
+        description="ROS frame id of raw poses, the taught frame's parent ({id}: the tracker id)",
+    )
 
     @field_validator("trackers")
     @classmethod
@@ -155,6 +171,40 @@ class ServiceSettings(HomingParams, BaseSettings):
                 f"(got {self.calibration_path!r})"
             )
         return self
+
+    @model_validator(mode="after")
+    def _ros2_names(self) -> ServiceSettings:
+        if not self.ros2:
+            return self
+        self.ros_domain()  # a bad ROS_DOMAIN_ID is refused with the settings
+        for tracker in self.trackers:
+            if not _ROS_TOKEN.fullmatch(tracker):
+                raise ValueError(
+                    f"with ros2, tracker id {tracker!r} is part of ROS topic names: use only "
+                    "A-Z a-z 0-9 _, not starting with a digit"
+                )
+            frames = (
+                self.ros2_frame.replace("{id}", tracker),
+                self.ros2_base_frame.replace("{id}", tracker),
+            )
+            for frame in frames:
+                if not _FRAME_ID.fullmatch(frame):
+                    raise ValueError(
+                        f"invalid ROS frame id {frame[:80]!r}: use A-Z a-z 0-9 _ - . /, "
+                        "not starting with /"
+                    )
+            if len({*frames, tracker}) < 3:
+                raise ValueError(
+                    f"ros2_frame, ros2_base_frame and the tracker id {tracker!r} must be three "
+                    "different frame ids"
+                )
+        return self
+
+    def ros_domain(self) -> int:
+        """The ROS domain id: ``ros2_domain``, else ``ROS_DOMAIN_ID``, else 0."""
+        if self.ros2_domain is not None:
+            return self.ros2_domain
+        return ros_domain_id(os.environ.get("ROS_DOMAIN_ID", ""))
 
     def homing_params(self) -> HomingParams:
         """The homing parameters (contract §2) of these settings."""
@@ -316,6 +366,16 @@ def _file_source(config_file: Path) -> TomlConfigSettingsSource:
         raise SettingsError([f"--config {config_file}: cannot read it ({exc})"]) from None
     except ValueError as exc:  # tomllib.TOMLDecodeError, UnicodeDecodeError
         raise SettingsError([f"--config {config_file}: not valid TOML ({exc})"]) from None
+
+
+def ros_domain_id(text: str) -> int:
+    """The domain id of a ``ROS_DOMAIN_ID`` value (0 when empty)."""
+    text = text.strip()
+    if not text:
+        return 0
+    if not text.isdecimal() or int(text) > 232:
+        raise ValueError(f"ROS_DOMAIN_ID must be a whole number from 0 to 232, not {text[:20]!r}")
+    return int(text)
 
 
 def load_settings(config_file: Path | None = None, **overrides: Any) -> ServiceSettings:
