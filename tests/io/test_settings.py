@@ -176,7 +176,7 @@ def test_every_duration_and_rate_setting_is_bounded() -> None:
     for name in NUMERIC:
         low, high, _, _ = _bounds(FIELDS[name])
         assert low is not None and high is not None, f"{name} has no bounds"
-        assert low > 0.0 or name.endswith("_bytes"), name
+        assert low > 0.0 or name.endswith("_bytes") or name == "ros2_domain", name  # 0: a domain
 
 
 def _inside_and_outside(name: str) -> tuple[list[str], list[str]]:
@@ -234,7 +234,7 @@ def _help_blocks() -> dict[str, str]:
     blocks: dict[str, str] = {}
     flag = None
     for line in done.stdout.splitlines():
-        match = re.match(r"\s{2}(--[a-z-]+)", line)
+        match = re.match(r"\s{2}(--[a-z0-9-]+)", line)
         if match:
             flag = match.group(1)
             blocks[flag] = line[match.end() :]
