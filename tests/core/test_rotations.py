@@ -26,13 +26,14 @@ from support.strategies import (
     unit_quaternions,
 )
 from tracker_homing.core.rotations import (
-    IDENTITY_MAT,
     IDENTITY_QUAT,
     Mat3,
     angles_to_deg,
     chordal_mean,
+    mat_multiply,
     matrix_to_quat,
     matrix_to_zyx_deg,
+    quat_angle_deg,
     quat_conjugate,
     quat_multiply,
     quat_normalize,
@@ -41,6 +42,7 @@ from tracker_homing.core.rotations import (
     rms_distance,
     rotation_error,
     zyx_deg_to_matrix,
+    zyx_deg_to_quat,
 )
 
 TOL = 1e-9
@@ -190,9 +192,10 @@ def test_quat_conjugate_is_inverse(q: QuatTuple) -> None:
 
 
 def test_identity_constants() -> None:
-    assert quat_to_matrix(IDENTITY_QUAT) == IDENTITY_MAT
-    assert matrix_to_quat(IDENTITY_MAT) == IDENTITY_QUAT
-    assert matrix_to_zyx_deg(IDENTITY_MAT) == (0.0, 0.0, 0.0)
+    identity = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    assert quat_to_matrix(IDENTITY_QUAT) == identity
+    assert matrix_to_quat(identity) == IDENTITY_QUAT
+    assert matrix_to_zyx_deg(identity) == (0.0, 0.0, 0.0)
 
 
 @PROPERTY_SETTINGS
@@ -230,6 +233,27 @@ def test_zyx_deg_to_matrix_matches_scipy(gamma: float, beta: float, alpha: float
         max_abs_diff(zyx_deg_to_matrix(gamma, beta, alpha), scipy_zyx_matrix(gamma, beta, alpha))
         < TOL
     )
+
+
+@PROPERTY_SETTINGS
+@given(angles_180, st.floats(min_value=-90.0, max_value=90.0), angles_180)
+def test_zyx_deg_to_quat_matches_scipy(gamma: float, beta: float, alpha: float) -> None:
+    q = zyx_deg_to_quat(gamma, beta, alpha)
+    assert abs(math.hypot(*q) - 1.0) < TOL
+    assert max_abs_diff(quat_matrix(q), scipy_zyx_matrix(gamma, beta, alpha)) < TOL
+
+
+@PROPERTY_SETTINGS
+@given(unit_quaternions(), unit_quaternions())
+def test_quat_angle_deg_is_scipys_relative_rotation_angle(a: QuatTuple, b: QuatTuple) -> None:
+    expected = math.degrees((scipy_rotation(a).inv() * scipy_rotation(b)).magnitude())
+    assert abs(quat_angle_deg(a, b) - expected) < 1e-5  # acos near 0: ~sqrt(eps) in degrees
+
+
+@PROPERTY_SETTINGS
+@given(rotation_matrices(), rotation_matrices())
+def test_mat_multiply_is_the_matrix_product(a: FloatArray, b: FloatArray) -> None:
+    assert max_abs_diff(mat_multiply(as_tuple3(a), as_tuple3(b)), a @ b) < TOL
 
 
 @PROPERTY_SETTINGS

@@ -112,10 +112,11 @@ class ServiceLink:
                 session.close()
                 return
             self._session = session
-        alive_key = f"{self.prefix}/*/alive"
+        every = TrackerKeys.every(self.prefix)
+        alive_key = every.alive
         self._subscribers = [
             session.liveliness().declare_subscriber(alive_key, self._on_alive, history=True),
-            session.declare_subscriber(f"{self.prefix}/*/status", self._on_status),
+            session.declare_subscriber(every.status, self._on_status),
         ]
         log.info("console: Zenoh session open (%s), watching %s", self.where, alive_key)
 

@@ -49,6 +49,11 @@ class TrackerKeys:
     prefix: str
     tracker: str
 
+    @classmethod
+    def every(cls, prefix: str) -> TrackerKeys:
+        """Key expressions that match these keys of every tracker under ``prefix`` (``*``)."""
+        return cls(prefix, "*")
+
     @property
     def base(self) -> str:
         return f"{self.prefix}/{self.tracker}"

@@ -74,6 +74,7 @@ from .rotations import (
     Mat3,
     Quat,
     Vec3,
+    mat_multiply,
     matrix_to_zyx_deg,
     quat_to_matrix,
     zyx_deg_to_matrix,
@@ -126,26 +127,10 @@ _UINT64_MAX = 2**64 - 1
 # --- frames and angles ---------------------------------------------------------------------
 
 
-def _matmul(a: Mat3, b: Mat3) -> Mat3:
-    (a0, a1, a2) = a
-    c0 = (b[0][0], b[1][0], b[2][0])
-    c1 = (b[0][1], b[1][1], b[2][1])
-    c2 = (b[0][2], b[1][2], b[2][2])
-
-    def row(r: Vec3) -> Vec3:
-        return (
-            r[0] * c0[0] + r[1] * c0[1] + r[2] * c0[2],
-            r[0] * c1[0] + r[1] * c1[1] + r[2] * c1[2],
-            r[0] * c2[0] + r[1] * c2[1] + r[2] * c2[2],
-        )
-
-    return (row(a0), row(a1), row(a2))
-
-
 def enu_to_ned(position: Vec3, rotmat: Mat3) -> tuple[Vec3, Mat3]:
     """World ENU→NED and body FLU→FRD: ``((y, x, -z), T · R · T_b)`` (see module docstring)."""
     x, y, z = position
-    return (y, x, -z), _matmul(_matmul(T_ENU_NED, rotmat), T_FLU_FRD)
+    return (y, x, -z), mat_multiply(mat_multiply(T_ENU_NED, rotmat), T_FLU_FRD)
 
 
 def ned_to_enu(position: Vec3, rotmat: Mat3) -> tuple[Vec3, Mat3]:

@@ -23,7 +23,6 @@ Mat3 = tuple[Vec3, Vec3, Vec3]
 FloatArray = npt.NDArray[np.float64]
 
 IDENTITY_QUAT: Quat = (1.0, 0.0, 0.0, 0.0)
-IDENTITY_MAT: Mat3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 # Below this |cos(beta)| the ZYX decomposition is at gimbal lock and alpha is set to 0.
 _GIMBAL_COS = 1e-12
@@ -53,6 +52,12 @@ def quat_normalize(q: Quat) -> Quat:
     if w < 0.0:
         n = -n
     return (w / n, x / n, y / n, z / n)
+
+
+def quat_angle_deg(a: Quat, b: Quat) -> float:
+    """The angle of the rotation that takes unit quaternion ``a`` to ``b`` [deg, 0 … 180]."""
+    w = abs(quat_multiply(quat_conjugate(a), b)[0])
+    return math.degrees(2.0 * math.acos(min(1.0, w)))
 
 
 def quat_to_matrix(q: Quat) -> Mat3:
@@ -127,6 +132,19 @@ def zyx_deg_to_matrix(gamma: float, beta: float, alpha: float) -> Mat3:
         (cg * cb, cg * sb * sa - sg * ca, cg * sb * ca + sg * sa),
         (sg * cb, sg * sb * sa + cg * ca, sg * sb * ca - cg * sa),
         (-sb, cb * sa, cb * ca),
+    )
+
+
+def zyx_deg_to_quat(gamma: float, beta: float, alpha: float) -> Quat:
+    """The unit quaternion of ``Rz(gamma) @ Ry(beta) @ Rx(alpha)`` (degrees)."""
+    return matrix_to_quat(zyx_deg_to_matrix(gamma, beta, alpha))
+
+
+def mat_multiply(a: Mat3, b: Mat3) -> Mat3:
+    """The product ``a @ b`` of two 3×3 matrices (tuples of rows)."""
+    columns = tuple(zip(*b, strict=True))
+    return tuple(  # type: ignore[return-value]
+        tuple(r[0] * c[0] + r[1] * c[1] + r[2] * c[2] for c in columns) for r in a
     )
 
 

@@ -151,13 +151,13 @@ class HomingService:
             )
             self.trackers[tracker] = server
             server.start(session)
-        p = self.prefix
+        every = TrackerKeys.every(self.prefix)
         self._queryables = [
-            session.declare_queryable(f"{p}/*/cmd/*", _guarded(self._on_command_query)),
-            session.declare_queryable(f"{p}/*/status", _guarded(self._on_status_query)),
-            session.declare_queryable(f"{p}/*/calibration", _guarded(self._on_calibration_query)),
+            session.declare_queryable(every.cmd("*"), _guarded(self._on_command_query)),
+            session.declare_queryable(every.status, _guarded(self._on_status_query)),
+            session.declare_queryable(every.calibration, _guarded(self._on_calibration_query)),
         ]
-        self._command_puts = session.declare_subscriber(f"{p}/*/cmd/*", self._on_command_put)
+        self._command_puts = session.declare_subscriber(every.cmd("*"), self._on_command_put)
         if ros2 is not None:
             ros2.serve(self.trackers)
         self._ticker = threading.Thread(target=self._tick_loop, name="tick", daemon=True)

@@ -29,14 +29,7 @@ import zenoh
 
 from ..contract.exit_codes import CommandFailed
 from ..contract.keys import DEFAULT_TRACKER
-from ..core.rotations import (
-    Quat,
-    Vec3,
-    matrix_to_quat,
-    quat_conjugate,
-    quat_multiply,
-    zyx_deg_to_matrix,
-)
+from ..core.rotations import Quat, Vec3, quat_angle_deg, zyx_deg_to_quat
 from ..io.client import Reply, TrackerClient, client_config, open_session
 from .simulator import SimulatedTracker
 
@@ -47,15 +40,6 @@ START_TIMEOUT_S = 30.0
 
 class DemoFailed(Exception):
     """The demo cannot go on; the message says why in one line."""
-
-
-def _quat_deg(gamma: float, beta: float, alpha: float) -> Quat:
-    return matrix_to_quat(zyx_deg_to_matrix(gamma, beta, alpha))
-
-
-def _angle_deg(a: Quat, b: Quat) -> float:
-    w = abs(quat_multiply(quat_conjugate(a), b)[0])
-    return math.degrees(2.0 * math.acos(min(1.0, w)))
 
 
 def free_port() -> int:
@@ -171,9 +155,9 @@ def _run(session: zenoh.Session, client: TrackerClient) -> None:
         print("simulator: 250 Hz, noise 0.3 mm / 0.05 deg, hidden base frame (seed 7)")
         print(f"reset: {_ok(client.command('reset'), 'reset')['message']}")
         teach_points: list[tuple[str, Vec3, Quat]] = [
-            ("P1 (origin)", (0.0, 0.0, 0.0), _quat_deg(30.0, 10.0, -5.0)),
-            ("P2 (+X axis)", (0.6, 0.0, 0.0), _quat_deg(-40.0, 0.0, 20.0)),
-            ("P3 (+Y side)", (0.25, 0.45, 0.0), _quat_deg(90.0, -15.0, 0.0)),
+            ("P1 (origin)", (0.0, 0.0, 0.0), zyx_deg_to_quat(30.0, 10.0, -5.0)),
+            ("P2 (+X axis)", (0.6, 0.0, 0.0), zyx_deg_to_quat(-40.0, 0.0, 20.0)),
+            ("P3 (+Y side)", (0.25, 0.45, 0.0), zyx_deg_to_quat(90.0, -15.0, 0.0)),
         ]
         for name, position, orientation in teach_points:
             sim.move_to(position, orientation)
@@ -191,9 +175,9 @@ def _run(session: zenoh.Session, client: TrackerClient) -> None:
         )
         print("  truth in F_c [mm]            homed pose [mm]                 error")
         probes: list[tuple[Vec3, Quat]] = [
-            ((0.1, 0.2, 0.05), _quat_deg(0.0, 0.0, 0.0)),
-            ((0.4, -0.1, 0.3), _quat_deg(45.0, 20.0, -30.0)),
-            ((-0.2, 0.3, 0.1), _quat_deg(-120.0, 60.0, 170.0)),
+            ((0.1, 0.2, 0.05), zyx_deg_to_quat(0.0, 0.0, 0.0)),
+            ((0.4, -0.1, 0.3), zyx_deg_to_quat(45.0, 20.0, -30.0)),
+            ((-0.2, 0.3, 0.1), zyx_deg_to_quat(-120.0, 60.0, 170.0)),
         ]
         worst_mm = worst_deg = 0.0
         for position, orientation in probes:
@@ -203,7 +187,7 @@ def _run(session: zenoh.Session, client: TrackerClient) -> None:
             got = (p["x"], p["y"], p["z"])
             o = doc["orientation"]
             err_mm = 1000.0 * math.dist(got, position)
-            err_deg = _angle_deg((o["w"], o["x"], o["y"], o["z"]), orientation)
+            err_deg = quat_angle_deg((o["w"], o["x"], o["y"], o["z"]), orientation)
             worst_mm, worst_deg = max(worst_mm, err_mm), max(worst_deg, err_deg)
             truth_mm = " ".join(f"{1000 * v:7.1f}" for v in position)
             homed_mm = " ".join(f"{1000 * v:7.1f}" for v in got)

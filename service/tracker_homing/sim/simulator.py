@@ -46,7 +46,7 @@ import numpy as np
 import orjson
 import zenoh
 
-from ..contract.keys import DEFAULT_PREFIX
+from ..contract.keys import DEFAULT_PREFIX, TrackerKeys
 from ..contract.payloads import quaternion_json, vector_json
 from ..core.mavlink_codec import (
     DEFAULT_COMPID,
@@ -402,7 +402,7 @@ class SimulatedTracker:
             raise ValueError("noise must be >= 0")
         self.tracker_id = tracker_id
         self.prefix = prefix
-        self.key = f"{prefix}/{tracker_id}/raw"
+        self.key = TrackerKeys(prefix, tracker_id).raw
         self.rate_hz = float(rate_hz)
         self.noise_mm = float(noise_mm)
         self.noise_deg = float(noise_deg)
