@@ -3,12 +3,14 @@ PYTHON ?= python3
 BENCH_ARGS ?=
 SOAK_ARGS ?=
 UV_VERSION ?= 0.13.8
+ZENOH_CLI_VERSION ?= 0.7.0
 CACHE  ?= $(or $(TRACKER_HOMING_CACHE),$(HOME)/.cache/tracker-homing)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+ZENOH_CLI := $(CACHE)/zenoh-cli-$(ZENOH_CLI_VERSION)
 
-.PHONY: demo test lint typecheck pytest bench bench-core soak schemas lock test-docker clean
+.PHONY: demo test lint typecheck pytest bench bench-core soak schemas lock test-docker test-interop clean
 
 # The environment is rebuilt when it is missing or older than pyproject.toml.
 $(STAMP): pyproject.toml
@@ -52,6 +54,21 @@ lock: $(STAMP)
 # Build the image and run the compose stack on a Docker engine (skips when none is reachable).
 test-docker: $(STAMP)
 	$(BIN)/pytest -s tests/deploy/docker_stack.py
+
+# The README's "Use from any language" recipes run as printed (tests/interop), against a real
+# zenohd 1.10.2 with its REST plugin: the first run builds it and the Rust programs with cargo
+# into $(CACHE) (about 30 min on 2 cores), later runs take about a minute. Not part of `test`.
+test-interop: $(STAMP) $(ZENOH_CLI)/.installed
+	tests/interop/build_rust.sh >/dev/null
+	set -e; zenohd=$$(tests/interop/zenohd.sh); \
+	ZENOHD_DIR=$$zenohd ZENOH_CLI_DIR=$(ZENOH_CLI)/bin $(BIN)/pytest tests/interop
+
+# zenoh-cli for its recipe, in a venv of its own: it brings matplotlib and networkx along.
+$(ZENOH_CLI)/.installed:
+	rm -rf $(ZENOH_CLI)
+	$(PYTHON) -m venv $(ZENOH_CLI)
+	$(ZENOH_CLI)/bin/python -m pip install --quiet 'zenoh-cli==$(ZENOH_CLI_VERSION)' 'eclipse-zenoh==1.10.2'
+	touch $@
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache
