@@ -13,18 +13,13 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import re
 import shutil
-import signal
 import subprocess
 import sys
-import threading
-import time
 import urllib.request
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -32,7 +27,7 @@ import pytest
 import yaml
 
 from support.interop import CARGO_BIN, FloatArray, RoutedCell, find_cargo, json_lines
-from support.recipes import Block, ShellRecipe, section_blocks
+from support.recipes import COMMAND_TIMEOUT_S, Block, Shell, ShellRecipe, section_blocks
 from support.service import TEACH_POINTS
 from support.zenohd import REPO, cache_dir
 
@@ -43,8 +38,6 @@ TESTED = {"endpoints", "curl", "zenoh-cli", "python", "rust"}
 """Every recipe name of the section; each has a test below."""
 
 ZENOH_CLI_VERSION = "0.7.0"
-COMMAND_TIMEOUT_S = 60.0
-"""A recipe command that has not finished by then has failed (they take < 2 s when warm)."""
 POSITION_B_TOL_M = 1e-3
 """A teach window's mean (20+ samples of 0.3 mm noise: sigma of the mean < 0.07 mm) against
 the simulator's noise-free pose."""
@@ -62,139 +55,19 @@ def recipes() -> dict[str, Block]:
     return {b.recipe: b for b in section_blocks(README, SECTION) if b.recipe is not None}
 
 
-# ---------------------------------------------------------------------- running a recipe
-class Stream:
-    """A streaming command (its process group), its stdout lines collected by a thread."""
-
-    def __init__(self, script: str, env: Mapping[str, str]) -> None:
-        self.proc = subprocess.Popen(
-            ["bash", "-eu", "-o", "pipefail", "-c", script],
-            cwd=REPO,
-            env=dict(env),
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        self.stderr: list[str] = []
-        threading.Thread(target=self._read_stdout, daemon=True).start()
-        threading.Thread(target=self._read_stderr, daemon=True).start()
-
-    def _read_stdout(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.put(line.rstrip("\n"))
-        self.lines.put(None)
-
-    def _read_stderr(self) -> None:
-        assert self.proc.stderr is not None
-        self.stderr.extend(self.proc.stderr)
-
-    def take(self, count: int, keep: Callable[[str], bool], timeout_s: float = 15.0) -> list[str]:
-        """The first ``count`` stdout lines that ``keep`` accepts."""
-        deadline = time.monotonic() + timeout_s
-        kept: list[str] = []
-        while len(kept) < count:
-            remaining = deadline - time.monotonic()
-            try:
-                line = self.lines.get(timeout=max(remaining, 0.0))
-            except queue.Empty:
-                line = None
-            if line is None:
-                state = "still running" if self.proc.poll() is None else "exited"
-                raise AssertionError(
-                    f"{len(kept)} of {count} lines within {timeout_s:g} s ({state}); "
-                    f"stderr: {''.join(self.stderr)[-2000:]}"
-                )
-            if keep(line):
-                kept.append(line)
-        return kept
-
-    def close(self) -> None:
-        """Ctrl-C to the process group, as a person would; SIGKILL if that is not enough."""
-        for sig in (signal.SIGINT, signal.SIGKILL):
-            if self.proc.poll() is not None:
-                break
-            os.killpg(self.proc.pid, sig)
-            try:
-                self.proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                continue
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(5.0)
-
-    def __enter__(self) -> Stream:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
-
-class Shell:
-    """Runs the commands of one shell recipe, each found by a fragment of its text, and
-    remembers which ran (:meth:`assert_all_ran`)."""
-
-    def __init__(self, name: str, env: Mapping[str, str]) -> None:
-        blocks = recipes()
-        self.name = name
-        self.recipe = ShellRecipe.parse(blocks[name].text)
-        self.prelude = blocks["endpoints"].text
-        self.env = env
-        self.ran: set[str] = set()
-
-    def script(self, fragment: str) -> str:
-        """The endpoints recipe, this recipe's assignments and the command with ``fragment``."""
-        command = self.recipe.find(fragment)
-        self.ran.add(command)
-        return "\n".join([self.prelude.rstrip("\n"), *self.recipe.setup, command]) + "\n"
-
-    def run(
-        self, fragment: str, expect_rc: int = 0, timeout_s: float = COMMAND_TIMEOUT_S
-    ) -> subprocess.CompletedProcess[str]:
-        """Runs the command; asserts its exit code."""
-        script = self.script(fragment)
-        try:
-            done = subprocess.run(
-                ["bash", "-eu", "-o", "pipefail", "-c", script],
-                cwd=REPO,
-                env=dict(self.env),
-                stdin=subprocess.DEVNULL,
-                capture_output=True,
-                text=True,
-                timeout=timeout_s,
-                check=False,
-            )
-        except subprocess.TimeoutExpired as exc:
-            stderr = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else ""
-            raise AssertionError(
-                f"{self.recipe.find(fragment)!r} still running after {timeout_s:g} s; "
-                f"stderr:\n{stderr[-2000:]}"
-            ) from None
-        assert done.returncode == expect_rc, (
-            f"{self.recipe.find(fragment)!r} exited {done.returncode}:\n"
-            f"{done.stdout}\n{done.stderr}"
-        )
-        return done
-
-    def stream(self, fragment: str) -> Stream:
-        """Starts a command that runs until interrupted."""
-        return Stream(self.script(fragment), self.env)
-
-    def assert_all_ran(self) -> None:
-        """Every command of the recipe has been run and checked."""
-        missed = [c for c in self.recipe.commands if c not in self.ran]
-        assert not missed, f"commands of recipe {self.name!r} that no test runs: {missed}"
+def shell_recipe(name: str, env: Mapping[str, str]) -> Shell:
+    """The shell recipe ``name``, after the ``endpoints`` recipe, run from the checkout."""
+    blocks = recipes()
+    return Shell(blocks[name], blocks["endpoints"], env, REPO)
 
 
 # ---------------------------------------------------------------------- checks
+def single(items: Any, what: str) -> Any:
+    """The one element of the list ``items``."""
+    assert isinstance(items, list) and len(items) == 1, f"expected one {what}, got {items!r}"
+    return items[0]
+
+
 def vector(doc: Mapping[str, float]) -> FloatArray:
     """``{"x", "y", "z"}`` as an array."""
     return np.array([doc["x"], doc["y"], doc["z"]], dtype=float)
@@ -355,9 +228,9 @@ def test_curl_recipe(cell: RoutedCell, curl: str) -> None:
     """Status, a raw sample put, three teaches and a refusal, the calibration, the SSE stream of
     homed poses and a reset put, all through the router's REST plugin."""
     del curl
-    shell = Shell("curl", cell.env())
+    shell = shell_recipe("curl", cell.env())
 
-    [reply] = json.loads(shell.run('"$REST/tracker/vive1/status"').stdout)
+    reply = single(json.loads(shell.run('"$REST/tracker/vive1/status"').stdout), "status reply")
     assert reply["key"] == "tracker/vive1/status" and reply["encoding"] == "application/json"
     assert reply["value"]["tracker"] == "vive1" and reply["value"]["teach_point_order"] == 0
     raw_status = json.loads(shell.run("status?_raw").stdout)
@@ -376,10 +249,10 @@ def test_curl_recipe(cell: RoutedCell, curl: str) -> None:
     assert pose["frame"] == "raw" and pose["orientation"] == {"x": 0, "y": 0, "z": 0, "w": 1}
 
     def teach(point: int) -> Mapping[str, Any]:
-        [answer] = json.loads(shell.run("cmd/teach").stdout)
+        answer = single(json.loads(shell.run("cmd/teach").stdout), "teach reply")
         assert answer["key"] == "tracker/vive1/cmd/teach", answer
         if point == 1:  # the same command again at P1: P2 would be 0 mm from P1
-            [refusal] = json.loads(shell.run("cmd/teach").stdout)
+            refusal = single(json.loads(shell.run("cmd/teach").stdout), "error reply")
             assert refusal["key"] == "ERROR", refusal
             assert refusal["value"]["error"] == "too_close", refusal
         value: Mapping[str, Any] = answer["value"]
@@ -407,7 +280,7 @@ def test_zenoh_cli_recipe(cell: RoutedCell, zenoh_cli_bin: Path) -> None:
     """Status, a teach and a refusal (on stderr), the liveliness token, the homed stream and a
     reset put, with zenoh-cli."""
     env = {**cell.env(), "PATH": f"{zenoh_cli_bin}{os.pathsep}{os.environ['PATH']}"}
-    shell = Shell("zenoh-cli", env)
+    shell = shell_recipe("zenoh-cli", env)
     version = subprocess.run(
         [str(zenoh_cli_bin / "python"), "-m", "pip", "show", "zenoh-cli", "eclipse-zenoh"],
         capture_output=True,
@@ -417,10 +290,10 @@ def test_zenoh_cli_recipe(cell: RoutedCell, zenoh_cli_bin: Path) -> None:
     ).stdout
     assert re.findall(r"^Version: (\S+)$", version, re.M) == [ZENOH_CLI_VERSION, "1.10.2"]
 
-    [status] = json_lines(shell.run("tracker/vive1/status").stdout)
+    status = single(json_lines(shell.run("tracker/vive1/status").stdout), "status")
     assert status["tracker"] == "vive1" and status["teach_point_order"] == 0, status
 
-    [reply] = json_lines(shell.run("cmd/teach").stdout)
+    reply = single(json_lines(shell.run("cmd/teach").stdout), "teach reply")
     assert_taught(reply, 1, 20, cell)
     refused = shell.run("cmd/teach")  # again at P1: the error reply is logged, not printed
     assert refused.stdout == "" and "too_close" in refused.stderr, refused
@@ -477,11 +350,11 @@ def cargo_env() -> dict[str, str]:
 def test_rust_recipe(cell: RoutedCell, cargo_env: dict[str, str]) -> None:
     """The Rust example: three teaches (exit 0), five homed poses, then a new P1 and a refused
     P2 (exit 1, the error reply on stdout)."""
-    shell = Shell("rust", {**cell.env(), **cargo_env})
+    shell = shell_recipe("rust", {**cell.env(), **cargo_env})
 
     def teach(point: int) -> Mapping[str, Any]:
         del point
-        [reply] = json_lines(shell.run(" teach ").stdout)
+        reply = single(json_lines(shell.run(" teach ").stdout), "teach reply")
         assert isinstance(reply, dict)
         return reply
 
@@ -492,6 +365,6 @@ def test_rust_recipe(cell: RoutedCell, cargo_env: dict[str, str]) -> None:
         assert_homed_at(pose, TEACH_POINTS[2])
 
     assert teach(1)["point"] == 1  # a new sequence; the homing stays in force meanwhile
-    [refusal] = json_lines(shell.run(" teach ", expect_rc=1).stdout)
+    refusal = single(json_lines(shell.run(" teach ", expect_rc=1).stdout), "error reply")
     assert refusal["ok"] is False and refusal["error"] == "too_close", refusal
     shell.assert_all_ran()

@@ -1,4 +1,4 @@
-"""The fenced code blocks of a Markdown section, for tests that run documentation verbatim.
+"""Running documentation verbatim: the fenced blocks of a Markdown section, and shell recipes.
 
 A recipe is a fenced block right below a marker line ``<!-- recipe: NAME -->`` (GitHub does
 not render the comment). A shell recipe is read as logical lines (a line ending in ``\\``
@@ -8,9 +8,20 @@ goes on on the next one; blank and comment-only lines are skipped): variable ass
 
 from __future__ import annotations
 
+import os
+import queue
 import re
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import TracebackType
+
+COMMAND_TIMEOUT_S = 60.0
+"""A recipe command that has not finished by then has failed (they take < 2 s when warm)."""
 
 MARKER = re.compile(r"^<!-- recipe: ([a-z0-9][a-z0-9-]*) -->$")
 FENCE = re.compile(r"^(`{3,}|~{3,})\s*([\w+-]*)")
@@ -102,3 +113,135 @@ class ShellRecipe:
         if len(found) != 1:
             raise AssertionError(f"{len(found)} commands contain {fragment!r}: {self.commands}")
         return found[0]
+
+
+class Stream:
+    """A streaming command (its process group), its stdout lines collected by a thread."""
+
+    def __init__(self, script: str, env: Mapping[str, str], cwd: Path) -> None:
+        self.proc = subprocess.Popen(
+            ["bash", "-eu", "-o", "pipefail", "-c", script],
+            cwd=cwd,
+            env=dict(env),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        self.lines: queue.Queue[str | None] = queue.Queue()
+        self.stderr: list[str] = []
+        threading.Thread(target=self._read_stdout, daemon=True).start()
+        threading.Thread(target=self._read_stderr, daemon=True).start()
+
+    def _read_stdout(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(line.rstrip("\n"))
+        self.lines.put(None)
+
+    def _read_stderr(self) -> None:
+        assert self.proc.stderr is not None
+        self.stderr.extend(self.proc.stderr)
+
+    def take(self, count: int, keep: Callable[[str], bool], timeout_s: float = 15.0) -> list[str]:
+        """The first ``count`` stdout lines that ``keep`` accepts."""
+        deadline = time.monotonic() + timeout_s
+        kept: list[str] = []
+        while len(kept) < count:
+            remaining = deadline - time.monotonic()
+            try:
+                line = self.lines.get(timeout=max(remaining, 0.0))
+            except queue.Empty:
+                line = None
+            if line is None:
+                state = "still running" if self.proc.poll() is None else "exited"
+                raise AssertionError(
+                    f"{len(kept)} of {count} lines within {timeout_s:g} s ({state}); "
+                    f"stderr: {''.join(self.stderr)[-2000:]}"
+                )
+            if keep(line):
+                kept.append(line)
+        return kept
+
+    def close(self) -> None:
+        """Ctrl-C to the process group, as a person would; SIGKILL if that is not enough."""
+        for sig in (signal.SIGINT, signal.SIGKILL):
+            if self.proc.poll() is not None:
+                break
+            os.killpg(self.proc.pid, sig)
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                continue
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(5.0)
+
+    def __enter__(self) -> Stream:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+class Shell:
+    """Runs the commands of one shell recipe, each found by a fragment of its text, as
+    ``bash -c`` of ``prelude`` (a recipe every shell recipe relies on), the recipe's assignments
+    and the command, all as printed, in ``cwd``; remembers which ran (:meth:`assert_all_ran`)."""
+
+    def __init__(self, block: Block, prelude: Block, env: Mapping[str, str], cwd: Path) -> None:
+        self.name = block.recipe
+        self.recipe = ShellRecipe.parse(block.text)
+        self.prelude = prelude.text
+        self.env = env
+        self.cwd = cwd
+        self.ran: set[str] = set()
+
+    def script(self, fragment: str) -> str:
+        """The endpoints recipe, this recipe's assignments and the command with ``fragment``."""
+        command = self.recipe.find(fragment)
+        self.ran.add(command)
+        return "\n".join([self.prelude.rstrip("\n"), *self.recipe.setup, command]) + "\n"
+
+    def run(
+        self, fragment: str, expect_rc: int = 0, timeout_s: float = COMMAND_TIMEOUT_S
+    ) -> subprocess.CompletedProcess[str]:
+        """Runs the command; asserts its exit code."""
+        script = self.script(fragment)
+        try:
+            done = subprocess.run(
+                ["bash", "-eu", "-o", "pipefail", "-c", script],
+                cwd=self.cwd,
+                env=dict(self.env),
+                stdin=subprocess.DEVNULL,
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+                check=False,
+            )
+        except subprocess.TimeoutExpired as exc:
+            stderr = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else ""
+            raise AssertionError(
+                f"{self.recipe.find(fragment)!r} still running after {timeout_s:g} s; "
+                f"stderr:\n{stderr[-2000:]}"
+            ) from None
+        assert done.returncode == expect_rc, (
+            f"{self.recipe.find(fragment)!r} exited {done.returncode}:\n"
+            f"{done.stdout}\n{done.stderr}"
+        )
+        return done
+
+    def stream(self, fragment: str) -> Stream:
+        """Starts a command that runs until interrupted."""
+        return Stream(self.script(fragment), self.env, self.cwd)
+
+    def assert_all_ran(self) -> None:
+        """Every command of the recipe has been run and checked."""
+        missed = [c for c in self.recipe.commands if c not in self.ran]
+        assert not missed, f"commands of recipe {self.name!r} that no test runs: {missed}"
