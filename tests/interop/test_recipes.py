@@ -185,7 +185,7 @@ def test_parser_finds_marked_blocks_of_the_section_only(tmp_path: Path) -> None:
     assert blocks[0].text == "A=1\necho $A \\\n  two\n"
     assert blocks[2].text == "```\n"
     shell = ShellRecipe.parse(blocks[0].text)
-    assert shell.setup == ("A=1",) and shell.commands == ("echo $A   two",)
+    assert shell.setup == ("A=1",) and shell.commands == ("echo $A \\\n  two",)
 
 
 def test_every_block_of_the_section_is_a_tested_recipe() -> None:
@@ -198,6 +198,12 @@ def test_every_block_of_the_section_is_a_tested_recipe() -> None:
     names = [b.recipe for b in blocks]
     assert len(names) == len(set(names)), names
     assert set(names) == TESTED
+    text = README.read_text(encoding="utf-8")
+    for block in blocks:  # what runs is cut from the file, never rebuilt
+        assert block.text in text
+        if block.lang == "sh":
+            parsed = ShellRecipe.parse(block.text)
+            assert all(part in block.text for part in (*parsed.setup, *parsed.commands))
     assert section_blocks(DEPLOY_README, SECTION) == []
     assert "(../README.md#use-from-any-language)" in DEPLOY_README.read_text(encoding="utf-8")
 

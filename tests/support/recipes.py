@@ -1,9 +1,10 @@
 """Running documentation verbatim: the fenced blocks of a Markdown section, and shell recipes.
 
 A recipe is a fenced block right below a marker line ``<!-- recipe: NAME -->`` (GitHub does
-not render the comment). A shell recipe is read as logical lines (a line ending in ``\\``
-goes on on the next one; blank and comment-only lines are skipped): variable assignments
-(``NAME=...``, ``export NAME=...``) set up, every other line is one command.
+not render the comment). A shell recipe is read as logical lines, each kept verbatim (a line
+ending in ``\\`` goes on on the next one; blank and comment-only lines are skipped): variable
+assignments (``NAME=...``, ``export NAME=...``) set up, every other line is one command. A
+command runs as the text of a prelude recipe, the assignments and the command, as printed.
 """
 
 from __future__ import annotations
@@ -84,12 +85,20 @@ def section_blocks(path: Path, heading: str) -> list[Block]:
 
 
 def logical_lines(text: str) -> list[str]:
-    """Shell text as logical lines: continuations joined (the ``\\``-newline pairs removed, as
-    the shell does), blank and comment-only lines dropped."""
-    joined = re.sub(r"\\\n", "", text)
-    return [
-        line for line in joined.splitlines() if line.strip() and not line.lstrip().startswith("#")
-    ]
+    """Shell text as logical lines, each verbatim: a line ending in ``\\`` and the lines it
+    continues form one (newlines kept); blank and comment-only lines are dropped."""
+    lines: list[str] = []
+    pending: list[str] = []
+    for line in text.splitlines():
+        pending.append(line)
+        if line.endswith("\\"):
+            continue
+        logical, pending = "\n".join(pending), []
+        if logical.strip() and not logical.lstrip().startswith("#"):
+            lines.append(logical)
+    if pending:
+        raise ValueError(f"the last line continues into nothing: {pending[-1]!r}")
+    return lines
 
 
 @dataclass(frozen=True)
