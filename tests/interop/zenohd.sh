@@ -39,7 +39,7 @@ command -v cargo >/dev/null || {
     exit 127
 }
 build=$cache/zenohd-build
-mkdir -p "$build" "$out"
+mkdir -p "$build"
 export CARGO_TARGET_DIR=$build/target
 echo "zenohd.sh: building zenohd $version and its REST plugin in $build (about 15 min)" >&2
 cargo install --locked --version "$version" --root "$build/root" zenohd >&2
@@ -62,6 +62,7 @@ cp -r "$src" "$build/rest"
 cargo build --locked --release --lib --manifest-path "$build/rest/Cargo.toml" >&2
 
 # the plugin first, zenohd last, each by rename: the folder holds both only when both are whole
+mkdir -p "$out"
 cp "$CARGO_TARGET_DIR/release/libzenoh_plugin_rest.so" "$out/.libzenoh_plugin_rest.so.new"
 mv "$out/.libzenoh_plugin_rest.so.new" "$out/libzenoh_plugin_rest.so"
 cp "$build/root/bin/zenohd" "$out/.zenohd.new"
