@@ -56,8 +56,9 @@ test-docker: $(STAMP)
 	$(BIN)/pytest -s tests/deploy/docker_stack.py
 
 # The README's "Use from any language" recipes run as printed (tests/interop), against a real
-# zenohd 1.10.2 with its REST plugin: the first run builds it and the Rust programs with cargo
-# into $(CACHE) (about 30 min on 2 cores), later runs take about a minute. Not part of `test`.
+# zenohd 1.10.2 with its REST plugin. The first run on a machine builds zenohd and its plugin,
+# then the Rust programs, with cargo into $(CACHE) (32 and 31 minutes measured on a 2-core
+# machine busy with other builds); later runs take seconds. Not part of `test`.
 test-interop: $(STAMP) $(ZENOH_CLI)/.installed
 	tests/interop/build_rust.sh >/dev/null
 	set -e; zenohd=$$(tests/interop/zenohd.sh); \
