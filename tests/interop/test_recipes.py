@@ -17,7 +17,6 @@ import re
 import shutil
 import subprocess
 import sys
-import urllib.request
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,7 @@ import yaml
 from support.interop import CARGO_BIN, FloatArray, RoutedCell, find_cargo, json_lines
 from support.recipes import COMMAND_TIMEOUT_S, Block, Shell, ShellRecipe, section_blocks
 from support.service import TEACH_POINTS
-from support.zenohd import REPO, cache_dir
+from support.zenohd import DIRECT, REPO, cache_dir
 
 README = REPO / "README.md"
 DEPLOY_README = REPO / "deploy" / "README.md"
@@ -118,7 +117,7 @@ def home_by(teach: Callable[[int], Mapping[str, Any]], cell: RoutedCell, samples
 def rest_get(cell: RoutedCell, selector: str) -> Any:
     """A GET through the router's REST plugin, its body parsed as JSON."""
     url = f"{cell.router.rest_url}/{selector}"
-    with urllib.request.urlopen(url, timeout=COMMAND_TIMEOUT_S) as answer:
+    with DIRECT.open(url, timeout=COMMAND_TIMEOUT_S) as answer:
         return json.load(answer)
 
 

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from .processes import LoggedProcess
 from .service import CLI, ServiceProcess, loads
 from .sessions import Collector, get_json, get_json_when_ready, zenoh_config
-from .zenohd import Zenohd
+from .zenohd import PROXY_VARIABLES, Zenohd
 
 FloatArray = NDArray[np.float64]
 WAIT_S = 15.0
@@ -90,9 +90,10 @@ class RoutedCell:
         return self._status
 
     def env(self) -> dict[str, str]:
-        """The environment of an outside program: ours, with ``ZENOH`` and ``REST`` set to the
-        router's endpoint and REST URL."""
-        return {**os.environ, "ZENOH": self.router.endpoint, "REST": self.router.rest_url}
+        """The environment of an outside program: ours without HTTP proxies (the router is on
+        the loopback), with ``ZENOH`` and ``REST`` set to the router's endpoint and REST URL."""
+        env = {k: v for k, v in os.environ.items() if k not in PROXY_VARIABLES}
+        return {**env, "ZENOH": self.router.endpoint, "REST": self.router.rest_url}
 
     def start(self) -> RoutedCell:
         """Starts the service and the simulator; returns once a homed pose has arrived."""

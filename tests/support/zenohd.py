@@ -28,6 +28,16 @@ REPO = Path(__file__).resolve().parents[2]
 ROUTER_CONFIG = REPO / "deploy" / "zenoh" / "router.json5"
 """The router of ``deploy/compose.yaml``: scouting off, REST plugin, payload limits."""
 ZENOHD_SCRIPT = REPO / "tests" / "interop" / "zenohd.sh"
+DIRECT = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+"""HTTP without the environment's proxies: the router is on this machine's loopback."""
+PROXY_VARIABLES = (
+    "http_proxy",
+    "https_proxy",
+    "all_proxy",
+    "HTTP_PROXY",
+    "HTTPS_PROXY",
+    "ALL_PROXY",
+)
 
 
 def cache_dir() -> Path:
@@ -127,7 +137,7 @@ class Zenohd:
     def _answers(self) -> bool:
         """One admin-space query through REST: does the router list :attr:`endpoint`?"""
         try:
-            with urllib.request.urlopen(f"{self.rest_url}/@/*/router", timeout=1.0) as answer:
+            with DIRECT.open(f"{self.rest_url}/@/*/router", timeout=1.0) as answer:
                 replies = json.load(answer)
         except (OSError, ValueError):  # refused, reset, timed out, not JSON yet
             return False
