@@ -4,22 +4,31 @@ BENCH_ARGS ?=
 SOAK_ARGS ?=
 UV_VERSION ?= 0.13.8
 ZENOH_CLI_VERSION ?= 0.7.0
-CACHE  ?= $(or $(TRACKER_HOMING_CACHE),$(HOME)/.cache/tracker-homing)
-VENV   := .venv
-BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+CACHE   ?= $(or $(TRACKER_HOMING_CACHE),$(HOME)/.cache/tracker-homing)
+VENV    := .venv
+BIN     := $(VENV)/bin
+RUNTIME := $(VENV)/.runtime
+STAMP   := $(VENV)/.installed
 ZENOH_CLI := $(CACHE)/zenoh-cli-$(ZENOH_CLI_VERSION)
 
-.PHONY: demo test lint typecheck pytest bench bench-core soak schemas lock test-docker test-interop clean
+.PHONY: demo test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
+	test-docker test-interop clean
 
-# The environment is rebuilt when it is missing or older than pyproject.toml.
-$(STAMP): pyproject.toml
+# Two stamps: the runtime dependencies (enough for `make demo`), and the test extras on top
+# (everything else). Each is redone when it is missing or older than pyproject.toml, so
+# `make demo` after `make test` installs nothing and `make test` after `make demo` adds the
+# extras only.
+$(RUNTIME): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e .
+	touch $(RUNTIME)
+
+$(STAMP): $(RUNTIME)
+	$(BIN)/python -m pip install --quiet -e '.[test,ui-test]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+demo: $(RUNTIME)
 	$(BIN)/python -m tracker_homing.sim.demo
 
 test: lint typecheck pytest
@@ -27,12 +36,21 @@ test: lint typecheck pytest
 lint: $(STAMP)
 	$(BIN)/ruff check service tests bench deploy
 	$(BIN)/ruff format --check service tests bench deploy
+	$(BIN)/lint-imports
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
 pytest: $(STAMP)
-	$(BIN)/pytest
+	$(BIN)/pytest --ignore=tests/ui
+
+# The operator console in headless Chromium (Debian's chromium + chromium-driver).
+test-ui: $(STAMP)
+	$(BIN)/pytest tests/ui
+
+# docs/console.png, taken by the console's test with a homed simulated tracker.
+screenshots: $(STAMP)
+	TRACKER_HOMING_SCREENSHOTS=$(CURDIR)/docs $(BIN)/pytest tests/ui -k homes_the_tracker
 
 bench-core: $(STAMP)
 	$(BIN)/python bench/bench_core.py

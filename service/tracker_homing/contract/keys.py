@@ -1,4 +1,4 @@
-"""The Zenoh key space (SPEC 5) and tracker-id validation.
+"""The Zenoh key space (contract §5) and tracker-id validation.
 
 A tracker id becomes a key chunk and a file name, so only ``[A-Za-z0-9_-]{1,64}``
 is accepted: no ``/``, ``.``, ``*``, ``$`` or ``..`` can ever reach either.
@@ -15,6 +15,7 @@ TRACKER_ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 _TRACKER_ID = re.compile(TRACKER_ID_PATTERN)
 _PREFIX = re.compile(r"[A-Za-z0-9_-]{1,64}(/[A-Za-z0-9_-]{1,64}){0,7}")
 COMMANDS = ("teach", "zero", "reset", "load", "cancel", "verify")
+SIM_CONTROLS = ("goto", "base", "truth")
 
 
 def check_tracker_id(tracker_id: str) -> str:
@@ -74,6 +75,12 @@ class TrackerKeys:
 
     def cmd(self, name: str) -> str:
         return f"{self.base}/cmd/{name}"
+
+    def sim(self, control: str) -> str:
+        """``{prefix}/{id}/sim/{control}``: the simulator's ``goto``, ``base`` or ``truth``."""
+        if control not in SIM_CONTROLS:
+            raise ValueError(f"unknown simulator control {control!r}")
+        return f"{self.base}/sim/{control}"
 
 
 def split_key(prefix: str, key: str) -> tuple[str, list[str]] | None:
