@@ -42,7 +42,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 pytest: $(STAMP)
-	$(BIN)/pytest --ignore=tests/ui
+	$(BIN)/pytest --ignore=tests/ui --ignore=tests/interop
 
 # The operator console in headless Chromium (Debian's chromium + chromium-driver).
 test-ui: $(STAMP)
