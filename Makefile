@@ -73,8 +73,9 @@ lock: $(STAMP)
 test-docker: $(STAMP)
 	$(BIN)/pytest -s tests/deploy/docker_stack.py
 
-# The README's "Use from any language" recipes run as printed (tests/interop), against a real
-# zenohd 1.10.2 with its REST plugin. The first run on a machine builds zenohd and its plugin,
+# Against a real zenohd 1.10.2 with its REST plugin (tests/interop): the README's "Use from any
+# language" recipes run as printed, and ros2-peer, a Rust ROS 2 node, against serve --ros2.
+# The first run on a machine builds zenohd and its plugin,
 # then the Rust programs, with cargo into $(CACHE) (32 and 31 minutes measured on a 2-core
 # machine busy with other builds); later runs take seconds. Not part of `test`.
 test-interop: $(STAMP) $(ZENOH_CLI)/.installed
