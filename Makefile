@@ -3,11 +3,13 @@ PYTHON ?= python3
 BENCH_ARGS ?=
 SOAK_ARGS ?=
 UV_VERSION ?= 0.13.8
+ZENOH_CLI_VERSION ?= 0.7.0
 CACHE   ?= $(or $(TRACKER_HOMING_CACHE),$(HOME)/.cache/tracker-homing)
 VENV    := .venv
 BIN     := $(VENV)/bin
 RUNTIME := $(VENV)/.runtime
 STAMP   := $(VENV)/.installed
+ZENOH_CLI := $(CACHE)/zenoh-cli-$(ZENOH_CLI_VERSION)
 
 .PHONY: demo test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
 	test-docker test-interop clean
@@ -40,7 +42,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 pytest: $(STAMP)
-	$(BIN)/pytest --ignore=tests/ui
+	$(BIN)/pytest --ignore=tests/ui --ignore=tests/interop
 
 # The operator console in headless Chromium (Debian's chromium + chromium-driver).
 test-ui: $(STAMP)
@@ -71,13 +73,22 @@ lock: $(STAMP)
 test-docker: $(STAMP)
 	$(BIN)/pytest -s tests/deploy/docker_stack.py
 
-# Against independent peers through a real zenohd (tests/interop: ros2-peer, a Rust ROS 2 node);
-# zenohd and the Rust programs are built first (once, into $(CACHE): a cold build takes
-# longer than a test's timeout), then the tests find them warm.
-test-interop: $(STAMP)
-	bash tests/interop/zenohd.sh >/dev/null
-	bash tests/interop/build_rust.sh >/dev/null
-	$(BIN)/pytest tests/interop
+# Against a real zenohd 1.10.2 with its REST plugin (tests/interop): the README's "Use from any
+# language" recipes run as printed, and ros2-peer, a Rust ROS 2 node, against serve --ros2.
+# The first run on a machine builds zenohd and its plugin,
+# then the Rust programs, with cargo into $(CACHE) (32 and 31 minutes measured on a 2-core
+# machine busy with other builds); later runs take seconds. Not part of `test`.
+test-interop: $(STAMP) $(ZENOH_CLI)/.installed
+	tests/interop/build_rust.sh >/dev/null
+	set -e; zenohd=$$(tests/interop/zenohd.sh); \
+	ZENOHD_DIR=$$zenohd ZENOH_CLI_DIR=$(ZENOH_CLI)/bin $(BIN)/pytest tests/interop
+
+# zenoh-cli for its recipe, in a venv of its own: it brings matplotlib and networkx along.
+$(ZENOH_CLI)/.installed:
+	rm -rf $(ZENOH_CLI)
+	$(PYTHON) -m venv $(ZENOH_CLI)
+	$(ZENOH_CLI)/bin/python -m pip install --quiet 'zenoh-cli==$(ZENOH_CLI_VERSION)' 'eclipse-zenoh==1.10.2'
+	touch $@
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache

@@ -18,7 +18,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -35,7 +34,8 @@ from scipy.spatial.transform import Rotation
 
 from support.processes import LoggedProcess
 from support.service import CLI, ServiceProcess
-from support.sessions import Collector, free_port, get_json, open_session
+from support.sessions import Collector, get_json, open_session
+from support.zenohd import Zenohd
 
 HERE = Path(__file__).resolve().parent
 PUBLISHED = {  # RIHS01 hashes published for ROS 2 Jazzy (and Kilted)
@@ -64,46 +64,25 @@ N = 20  # samples per window
 LEASE_S = 10.0  # Zenoh's default transport lease
 
 
-def _built(script: str, name: str) -> Path:
-    done = subprocess.run(
-        ["bash", str(HERE / script)], capture_output=True, text=True, timeout=3600, check=False
-    )
-    if done.returncode != 0:
-        pytest.fail(f"{script} failed:\n{done.stderr[-3000:]}")
-    lines = done.stdout.strip().splitlines()
-    if name == "zenohd":
-        return Path(lines[-1]) / "zenohd"
-    return Path(next(line.split("=", 1)[1] for line in lines if line.startswith(f"{name}=")))
-
-
-@pytest.fixture(scope="module")
-def zenohd() -> Path:
-    return _built("zenohd.sh", "zenohd")
-
-
 @pytest.fixture(scope="module")
 def ros2_peer() -> Path:
-    return _built("build_rust.sh", "ros2_peer")
+    """``ros2-peer``, built by ``tests/interop/build_rust.sh`` (once, into the cache)."""
+    done = subprocess.run(
+        ["bash", str(HERE / "build_rust.sh")], capture_output=True, text=True, timeout=3600,
+        check=False,
+    )  # fmt: skip
+    if done.returncode != 0:
+        pytest.fail(f"build_rust.sh failed:\n{done.stderr[-3000:]}")
+    lines = done.stdout.strip().splitlines()
+    return Path(next(line.split("=", 1)[1] for line in lines if line.startswith("ros2_peer=")))
 
 
 @pytest.fixture
-def router(zenohd: Path) -> Iterator[str]:
-    """A zenohd on a free loopback port (no scouting), as ``rmw_zenohd`` is on a ROS machine."""
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    proc = LoggedProcess([str(zenohd), "--no-multicast-scouting", "-l", endpoint])
-    deadline = time.monotonic() + 20.0
-    while True:
-        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
-            break
-        if proc.proc.poll() is not None or time.monotonic() > deadline:
-            proc.stop(signal.SIGKILL)
-            pytest.fail(f"zenohd did not listen on {endpoint}:\n{proc.log()}")
-        time.sleep(0.05)
-    try:
-        yield endpoint
-    finally:
-        proc.stop()
+def router(zenohd_dir: Path) -> Iterator[str]:
+    """A zenohd with its default configuration on a free loopback port (no scouting), as
+    ``rmw_zenohd`` is on a ROS machine."""
+    with Zenohd(zenohd_dir, config=None) as zenohd:
+        yield zenohd.endpoint
 
 
 class Peer:
