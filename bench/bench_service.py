@@ -34,12 +34,14 @@ import argparse
 import contextlib
 import ctypes
 import importlib.util
+import itertools
 import json
 import os
 import platform
 import random
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -67,10 +69,11 @@ SUSTAINED_RATE_HZ = 1000.0
 SUSTAINED_TRACKERS = 10
 RSS_FLAT_MB = 10.0
 THROUGHPUT_RATIO = 0.5
-MEDIAN_ADDED_US = 100.0
-P99_ADDED_US = 500.0
+MEDIAN_ADDED_US = 50.0
+P99_ADDED_US = 200.0
 SCRIPT = Path(__file__).resolve()
 ROS2_HUB = "service --ros2"
+SPLIT_HUB = "service, timed"  # serve in the bench's process, with clocks around its parts
 ROS2_KEYS = ("0/tracker_homing/*/pose/**", "0/tf/**")  # the data keys of pose and /tf
 Int64Array = npt.NDArray[np.int64]
 
@@ -196,6 +199,84 @@ def role_relay(args: argparse.Namespace) -> int:
         for entity in entities:
             entity.undeclare()
     return 0
+
+
+SPLIT_PARTS = ("callback", "parse", "sample", "encode", "publish")
+SPLIT_EVERY = 16  # one callback in this many is timed
+SPLIT_NESTED = {"callback": 4, "sample": 1}  # timed calls inside each timed part
+
+
+def role_split_service(args: argparse.Namespace) -> int:
+    """``serve`` in this process, with the time spent in the parts of its raw callback.
+
+    One callback in SPLIT_EVERY is timed with ``perf_counter_ns`` (the vDSO clock: no system
+    call, whose kernel entry would slow the code after it) around ``TrackerServer._on_raw``
+    (the callback), ``parse_raw``, ``TrackerCore.sample`` (which calls ``encode_pose``),
+    ``encode_pose`` and ``TrackerServer._publish`` (the put). Each part's figure has the
+    clock's own cost taken off: one read per part, two more per timed part inside it
+    (measured at start, back to back). It is wall time on the thread that holds the GIL: CPU
+    time but for preemption, and for the put also the waits of congestion control BLOCK.
+    Writes the totals [ns], the timed callbacks, all callbacks and the cost of a read as JSON
+    to ``--out`` when SIGTERM stops it.
+    """
+    from tracker_homing.core import tracker as core_tracker
+    from tracker_homing.io import service as io_service
+    from tracker_homing.io import tracker_server
+    from tracker_homing.io.settings import ServiceSettings
+
+    clock = time.perf_counter_ns
+
+    def back_to_back() -> int:
+        first = clock()
+        return clock() - first
+
+    read_ns = statistics.median(back_to_back() for _ in range(2001))
+    totals: dict[str, float] = dict.fromkeys((*SPLIT_PARTS, "timed"), 0.0)
+    callbacks = itertools.count(1)
+    lock = threading.Lock()
+    this_thread = threading.local()  # is the callback on this thread timed?
+
+    def timed(part: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        own_cost = read_ns * (1 + 2 * SPLIT_NESTED.get(part, 0))
+
+        def wrapper(*args: Any) -> Any:
+            if part == "callback":
+                this_thread.timing = next(callbacks) % SPLIT_EVERY == 0
+            if not getattr(this_thread, "timing", False):
+                return fn(*args)
+            start = clock()
+            try:
+                return fn(*args)
+            finally:
+                spent = clock() - start - own_cost
+                with lock:
+                    totals[part] += spent
+                    if part == "callback":
+                        totals["timed"] += 1
+                        this_thread.timing = False
+
+        return wrapper
+
+    patches: tuple[tuple[object, str, str], ...] = (
+        (tracker_server.TrackerServer, "_on_raw", "callback"),
+        (tracker_server, "parse_raw", "parse"),
+        (core_tracker.TrackerCore, "sample", "sample"),
+        (core_tracker, "encode_pose", "encode"),
+        (tracker_server.TrackerServer, "_publish", "publish"),
+    )
+    for owner, name, part in patches:
+        setattr(owner, name, timed(part, getattr(owner, name)))
+    settings = ServiceSettings(
+        trackers=tracker_ids(args.trackers),
+        listen=[args.listen],
+        homed_congestion="block",
+        calibration_path=args.calibration_path,
+    )
+    io_service.configure_logging()
+    code = io_service.run_service(settings, threading.Event())
+    total = next(callbacks) - 1
+    Path(args.out).write_text(json.dumps({**totals, "callbacks": total, "read_ns": read_ns}))
+    return code
 
 
 def role_publisher(args: argparse.Namespace) -> int:
@@ -339,6 +420,7 @@ class Result:
     busiest_thread: str
     busiest_us_per_sample: float
     busiest_share: float  # of the wall time from the first put to the last arrival
+    cpu_us_by_threads: dict[str, float]  # per sample, by thread_group()
     rss_before_mb: float
     rss_after_mb: float
     rss_series_mb: list[float] = field(default_factory=list)
@@ -429,6 +511,26 @@ def busiest_thread(
     return name, seconds
 
 
+ZENOH_THREADS = {"rx": "Zenoh rx", "tx": "Zenoh tx"}
+
+
+def thread_group(name: str) -> str:
+    """``Zenoh rx`` (receive, and the callbacks declared ``indirect=False``), ``Zenoh tx``
+    (send) or ``other`` (Python threads, Zenoh's runtime and timers) for a thread name."""
+    return ZENOH_THREADS.get(name.split("-")[0], "other") if "-" in name else "other"
+
+
+def cpu_by_threads(
+    before: dict[int, tuple[str, float]], after: dict[int, tuple[str, float]]
+) -> dict[str, float]:
+    """CPU seconds between two snapshots, summed by :func:`thread_group`."""
+    groups: dict[str, float] = {}
+    for tid, (name, seconds) in after.items():
+        group = thread_group(name)
+        groups[group] = groups.get(group, 0.0) + seconds - before.get(tid, (name, 0.0))[1]
+    return groups
+
+
 @contextlib.contextmanager
 def start_hub(name: str, trackers: int, folder: Path, *, direct: bool = False) -> Iterator[Hub]:
     """Starts the relay (``direct`` callbacks or not) or the service (``service --ros2``
@@ -441,11 +543,15 @@ def start_hub(name: str, trackers: int, folder: Path, *, direct: bool = False) -
         assert proc.stdout is not None
         wait_line(proc.stdout, "RELAY READY", READY_TIMEOUT_S, "relay")
     else:
-        cmd = [*service_command(), "--listen", endpoint, "--homed-congestion", "block"]
-        cmd += ["--ros2"] if name == ROS2_HUB else []
+        if name == SPLIT_HUB:
+            cmd = role_command("split-service", "--listen", endpoint, "--trackers", str(trackers))
+            cmd += ["--out", str(folder / "split.json")]
+        else:
+            cmd = [*service_command(), "--listen", endpoint, "--homed-congestion", "block"]
+            cmd += ["--ros2"] if name == ROS2_HUB else []
+            for tracker in tracker_ids(trackers):
+                cmd += ["--tracker", tracker]
         cmd += ["--calibration-path", str(folder / "{id}.json")]
-        for tracker in tracker_ids(trackers):
-            cmd += ["--tracker", tracker]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         assert proc.stderr is not None
         wait_line(proc.stderr, "serving ", READY_TIMEOUT_S, "service")
@@ -540,6 +646,10 @@ def run_case(
         latencies_us=(arrivals - sent_at[mask]) / 1000.0,
         cpu_us_per_sample=(cpu_after - cpu_before) * per_sample,
         busiest_thread=busiest_name,
+        cpu_us_by_threads={
+            group: seconds * per_sample
+            for group, seconds in cpu_by_threads(threads_before, threads_after).items()
+        },
         busiest_us_per_sample=busiest_s * per_sample,
         busiest_share=busiest_s / wall_s,
         rss_before_mb=rss_before,
@@ -594,12 +704,33 @@ def py_spy_summary(raw: Path, top: int = 14) -> list[str]:
     return lines
 
 
-def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
-    """CPU time [us] of each step of the service's hot path, in this process (thread time).
+@dataclass(frozen=True)
+class Stages:
+    """CPU time per sample [us] of the steps of the service's raw path, in this process.
 
-    The last one, ``TrackerServer.ingest(parse_raw(...))``, is the whole raw callback
-    except Zenoh's delivery: lock, parse, feed, encode and a put without subscribers.
+    ``core`` is everything the pure core does with one sample: ``parse_raw`` and
+    ``TrackerCore.sample`` (tracking, transform, Euler angles, averaging), without the
+    encoding; ``encode`` is ``encode_pose``; ``put`` is one ``Publisher.put`` of a homed
+    payload to a peer that subscribes (congestion control BLOCK, as in the floods);
+    ``ingest`` is ``TrackerServer.ingest(parse_raw(...))``, the raw callback without
+    Zenoh's delivery: lock, outbox, clocks, core, encode and put.
     """
+
+    parse: float
+    feed: float
+    sample: float
+    encode: float
+    put: float
+    ingest: float
+    rows: list[tuple[str, float]]
+
+    @property
+    def core(self) -> float:
+        return self.parse + self.sample - self.encode
+
+
+def stage_costs(folder: Path, samples: int) -> Stages:
+    """Measures :class:`Stages` (thread CPU time over ``samples`` calls each, after a warm-up)."""
     from datetime import datetime, timezone
 
     from tracker_homing.contract.params import HomingParams
@@ -607,59 +738,104 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
     from tracker_homing.core.pose_json import encode_pose
     from tracker_homing.core.samples import Sample, parse_raw
     from tracker_homing.core.tracker import TrackerCore
+    from tracker_homing.io.calibration_store import load_calibration
     from tracker_homing.io.tracker_server import TrackerServer
 
+    path = folder / "t0.json"  # homed and zeroed (write_calibrations)
     bodies = pose_bodies(random.Random(7))
     payloads = [b'{"seq":%d,%s}' % (i, body) for i, body in enumerate(bodies)]
     parsed = [s for s in map(parse_raw, payloads) if isinstance(s, Sample)]
     assert len(parsed) == len(payloads)
     core = homed_and_zeroed_tracker()
     poses = [core.feed(sample, 1.0)[0] for sample in parsed]
+    encoded = [encode_pose("t0", pose) for pose in poses]
 
     def cost(step: Callable[[int], object]) -> float:
+        """The median of five passes of ``samples // 5`` calls (the host's speed drifts)."""
         for i in range(1000):
             step(i % BODIES)
-        start = time.thread_time()
-        for i in range(samples):
-            step(i % BODIES)
-        return (time.thread_time() - start) / samples * 1e6
+        passes = []
+        for _ in range(5):
+            start = time.thread_time()
+            for i in range(samples // 5):
+                step(i % BODIES)
+            passes.append((time.thread_time() - start) / (samples // 5) * 1e6)
+        return statistics.median(passes)
 
-    costs = [
-        ("parse_raw (orjson.loads + checks)", cost(lambda i: parse_raw(payloads[i]))),
-        ("TrackerHoming.feed (transform, angles)", cost(lambda i: core.feed(parsed[i], 1.0))),
-        ("encode_pose (orjson.dumps)", cost(lambda i: encode_pose("t0", poses[i]))),
-    ]
-    with zenoh.open(zenoh_config("peer", [], [])) as session:
+    def tracker_core(session: zenoh.Session) -> TrackerCore:
+        """A core of tracker t0 as ``serve`` makes it; the caller loads its file."""
         info = ServiceInfo(
             zid=str(session.info.zid()),
             host="bench",
             pid=os.getpid(),
             started_at=datetime.now(timezone.utc),
         )
-        tracker = TrackerCore(
+        return TrackerCore(
             PREFIX,
             "t0",
             HomingParams(),
             loss_timeout_s=60.0,
-            calibration_path=str(folder / "t0.json"),
+            calibration_path=str(path),
             service=info,
             version="bench",
         )
-        server = TrackerServer(
-            tracker,
-            folder / "t0.json",
+
+    parse = cost(lambda i: parse_raw(payloads[i]))
+    feed = cost(lambda i: core.feed(parsed[i], 1.0))
+    encode = cost(lambda i: encode_pose("t0", poses[i]))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        zenoh.open(zenoh_config("peer", [endpoint], [])) as session,
+        zenoh.open(zenoh_config("peer", [], [endpoint])) as peer,
+    ):
+        tracker = tracker_core(session)
+        tracker.load_at_start(load_calibration(path, "t0", PREFIX), time.time())
+        sample_cost = cost(lambda i: tracker.sample(parsed[i], 1.0, 1.0))
+        subscriber = peer.declare_subscriber(f"{PREFIX}/t0/homed", zenoh.handlers.RingChannel(1))
+        publisher = session.declare_publisher(
+            f"{PREFIX}/t0/homed",
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        wait_for_subscriber(publisher)
+        put = cost(lambda i: publisher.put(encoded[i]))
+        publisher.undeclare()
+        server = TrackerServer(  # start() loads the file
+            tracker_core(session),
+            path,
             max_payload_bytes=65_536,
             homed_congestion=zenoh.CongestionControl.BLOCK,
         )
         server.start(session)
         try:
-            whole = cost(lambda i: server.ingest(parse_raw(payloads[i])))
+            ingest = cost(lambda i: server.ingest(parse_raw(payloads[i])))
         finally:
             server.close()
-    costs.append(("TrackerServer.ingest(parse_raw(...)), all", whole))
+            subscriber.undeclare()
+    rows = [
+        ("parse_raw (orjson.loads + checks)", parse),
+        ("TrackerHoming.feed (transform, angles)", feed),
+        ("TrackerCore.sample (feed + tracking + encode)", sample_cost),
+        ("encode_pose (orjson.dumps)", encode),
+        ("Publisher.put to a subscribed peer (BLOCK)", put),
+        ("TrackerServer.ingest(parse_raw(...)), all", ingest),
+    ]
     if importlib.util.find_spec("rosbags") is not None:
-        costs += ros2_stage_costs(poses, cost)
-    return costs
+        rows += ros2_stage_costs(poses, cost)
+    return Stages(parse, feed, sample_cost, encode, put, ingest, rows)
+
+
+def wait_for_subscriber(publisher: zenoh.Publisher) -> None:
+    """Waits until ``publisher`` has a matching subscriber (fails after READY_TIMEOUT_S)."""
+    matched = threading.Event()
+    listener = publisher.declare_matching_listener(
+        lambda status: matched.set() if status.matching else None
+    )
+    try:
+        if not (publisher.matching_status or matched.wait(READY_TIMEOUT_S)):
+            raise RuntimeError("the bench's own subscriber never matched the publisher")
+    finally:
+        listener.undeclare()
 
 
 def ros2_stage_costs(
@@ -809,6 +985,52 @@ def ros2_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> str
     return "\n".join(lines)
 
 
+def cpu_split(
+    results: dict[tuple[str, str], Result],
+    cases: list[Case],
+    splits: dict[str, tuple[Result, dict[str, float]]],
+) -> list[str]:
+    """Where the service's time goes in each flood: the raw callback split into core,
+    encode, put and other, timed inside the live service (:func:`role_split_service`), and
+    each thread's CPU from /proc/PID/task/*/schedstat in the same run. The relay's CPU is
+    from its own run of the case."""
+    labels = [case.label.split(",")[1].strip() for case in cases]
+    rows: dict[str, list[float]] = {}
+    for case in cases:
+        flood, ns = splits[case.label]
+        us = {part: ns[part] / 1000.0 / max(ns["timed"], 1) for part in SPLIT_PARTS}
+        threads = flood.cpu_us_by_threads
+        parts = (
+            ("raw callback (wall time, rx thread)", us["callback"]),
+            ("  core (parse_raw, TrackerCore.sample)", us["parse"] + us["sample"] - us["encode"]),
+            ("  encode (encode_pose)", us["encode"]),
+            ("  put (Publisher.put, and BLOCK waits)", us["publish"]),
+            (
+                "  other (lock, outbox, clocks)",
+                us["callback"] - us["parse"] - us["sample"] - us["publish"],
+            ),
+            ("CPU: Zenoh rx threads (with callback)", threads.get("Zenoh rx", 0.0)),
+            ("CPU: Zenoh tx threads (sending)", threads.get("Zenoh tx", 0.0)),
+            ("CPU: other threads", threads.get("other", 0.0)),
+            ("CPU: the service, all", flood.cpu_us_per_sample),
+            ("CPU: the service, untimed run", results[case.label, "service"].cpu_us_per_sample),
+            ("CPU: the relay, all", results[case.label, "relay"].cpu_us_per_sample),
+        )
+        for name, value in parts:
+            rows.setdefault(name, []).append(value)
+    lines = [
+        "where the service's time goes in the floods [us per sample], from an extra run of",
+        f"each: one raw callback in {SPLIT_EVERY} timed inside the live service (wall time on",
+        "Zenoh's rx thread, the clock's own cost taken off), and each thread's CPU (/proc):",
+        f"  {'':<40}" + "".join(f"{label:>14}" for label in labels),
+    ]
+    for name, values in rows.items():
+        lines.append(f"  {name:<40}" + "".join(f"{v:>14.1f}" for v in values))
+    lines.append("  One thread at a time runs Python (the GIL): the raw callback's Python work")
+    lines.append("  bounds the service's throughput; the bare relay does none of it.")
+    return lines
+
+
 def targets(
     results: dict[tuple[str, str], Result],
     throughput_cases: list[Case],
@@ -910,6 +1132,12 @@ def main_bench(args: argparse.Namespace) -> int:
             with start_hub(ROS2_HUB, SUSTAINED_TRACKERS, folder) as hub:
                 sustained_ros2 = run_case(hub, sustained_case, folder)
             print(f"  ran {sustained_case.label} {ROS2_HUB} {counts(sustained_ros2)}", flush=True)
+        splits: dict[str, tuple[Result, dict[str, float]]] = {}
+        for case in throughput_cases:
+            with start_hub(SPLIT_HUB, case.trackers, folder) as hub:
+                flood = run_case(hub, case, folder)
+            splits[case.label] = (flood, json.loads((folder / "split.json").read_text()))
+            print(f"  ran {case.label:<34} {SPLIT_HUB:<14} {counts(flood)}", flush=True)
         if args.py_spy:
             profile = throughput_cases[0]
             with start_hub("service", profile.trackers, folder) as hub:
@@ -946,19 +1174,11 @@ def main_bench(args: argparse.Namespace) -> int:
     )
     print()
     print("where the service's time goes (one core, in this process, CPU time per sample):")
-    for name, micros in stages:
-        print(f"  {name:<44}{micros:>6.2f} us")
-    for case in throughput_cases:
-        flood = results[case.label, "service"]
-        print(
-            f"  {case.label}: the service's busiest thread ({flood.busiest_thread}, which runs "
-            f"the raw callbacks) was on a CPU {flood.busiest_share:.0%} of the time, "
-            f"{flood.busiest_us_per_sample:.1f} us per sample"
-        )
-    print(
-        "  One thread at a time runs Python (the GIL), so the per-sample Python work above "
-        "bounds the service's throughput; the bare relay does none of it."
-    )
+    for name, micros in stages.rows:
+        print(f"  {name:<46}{micros:>6.2f} us")
+    print()
+    for line in cpu_split(results, throughput_cases, splits):
+        print(line)
     if profile_lines:
         print()
         print(f"py-spy profile of the service ({throughput_cases[0].label}):")
@@ -988,7 +1208,10 @@ def main(argv: list[str] | None = None) -> int:
         help="skip the `serve --ros2` cases (they need the ros2 extra)",
     )
     hidden = argparse.SUPPRESS
-    parser.add_argument("--role", choices=("relay", "publisher", "receiver"), help=hidden)
+    parser.add_argument(
+        "--role", choices=("relay", "split-service", "publisher", "receiver"), help=hidden
+    )
+    parser.add_argument("--calibration-path", help=hidden)
     parser.add_argument("--listen", help=hidden)
     parser.add_argument("--connect", help=hidden)
     parser.add_argument("--trackers", type=int, default=1, help=hidden)
@@ -1000,6 +1223,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.role == "relay":
         return role_relay(args)
+    if args.role == "split-service":
+        return role_split_service(args)
     if args.role == "publisher":
         return role_publisher(args)
     if args.role == "receiver":

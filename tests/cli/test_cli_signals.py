@@ -75,14 +75,14 @@ def test_client_commands_stop_while_opening(
 ) -> None:
     cli = _start(procs, "-v", *argv, "--connect", _dead(), "--timeout", "60")
     cli.wait_stderr(OPENING)
-    stopped_within(cli.signal_and_time(sig), code)
+    stopped_within(cli, sig, code)
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=SIG_IDS)
 def test_sim_stops_while_waiting_for_its_router(sig: int, procs: list[CliProcess]) -> None:
     cli = _start(procs, "-v", "sim", "--mode", "client", "--connect", _dead())
     cli.wait_stderr(OPENING)
-    stopped_within(cli.signal_and_time(sig), 0)
+    stopped_within(cli, sig, 0)
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=SIG_IDS)
@@ -95,7 +95,7 @@ def test_serve_stops_while_waiting_for_its_router(
         *("--calibration-path", str(tmp_path / "{id}.json")),
     )
     cli.wait_stderr("opening a Zenoh session")
-    stopped_within(cli.signal_and_time(sig), 0)
+    stopped_within(cli, sig, 0)
 
 
 # ---------------------------------------------------------------------- connected, waiting
@@ -107,7 +107,7 @@ def test_a_quick_command_waiting_for_its_reply_stops(
     with MimicService(session, hold=True) as mimic:
         cli = _start(procs, "status", "--connect", endpoint, "--timeout", "60")
         mimic.wait_for("status")
-        stopped_within(cli.signal_and_time(sig), 3)
+        stopped_within(cli, sig, 3)
         assert "interrupted while waiting for the reply to status" in "\n".join(cli.err)
 
 
@@ -119,7 +119,7 @@ def test_a_held_teach_is_cancelled_on_a_signal(
     with MimicService(session, hold=True) as mimic:
         cli = _start(procs, "teach", "--connect", endpoint, "--timeout", "60")
         mimic.wait_for("teach")
-        stopped_within(cli.signal_and_time(sig), 1)  # the cancelled reply: refused
+        stopped_within(cli, sig, 1)  # the cancelled reply: refused
         _, stdout, stderr = cli.finish()
         assert orjson.loads(stdout)["error"] == "cancelled", stdout
         assert "interrupted: sent cancel (cancelled teach)" in stderr
@@ -134,7 +134,7 @@ def test_a_held_teach_without_a_cancel_reply_stops_with_3(
     with MimicService(session, hold=True, answer_cancel=False) as mimic:
         cli = _start(procs, "teach", "--connect", endpoint, "--timeout", "60")
         mimic.wait_for("teach")
-        stopped_within(cli.signal_and_time(signal.SIGINT), 3)
+        stopped_within(cli, signal.SIGINT, 3)
         _, stdout, stderr = cli.finish()
         assert stdout == "" and "sent cancel, which got no reply either" in stderr
         mimic.wait_for("cancel")
@@ -147,7 +147,7 @@ def test_watch_waiting_for_poses_stops(
     endpoint, _ = peer
     cli = _start(procs, "watch", "--connect", endpoint)
     cli.wait_stdout("waiting for tracker/vive1/homed")
-    stopped_within(cli.signal_and_time(sig), 0)
+    stopped_within(cli, sig, 0)
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=SIG_IDS)
@@ -159,7 +159,7 @@ def test_bridge_waiting_for_datagrams_stops(
         procs, "mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0", "--connect", endpoint
     )
     cli.wait_stderr("bridging")
-    stopped_within(cli.signal_and_time(sig), 0)
+    stopped_within(cli, sig, 0)
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=SIG_IDS)
@@ -170,7 +170,7 @@ def test_serve_waiting_for_samples_stops(sig: int, procs: list[CliProcess], tmp_
         *("--calibration-path", str(tmp_path / "{id}.json")),
     )
     cli.wait_stderr(" under ")
-    stopped_within(cli.signal_and_time(sig), 0)
+    stopped_within(cli, sig, 0)
 
 
 # ---------------------------------------------------------------------- streaming
@@ -209,7 +209,7 @@ def test_watch_streaming_stops(
         cli = _start(procs, "watch", "--connect", endpoint)
         line = cli.wait_stdout(r"vive1 homed .* x +100\.00 y +200\.00 z +300\.00 mm")
         assert "[H-3-]" in line
-        stopped_within(cli.signal_and_time(sig), 0)
+        stopped_within(cli, sig, 0)
     finally:
         stop.set()
         publisher.join(10)
@@ -239,7 +239,7 @@ def test_bridge_streaming_stops(
         sender.start()
         try:
             raw.wait_for(20, timeout_s=20.0)
-            stopped_within(cli.signal_and_time(sig), 0)
+            stopped_within(cli, sig, 0)
         finally:
             stop.set()
             sender.join(10)
@@ -254,7 +254,7 @@ def test_sim_streaming_stops(
     with Collector(session, "tracker/vive1/raw") as raw:
         cli = _start(procs, "sim", "--connect", endpoint, "--rate", "500")
         raw.wait_for(50, timeout_s=20.0)
-        stopped_within(cli.signal_and_time(sig), 0)
+        stopped_within(cli, sig, 0)
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=SIG_IDS)
@@ -272,7 +272,7 @@ def test_serve_streaming_stops(
         SimulatedTracker(session, "vive1", rate_hz=500.0),
     ):
         homed.wait_for(50, timeout_s=20.0)
-        stopped_within(cli.signal_and_time(sig), 0)
+        stopped_within(cli, sig, 0)
 
 
 # ---------------------------------------------------------------------- --duration

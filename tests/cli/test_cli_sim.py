@@ -22,6 +22,7 @@ from support.sessions import (
     get_json_when_ready,
     tcp_endpoint,
 )
+from tracker_homing.contract.payloads import CommandError
 
 REF_AT = (0.8, 0.1, 0.0)
 
@@ -136,8 +137,10 @@ def test_sim_controls_refuse_bad_payloads_and_unknown_trackers(
     endpoint, session = cell
     [(ok, err)] = get_json(session, "tracker/vive1/sim/base", {"translate_mm": {"x": 1}})
     assert not ok and err["error"] == "bad_request" and err["tracker"] == "vive1"
+    assert CommandError.model_validate(err).command == "sim base"  # the service's error shape
     [(ok, err)] = get_json(session, "tracker/ref1/sim/goto", b"{not json")
     assert not ok and err["error"] == "bad_request"
+    assert CommandError.model_validate(err).command == "sim goto"
     code, _, stderr, _ = run(
         "sim", "goto", "--tracker", "nobody", "--connect", endpoint, "0", "0", "0", "--timeout", "1"
     )

@@ -96,6 +96,12 @@ class CliProcess:
             raise AssertionError(f"still running {limit_s:g} s after {sig!r}") from None
         return code, time.monotonic() - sent
 
+    def stderr_tail(self, lines: int = 30) -> str:
+        """The last ``lines`` of stderr of the exited process, once every line is read."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._open_streams == 0, 5.0)
+            return "\n".join(self.err[-lines:])
+
     def finish(self, timeout_s: float = 60.0) -> tuple[int, str, str]:
         """Wait for the exit: (code, stdout, stderr), every line read."""
         try:
@@ -133,9 +139,14 @@ def run(*args: str, timeout_s: float = 60.0) -> tuple[int, str, str, float]:
     return done.returncode, done.stdout, done.stderr, time.monotonic() - started
 
 
-def stopped_within(code_and_time: tuple[int, float], code: int) -> None:
-    """The process exited with ``code`` within :data:`STOP_WITHIN_S` of the signal."""
-    got, seconds = code_and_time
+def stopped_within(cli: CliProcess, sig: int, code: int) -> None:
+    """``sig`` makes ``cli`` exit with ``code`` within :data:`STOP_WITHIN_S` (a failure shows
+    the end of its stderr)."""
+    got, seconds = cli.signal_and_time(sig)
     print(f"exited {got} {seconds * 1000:.0f} ms after the signal")
-    assert got == code, (got, code)
-    assert seconds < STOP_WITHIN_S, f"took {seconds:.3f} s"
+    if got != code or seconds >= STOP_WITHIN_S:
+        tail = cli.stderr_tail()
+        raise AssertionError(
+            f"exit {got} after {seconds:.3f} s, expected {code} within {STOP_WITHIN_S} s; "
+            f"stderr:\n{tail}"
+        )

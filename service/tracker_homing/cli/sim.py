@@ -19,7 +19,7 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, NoReturn
 
 import orjson
@@ -31,6 +31,7 @@ from ..contract.payloads import quaternion_json, vector_json
 from ..core.mavlink_codec import CONVENTIONS, DEFAULT_COMPID, DEFAULT_SYSID
 from ..io.client import Interrupted, open_session
 from ..io.signals import stop_on_signals
+from ..io.tracker_server import answering
 from ..io.zenoh_config import DEFAULT_ENDPOINT, MODES, WAIT_FOREVER, build_config
 from ..sim.simulator import (
     MavlinkSink,
@@ -238,27 +239,6 @@ def _reply_json(query: zenoh.Query, doc: dict[str, Any]) -> None:
     query.reply(query.key_expr, orjson.dumps(doc), encoding=JSON)
 
 
-def _guarded(tracker: str, handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
-    """A queryable callback that always replies: any exception becomes a reply_err."""
-
-    def callback(query: zenoh.Query) -> None:
-        try:
-            handler(query)
-        except Exception as exc:
-            if isinstance(exc, ValueError):
-                code, message = "bad_request", str(exc)
-            else:
-                log.exception("sim: query %s failed", query.key_expr)
-                code, message = "internal", f"{type(exc).__name__}: {exc}"
-            doc = {"tracker": tracker, "ok": False, "error": code, "message": message}
-            try:
-                query.reply_err(orjson.dumps(doc), encoding=JSON)
-            except Exception:
-                log.exception("sim: reply_err failed")
-
-    return callback
-
-
 def _payload(query: zenoh.Query, control: str) -> bytes:
     if query.payload is None:
         raise ValueError(f"sim/{control} needs a JSON payload")
@@ -306,7 +286,8 @@ def _declare_for(
     handlers = {"goto": goto, "base": base, "truth": truth}
     return [
         session.declare_queryable(
-            TrackerKeys(sim.prefix, tracker).sim(control), _guarded(tracker, fn)
+            TrackerKeys(sim.prefix, tracker).sim(control),
+            answering(fn, tracker=tracker, command=f"sim {control}", refusals=(ValueError,)),
         )
         for control, fn in handlers.items()
     ]

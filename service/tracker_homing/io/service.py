@@ -41,7 +41,7 @@ from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
 from .reference_feed import ReferenceFeed
 from .settings import ServiceSettings
 from .signals import stop_on_signals
-from .tracker_server import JSON, TrackerServer, ZenohReply, reply
+from .tracker_server import JSON, TrackerServer, ZenohReply, answering, reply
 from .zenoh_config import service_config, zenoh_error_text
 
 if TYPE_CHECKING:
@@ -59,19 +59,6 @@ class ServiceError(Exception):
 
 def _is_concrete(key: str) -> bool:
     return not any(c in key for c in "*$")
-
-
-def _guarded(handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
-    """A queryable callback that answers ``internal`` instead of raising (no silent query)."""
-
-    def callback(query: zenoh.Query) -> None:
-        try:
-            handler(query)
-        except Exception as exc:
-            log.exception("query %s failed", query.selector, extra={"tracker": "-"})
-            reply(query, None, failure("query", "internal", f"internal error: {exc}"))
-
-    return callback
 
 
 class HomingService:
@@ -153,9 +140,13 @@ class HomingService:
             server.start(session)
         every = TrackerKeys.every(self.prefix)
         self._queryables = [
-            session.declare_queryable(every.cmd("*"), _guarded(self._on_command_query)),
-            session.declare_queryable(every.status, _guarded(self._on_status_query)),
-            session.declare_queryable(every.calibration, _guarded(self._on_calibration_query)),
+            session.declare_queryable(every.cmd("*"), answering(self._on_command_query)),
+            session.declare_queryable(
+                every.status, answering(self._on_status_query, command="status")
+            ),
+            session.declare_queryable(
+                every.calibration, answering(self._on_calibration_query, command="calibration")
+            ),
         ]
         self._command_puts = session.declare_subscriber(every.cmd("*"), self._on_command_put)
         if ros2 is not None:

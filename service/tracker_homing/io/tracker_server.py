@@ -27,7 +27,7 @@ import zenoh
 from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
 from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
-from ..core.homing import OutputPose
+from ..core.homing import OutputPose, failure
 from ..core.requests import PutKind, Request
 from ..core.samples import TOO_LARGE, Sample, parse_raw
 from ..core.tracker import Effects, LoadFailure, TrackerCore
@@ -36,6 +36,7 @@ from .mavlink_udp import MavlinkSender
 from .reference_feed import ReferenceFeed
 
 JSON = zenoh.Encoding.APPLICATION_JSON
+_log = logging.getLogger("tracker_homing")
 
 
 class Replier(Protocol):
@@ -190,15 +191,20 @@ class TrackerServer:
             if self._reference_feed is not None:  # this tracker is the cell's reference
                 self._reference_feed.add(parsed)
             pose, payload, effects = self.core.sample(parsed, now, wall)
-            self._outbox.append((payload, pose))
             turn = not self._publishing
-            self._publishing = True
+            if turn:  # nothing queued: this thread publishes, then drains what others queue
+                self._publishing = True
+            else:
+                self._outbox.append((payload, pose))
             if self._mavlink_out is not None and pose.home_done:  # UDP: never blocks long
                 self._mavlink_out.offer(pose.position, pose.orientation, pose.stamp)
             if effects is not None:  # after the pose: a new frame starts with the next one
                 self._apply(effects)
         if turn:
-            self._drain_outbox()
+            try:
+                self._publish(payload, pose)
+            finally:  # the turn is given back whatever the put or the listener raised
+                self._drain_outbox()
         if effects is not None:
             self._publish_status_if_changed()
 
@@ -207,9 +213,15 @@ class TrackerServer:
         with self._lock:
             self.core.reject(reason)
 
+    def _publish(self, payload: bytes, pose: OutputPose) -> None:
+        """Puts one pose on ``homed`` and hands it to the listener (by the publishing thread)."""
+        if self._homed is not None:
+            self._homed.put(payload)
+        if self._pose_listener is not None:
+            self._pose_listener.on_pose(self.tracker, pose, pose.home_done)
+
     def _drain_outbox(self) -> None:
-        """Publishes queued poses in order until the outbox is empty (one thread at a time)."""
-        homed, listener, tracker = self._homed, self._pose_listener, self.tracker
+        """Publishes the poses other threads queued meanwhile, in order, until none is left."""
         while True:
             with self._lock:
                 batch, self._outbox = self._outbox, []
@@ -217,10 +229,10 @@ class TrackerServer:
                     self._publishing = False
                     return
             for payload, pose in batch:
-                if homed is not None:
-                    homed.put(payload)
-                if listener is not None:
-                    listener.on_pose(tracker, pose, pose.home_done)
+                try:
+                    self._publish(payload, pose)
+                except Exception:  # counted and logged; the next poses still go out
+                    self._sample_path_failed()
 
     def _sample_path_failed(self) -> None:
         """Logs a failure of the sample path once per minute, with a count, never per sample."""
@@ -355,6 +367,40 @@ class TrackerServer:
                 replier.send(self.tracker, result)
             except Exception:
                 self.log.exception("reply of %s failed", result.command)
+
+
+def answering(
+    handler: Callable[[zenoh.Query], None],
+    *,
+    tracker: str | None = None,
+    command: str = "query",
+    refusals: tuple[type[Exception], ...] = (),
+) -> Callable[[zenoh.Query], None]:
+    """A queryable callback that always answers (a raising callback would leave silence).
+
+    An exception of ``refusals`` from ``handler`` is answered as ``bad_request`` with its text;
+    any other is logged and answered as ``internal``; both as a :class:`CommandFailure` of
+    ``command``, with ``tracker``.
+    """
+
+    where = {"tracker": tracker or "-"}
+
+    def callback(query: zenoh.Query) -> None:
+        try:
+            handler(query)
+        except Exception as exc:
+            if isinstance(exc, refusals):
+                result = failure(command, "bad_request", str(exc))
+            else:
+                _log.exception("query %s failed", query.selector, extra=where)
+                text = f"internal error: {type(exc).__name__}: {exc}"
+                result = failure(command, "internal", text)
+            try:
+                reply(query, tracker, result)
+            except Exception:
+                _log.exception("the error reply to %s failed", query.selector, extra=where)
+
+    return callback
 
 
 def reply(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:

@@ -1,0 +1,145 @@
+"""The Zenoh adapter of one tracker (`io/tracker_server.py`) over real sessions on loopback.
+
+Homed poses leave in the order the core made them, whichever thread delivered the raw
+sample and whichever thread holds the publishing turn; a pose listener that raises costs
+only its own call, never the poses after it. The core numbers samples without a ``seq`` by
+the count of accepted samples, under the tracker's lock, so that count is the order the
+poses were made in.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from datetime import datetime, timezone
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from support.sessions import Collector, SessionFactory, free_port, tcp_endpoint
+from tracker_homing.contract.params import HomingParams
+from tracker_homing.contract.payloads import ServiceInfo
+from tracker_homing.core.homing import OutputPose
+from tracker_homing.core.samples import Sample
+from tracker_homing.core.tracker import TrackerCore
+from tracker_homing.io.tracker_server import PoseListener, TrackerServer
+
+THREADS = 4
+PER_THREAD = 500
+
+
+class Sessions:
+    """The server's session (listening) and a peer connected to it (the subscriber side)."""
+
+    def __init__(self, zsession: SessionFactory) -> None:
+        endpoint = tcp_endpoint(free_port())
+        self.server = zsession("peer", listen=[endpoint])
+        self.peer = zsession("peer", connect=[endpoint])
+
+
+@pytest.fixture
+def sessions(zsession: SessionFactory) -> Sessions:
+    return Sessions(zsession)
+
+
+def _server(
+    session: zenoh.Session, folder: Path, listener: PoseListener | None = None
+) -> TrackerServer:
+    info = ServiceInfo(zid="test", host="test", pid=1, started_at=datetime.now(timezone.utc))
+    core = TrackerCore(
+        "tracker",
+        "vive1",
+        HomingParams(),
+        loss_timeout_s=60.0,
+        calibration_path=str(folder / "vive1.json"),
+        service=info,
+        version="test",
+    )
+    server = TrackerServer(
+        core,
+        folder / "vive1.json",
+        max_payload_bytes=65_536,
+        homed_congestion=zenoh.CongestionControl.BLOCK,
+        pose_listener=listener,
+    )
+    server.start(session)
+    return server
+
+
+@pytest.fixture
+def homed(sessions: Sessions) -> Iterator[Collector]:
+    with Collector(sessions.peer, "tracker/vive1/homed") as collector:
+        yield collector
+
+
+def _wait_matched(session: zenoh.Session) -> None:
+    """Until the peer's subscriber is known to the server's session (a publisher sees it)."""
+    publisher = session.declare_publisher("tracker/vive1/homed")
+    matched = threading.Event()
+    listener = publisher.declare_matching_listener(
+        lambda status: matched.set() if status.matching else None
+    )
+    try:
+        assert publisher.matching_status or matched.wait(10.0), "the subscriber never matched"
+    finally:
+        listener.undeclare()
+        publisher.undeclare()
+
+
+def _sample(i: int) -> Sample:
+    return Sample((0.001 * i, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), stamp=float(i + 1))
+
+
+def test_poses_leave_in_the_order_they_were_made(
+    sessions: Sessions, homed: Collector, tmp_path: Path
+) -> None:
+    _wait_matched(sessions.server)
+    server = _server(sessions.server, tmp_path)
+    start = threading.Barrier(THREADS)
+
+    def feed() -> None:
+        start.wait(10.0)
+        for i in range(PER_THREAD):
+            server.ingest(_sample(i))
+
+    threads = [threading.Thread(target=feed) for _ in range(THREADS)]
+    try:
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(30.0)
+        received = homed.wait_for(THREADS * PER_THREAD, timeout_s=30.0)
+    finally:
+        server.close()
+    assert [item.json()["seq"] for item in received] == list(range(1, THREADS * PER_THREAD + 1))
+
+
+class FailsOnce:
+    """A pose listener whose first call raises; it records every pose it was given."""
+
+    def __init__(self) -> None:
+        self.seqs: list[int] = []
+
+    def on_pose(self, tracker: str, pose: OutputPose, homed: bool) -> None:
+        self.seqs.append(pose.seq)
+        if len(self.seqs) == 1:
+            raise RuntimeError("listener bug")
+
+
+def test_a_failing_listener_costs_only_its_own_call(
+    sessions: Sessions, homed: Collector, tmp_path: Path
+) -> None:
+    _wait_matched(sessions.server)
+    listener = FailsOnce()
+    server = _server(sessions.server, tmp_path, listener)
+    try:
+        with pytest.raises(RuntimeError, match="listener bug"):
+            server.ingest(_sample(0))  # the raw callback counts and logs what this raises
+        for i in range(1, 10):
+            server.ingest(_sample(i))
+        received = homed.wait_for(10, timeout_s=10.0)
+    finally:
+        server.close()
+    assert [item.json()["seq"] for item in received] == list(range(1, 11))
+    assert listener.seqs == list(range(1, 11))
