@@ -4,26 +4,27 @@ Homed poses leave in the order the core made them, whichever thread delivered th
 sample and whichever thread holds the publishing turn; a pose listener that raises costs
 only its own call, never the poses after it. The core numbers samples without a ``seq`` by
 the count of accepted samples, under the tracker's lock, so that count is the order the
-poses were made in.
+poses were made in. A queryable wrapped by ``answering`` answers whatever its handler
+raises, with the error shape of every command.
 """
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from support.sessions import Collector, SessionFactory, free_port, tcp_endpoint
+from support.sessions import Collector, SessionFactory, free_port, get_json_when_ready, tcp_endpoint
 from tracker_homing.contract.params import HomingParams
-from tracker_homing.contract.payloads import ServiceInfo
+from tracker_homing.contract.payloads import CommandError, ServiceInfo
 from tracker_homing.core.homing import OutputPose
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import TrackerCore
-from tracker_homing.io.tracker_server import PoseListener, TrackerServer
+from tracker_homing.io.tracker_server import PoseListener, TrackerServer, answering
 
 THREADS = 4
 PER_THREAD = 500
@@ -143,3 +144,39 @@ def test_a_failing_listener_costs_only_its_own_call(
         server.close()
     assert [item.json()["seq"] for item in received] == list(range(1, 11))
     assert listener.seqs == list(range(1, 11))
+
+
+def _raises(exc: Exception) -> Callable[[zenoh.Query], None]:
+    def handler(query: zenoh.Query) -> None:
+        raise exc
+
+    return handler
+
+
+@pytest.mark.parametrize(
+    ("raised", "code", "message"),
+    [
+        (ValueError("no such pose"), "bad_request", "no such pose"),
+        (KeyError("bug"), "internal", "internal error: KeyError: 'bug'"),
+    ],
+    ids=["refusal", "bug"],
+)
+def test_answering_replies_whatever_the_handler_raises(
+    sessions: Sessions, raised: Exception, code: str, message: str
+) -> None:
+    handler = answering(
+        _raises(raised), tracker="vive1", command="sim goto", refusals=(ValueError,)
+    )
+    queryable = sessions.server.declare_queryable("tracker/vive1/sim/goto", handler)
+    try:
+        [(ok, doc)] = get_json_when_ready(sessions.peer, "tracker/vive1/sim/goto")
+    finally:
+        queryable.undeclare()
+    assert not ok
+    error = CommandError.model_validate(doc)
+    assert (error.tracker, error.command, error.error, error.message) == (
+        "vive1",
+        "sim goto",
+        code,
+        message,
+    )

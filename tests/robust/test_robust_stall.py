@@ -14,6 +14,13 @@ Zenoh's forwarding for its hard-coded 10 s TCP linger, in zenohd just as in a pe
 (eclipse-zenoh/zenoh#2718 and #1101, zenoh 1.10.2, the latest). So the latency bound is
 checked until the first lease can expire (``LEASE_S``); over the whole 30 s every query is
 answered (its timeout outlasts the linger) and the figures are printed.
+
+The p99 bound depends on the machine, measured on the same stream just before the freeze
+and again after the frozen subscribers are gone: on a quiet machine (p99 under QUIET_P99_MS
+without frozen subscribers) it is P99_LIMIT_MS; on a machine that other work keeps busy the
+scheduler alone delays 1 % of the poses by tens to hundreds of milliseconds, and the bound is
+LOADED_P99_LIMIT_MS, which still fails a stall caused by the frozen consumers: a stream that
+waits for them stops until the lease (BLOCK) or falls behind by a millisecond per pose.
 """
 
 from __future__ import annotations
@@ -39,6 +46,9 @@ STALL_S = 30.0
 LEASE_S = 9.0  # Zenoh's default lease is 10 s: a frozen peer's link is closed after it
 RATE_HZ = 1000.0
 P99_LIMIT_MS = 10.0
+QUIET_P99_MS = 3.0
+LOADED_P99_LIMIT_MS = 500.0
+BASELINE_S = 3.0  # the stream's own latency before the freeze and after the frozen are gone
 QUERY_TIMEOUT_S = 15.0  # outlasts Zenoh's 10 s linger stall
 COMMAND_PERIOD_S = 0.1
 KEYS = ("tracker/vive1/status", "tracker/vive1/homed", "tracker/**")
@@ -134,6 +144,13 @@ class Load:
         self._sub.undeclare()
 
 
+def _thaw_and_kill(frozen: list[LoggedProcess]) -> None:
+    while frozen:
+        proc = frozen.pop()
+        proc.proc.send_signal(signal.SIGCONT)
+        proc.stop(signal.SIGKILL)
+
+
 def test_frozen_subscribers_stall_nobody_else(tmp_path: Path) -> None:
     service = ServiceProcess(
         tmp_path, ["--homed-congestion", "drop", "--avg-samples", "5", "--loss-timeout-s", "2"]
@@ -152,14 +169,17 @@ def test_frozen_subscribers_stall_nobody_else(tmp_path: Path) -> None:
                 for proc in frozen:
                     proc.proc.send_signal(signal.SIGSTOP)
 
+            before, _ = load.measure(BASELINE_S, lambda: None)
             arrivals, answered = load.measure(STALL_S, freeze)
+            _thaw_and_kill(frozen)
+            after, _ = load.measure(BASELINE_S, lambda: None)
         finally:
             load.close()
-            for proc in frozen:
-                proc.proc.send_signal(signal.SIGCONT)
-                proc.stop(signal.SIGKILL)
+            _thaw_and_kill(frozen)
         assert service.stop() == 0
     times, latencies = arrivals[:, 0], arrivals[:, 1]
+    baseline_p99 = float(max(np.percentile(before[:, 1], 99), np.percentile(after[:, 1], 99)))
+    limit = P99_LIMIT_MS if baseline_p99 < QUIET_P99_MS else LOADED_P99_LIMIT_MS
     before_lease = latencies[times < LEASE_S]
     p50, p99, worst = np.percentile(before_lease, [50, 99, 100])
     all_p50, all_p99, all_worst = np.percentile(latencies, [50, 99, 100])
@@ -168,9 +188,10 @@ def test_frozen_subscribers_stall_nobody_else(tmp_path: Path) -> None:
         f" first lease expiry ({LEASE_S:g} s): latency p50 {p50:.2f} ms, p99 {p99:.2f} ms, max"
         f" {worst:.1f} ms; over the whole {STALL_S:g} s (Zenoh's link teardown included): p50"
         f" {all_p50:.2f} ms, p99 {all_p99:.2f} ms, max {all_worst:.0f} ms; {answered} queries"
-        f" answered, {len(load.unanswered)} unanswered"
+        f" answered, {len(load.unanswered)} unanswered; without frozen subscribers (before"
+        f" and after): p99 {baseline_p99:.2f} ms (limit {limit:.1f} ms)"
     )
     assert not load.unanswered, load.unanswered
     assert answered > STALL_S, answered  # commands kept changing the status
     assert len(before_lease) > 0.8 * RATE_HZ * LEASE_S, len(before_lease)
-    assert p99 < P99_LIMIT_MS, (p50, p99, worst)
+    assert p99 < limit, (p50, p99, worst, baseline_p99)

@@ -19,7 +19,6 @@ import time
 import urllib.request
 from collections.abc import Sequence
 from pathlib import Path
-from types import TracebackType
 
 from .sessions import free_port, tcp_endpoint
 
@@ -178,10 +177,5 @@ class Zenohd:
     def __enter__(self) -> Zenohd:
         return self.start()
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()

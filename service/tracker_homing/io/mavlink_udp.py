@@ -27,7 +27,6 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
-from types import TracebackType
 
 from ..contract.keys import check_tracker_id
 from ..core.mavlink_codec import (
@@ -196,12 +195,7 @@ class MavlinkReceiver:
         self.start()
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
     def _tracker(self, sysid: int | None, compid: int | None) -> str | None:
@@ -404,10 +398,5 @@ class MavlinkSender:
     def __enter__(self) -> MavlinkSender:
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
