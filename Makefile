@@ -75,9 +75,9 @@ test-docker: $(STAMP)
 
 # Against a real zenohd 1.10.2 with its REST plugin (tests/interop): the README's "Use from any
 # language" recipes run as printed, and ros2-peer, a Rust ROS 2 node, against serve --ros2.
-# The first run on a machine builds zenohd and its plugin,
-# then the Rust programs, with cargo into $(CACHE) (32 and 31 minutes measured on a 2-core
-# machine busy with other builds); later runs take seconds. Not part of `test`.
+# The first run on a machine builds the Rust programs, then zenohd and its plugin, with cargo
+# into $(CACHE) (21 minutes on a brand-new 2-core machine doing nothing else, about an hour on
+# one busy with other builds); later runs take seconds. Not part of `test`.
 test-interop: $(STAMP) $(ZENOH_CLI)/.installed
 	tests/interop/build_rust.sh >/dev/null
 	set -e; zenohd=$$(tests/interop/zenohd.sh); \
