@@ -832,7 +832,8 @@ def wait_for_subscriber(publisher: zenoh.Publisher) -> None:
         lambda status: matched.set() if status.matching else None
     )
     try:
-        if not (publisher.matching_status or matched.wait(READY_TIMEOUT_S)):
+        status: Any = publisher.matching_status  # a MatchingStatus at runtime (stub: bool)
+        if not (status.matching or matched.wait(READY_TIMEOUT_S)):
             raise RuntimeError("the bench's own subscriber never matched the publisher")
     finally:
         listener.undeclare()

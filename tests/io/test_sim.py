@@ -31,6 +31,7 @@ from support.sessions import (
     free_port,
     get_json,
     get_json_when_ready,
+    is_matching,
     open_session,
     tcp_endpoint,
     wait_until,
@@ -164,12 +165,6 @@ def test_router_routes_between_clients_and_survives_restart(
         wait_until(lambda: _put_and_seen(b, col, "test/route/2"), 15.0, 0.05, what="put after")
     assert router.stop() == 0
     assert any(line.startswith("ROUTER STOPPED") for line in router.output)
-
-
-def is_matching(publisher: zenoh.Publisher) -> bool:
-    """``Publisher.matching_status`` is a MatchingStatus at runtime (the stub says bool)."""
-    status: Any = publisher.matching_status
-    return bool(status.matching)
 
 
 def _put_and_seen(session: zenoh.Session, col: Collector, key: str) -> bool:

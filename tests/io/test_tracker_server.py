@@ -18,7 +18,15 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from support.sessions import Collector, SessionFactory, free_port, get_json_when_ready, tcp_endpoint
+from support.sessions import (
+    Collector,
+    SessionFactory,
+    free_port,
+    get_json_when_ready,
+    is_matching,
+    tcp_endpoint,
+    wait_until,
+)
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import CommandError, ServiceInfo
 from tracker_homing.core.homing import OutputPose
@@ -77,14 +85,9 @@ def homed(sessions: Sessions) -> Iterator[Collector]:
 def _wait_matched(session: zenoh.Session) -> None:
     """Until the peer's subscriber is known to the server's session (a publisher sees it)."""
     publisher = session.declare_publisher("tracker/vive1/homed")
-    matched = threading.Event()
-    listener = publisher.declare_matching_listener(
-        lambda status: matched.set() if status.matching else None
-    )
     try:
-        assert publisher.matching_status or matched.wait(10.0), "the subscriber never matched"
+        wait_until(lambda: is_matching(publisher), 10.0, what="the peer's subscriber")
     finally:
-        listener.undeclare()
         publisher.undeclare()
 
 

@@ -117,6 +117,12 @@ class SessionFactory(Protocol):
     ) -> zenoh.Session: ...
 
 
+def is_matching(publisher: zenoh.Publisher) -> bool:
+    """``Publisher.matching_status`` is a MatchingStatus at runtime (the stub says bool)."""
+    status: Any = publisher.matching_status
+    return bool(status.matching)
+
+
 def wait_until(
     predicate: Callable[[], T],
     timeout_s: float = 10.0,
