@@ -704,33 +704,14 @@ def py_spy_summary(raw: Path, top: int = 14) -> list[str]:
     return lines
 
 
-@dataclass(frozen=True)
-class Stages:
-    """CPU time per sample [us] of the steps of the service's raw path, in this process.
+def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
+    """CPU time per sample [us] of each step of the service's raw path, in this process
+    (thread time over ``samples`` calls each, after a warm-up).
 
-    ``core`` is everything the pure core does with one sample: ``parse_raw`` and
-    ``TrackerCore.sample`` (tracking, transform, Euler angles, averaging), without the
-    encoding; ``encode`` is ``encode_pose``; ``put`` is one ``Publisher.put`` of a homed
-    payload to a peer that subscribes (congestion control BLOCK, as in the floods);
-    ``ingest`` is ``TrackerServer.ingest(parse_raw(...))``, the raw callback without
+    The put is one ``Publisher.put`` of a homed payload to a peer that subscribes (BLOCK, as
+    in the floods); ``TrackerServer.ingest(parse_raw(...))`` is the raw callback without
     Zenoh's delivery: lock, outbox, clocks, core, encode and put.
     """
-
-    parse: float
-    feed: float
-    sample: float
-    encode: float
-    put: float
-    ingest: float
-    rows: list[tuple[str, float]]
-
-    @property
-    def core(self) -> float:
-        return self.parse + self.sample - self.encode
-
-
-def stage_costs(folder: Path, samples: int) -> Stages:
-    """Measures :class:`Stages` (thread CPU time over ``samples`` calls each, after a warm-up)."""
     from datetime import datetime, timezone
 
     from tracker_homing.contract.params import HomingParams
@@ -822,7 +803,7 @@ def stage_costs(folder: Path, samples: int) -> Stages:
     ]
     if importlib.util.find_spec("rosbags") is not None:
         rows += ros2_stage_costs(poses, cost)
-    return Stages(parse, feed, sample_cost, encode, put, ingest, rows)
+    return rows
 
 
 def wait_for_subscriber(publisher: zenoh.Publisher) -> None:
@@ -1175,7 +1156,7 @@ def main_bench(args: argparse.Namespace) -> int:
     )
     print()
     print("where the service's time goes (one core, in this process, CPU time per sample):")
-    for name, micros in stages.rows:
+    for name, micros in stages:
         print(f"  {name:<46}{micros:>6.2f} us")
     print()
     for line in cpu_split(results, throughput_cases, splits):
