@@ -284,6 +284,21 @@ def test_bad_stamp(stamp: Any) -> None:
     assert rejected(encode(sample(stamp=stamp))) == "bad_stamp"
 
 
+# Today's time (2026-12-20) in milliseconds, microseconds and nanoseconds, float and int.
+@pytest.mark.parametrize(
+    "stamp", [1.7982e12, 1798200000000, 1.7982e15, 1798200000000000000, -1.7982e12, 1e11]
+)
+def test_stamp_not_in_seconds(stamp: Any) -> None:
+    assert rejected(encode(sample(stamp=stamp))) == "stamp_not_seconds"
+
+
+@pytest.mark.parametrize("stamp", [1.7982e9, 1798200000, 0.0, 99999999999.0])
+def test_stamp_in_seconds(stamp: Any) -> None:
+    result = parse_raw(encode(sample(stamp=stamp)))
+    assert isinstance(result, Sample)
+    assert result.stamp == float(stamp)
+
+
 @pytest.mark.parametrize("seq", [-1, 1.0, 17.5, True, False, "17", [17], 2**63])
 def test_bad_seq(seq: Any) -> None:
     assert rejected(encode(sample(seq=seq))) == "bad_seq"

@@ -24,6 +24,10 @@ MAX_ABS_POSITION_M = 1e7
 
 10,000 km holds every real cell and even Earth-centred coordinates, while keeping every sum
 and zero offset far from overflow and within float64 resolution of a micrometre."""
+MAX_ABS_STAMP_S = 1e11
+"""Largest accepted |stamp| [s]; raw stamps are UNIX seconds (1.7e9 in 2026, 1e11 is the year
+5138). A larger one is ``stamp_not_seconds``: today's time in milliseconds is 1.7e12, in
+microseconds 1.7e15, in nanoseconds 1.7e18."""
 
 # Reject reasons, counted by the service in `status`.
 TOO_LARGE = "too_large"
@@ -35,6 +39,7 @@ BAD_ORIENTATION = "bad_orientation"
 BAD_QUATERNION_NORM = "bad_quaternion_norm"
 NOT_ROTATION = "not_rotation"
 BAD_STAMP = "bad_stamp"
+STAMP_NOT_SECONDS = "stamp_not_seconds"
 BAD_SEQ = "bad_seq"
 REJECT_REASONS = (
     TOO_LARGE,
@@ -46,6 +51,7 @@ REJECT_REASONS = (
     BAD_QUATERNION_NORM,
     NOT_ROTATION,
     BAD_STAMP,
+    STAMP_NOT_SECONDS,
     BAD_SEQ,
 )
 
@@ -131,7 +137,8 @@ def check_pose(
 
     ``position`` p_b [m]; ``orientation`` q_b,tr (w, x, y, z) or R_b,tr (3x3,
     row-major). ``non_finite`` for a NaN or infinity; ``bad_position`` for a
-    coordinate beyond ±MAX_ABS_POSITION_M; ``bad_quaternion_norm`` for a quaternion
+    coordinate beyond ±MAX_ABS_POSITION_M; ``stamp_not_seconds`` for a stamp [s] beyond
+    ±MAX_ABS_STAMP_S (milliseconds or nanoseconds); ``bad_quaternion_norm`` for a quaternion
     whose norm is off 1 by more than NORM_TOLERANCE (else it is normalised);
     ``not_rotation`` for a matrix whose columns are not orthonormal or whose
     determinant is not +1 within NORM_TOLERANCE (else its quaternion is taken).
@@ -145,6 +152,8 @@ def check_pose(
         return NON_FINITE
     if max(abs(x), abs(y), abs(z)) > MAX_ABS_POSITION_M:
         return BAD_POSITION
+    if stamp is not None and not abs(stamp) < MAX_ABS_STAMP_S:
+        return STAMP_NOT_SECONDS if math.isfinite(stamp) else NON_FINITE
     if len(orientation) == 4:
         w, qx, qy, qz = orientation
         norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
@@ -193,7 +202,7 @@ def _common_sample(doc: dict[str, Any]) -> Sample | None:
         and type(qx) is float
         and type(qy) is float
         and type(qz) is float
-        and (stamp is None or (type(stamp) is float and math.isfinite(stamp)))
+        and (stamp is None or (type(stamp) is float and abs(stamp) < MAX_ABS_STAMP_S))
         and (seq is None or (type(seq) is int and 0 <= seq < 2**63))
         and abs(x) <= MAX_ABS_POSITION_M
         and abs(y) <= MAX_ABS_POSITION_M
