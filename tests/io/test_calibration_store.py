@@ -209,7 +209,7 @@ INVALID_CASES: list[tuple[str, bytes, list[str]]] = [
         ["format 'tracker-homing/other'", "expected 'tracker-homing/calibration'"],
     ),
     ("no format", _doc_with(_set("format", None)), ["format None"]),
-    ("wrong version", _doc_with(_set("version", 3)), ["version 3", "reads versions 1 and 2"]),
+    ("wrong version", _doc_with(_set("version", 4)), ["version 4", "reads versions 1 and 2 and 3"]),
     ("bool version", _doc_with(_set("version", True)), ["version True"]),
     ("wrong tracker", _doc_with(_set("tracker", "vive2")), ["tracker 'vive2'", "not 'vive1'"]),
     (
@@ -288,7 +288,7 @@ def test_an_unreadable_file_is_invalid(shared_folder: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    "name", ["garbage bytes", "truncated", "wrong tracker", "wrong version", "too large"]
+    "name", ["garbage bytes", "truncated", "wrong version", "quaternion not unit", "too large"]
 )
 def test_an_invalid_file_is_moved_aside_on_save(name: str, tmp_path: Path) -> None:
     data, expected = next((c[1], c[2]) for c in INVALID_CASES if c[0] == name)

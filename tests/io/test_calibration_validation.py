@@ -75,10 +75,11 @@ def _taught(frame: BaseFrame, points_c: list[Any], params: HomingParams) -> Cali
 
 
 def could_have_been_taught(calibration: Calibration) -> bool:
-    """Replays the file's points (and zero) through teach and zero with its parameters."""
+    """Replays the file's points through teach with the homing's parameters, then its zero
+    through zero with the file's (as after a restart with those)."""
     params = calibration.parameters
     homing, zero = calibration.homing, calibration.zero
-    th = TrackerHoming(params)
+    th = TrackerHoming(params if homing is None else homing.parameters)
     now = 0.0
 
     def run(samples: list[Sample]) -> Any:
@@ -90,8 +91,12 @@ def could_have_been_taught(calibration: Calibration) -> bool:
         return finished
 
     if homing is not None:
+        taught_under = homing.parameters
         for w in (homing.p1, homing.p2, homing.p3):
-            if w.spread_mm > params.max_spread_mm or w.spread_deg > params.max_spread_deg:
+            if (
+                w.spread_mm > taught_under.max_spread_mm
+                or w.spread_deg > taught_under.max_spread_deg
+            ):
                 return False
             assert th.start_teach(now, samples=w.samples) is None
             finished = run(_window(w.position.as_tuple(), w.orientation.wxyz(), w.samples))
@@ -108,6 +113,7 @@ def could_have_been_taught(calibration: Calibration) -> bool:
             ):
                 return False
         th.accept(finished)
+        th.params = params
     if zero is not None:
         if zero.spread_mm > params.max_spread_mm or zero.spread_deg > params.max_spread_deg:
             return False
@@ -257,8 +263,8 @@ def test_a_version_1_file_loads(tmp_path: Path) -> None:
     path = tmp_path / "vive1.json"
     _write(path, doc)
     loaded = load_calibration(path, TRACKER, "cellA")
-    assert loaded.version == 2 and loaded.prefix == "cellA"
-    assert loaded.homing is not None
+    assert loaded.version == 3 and loaded.prefix == "cellA"
+    assert loaded.homing is not None and loaded.homing.parameters == loaded.parameters
     assert loaded.homing.p1.rms_mm == loaded.homing.p1.spread_mm == doc["homing"]["p1"]["spread_mm"]
 
 
@@ -312,6 +318,9 @@ LEAVES = [
     "zero.frame",
     "parameters.min_point_distance_m",
     "parameters.max_spread_mm",
+    "homing.parameters.min_point_distance_m",
+    "homing.parameters.max_spread_mm",
+    "homing.parameters.min_axis_angle_deg",
     "saved_at",
 ]
 VALUES = st.one_of(

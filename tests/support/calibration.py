@@ -52,6 +52,8 @@ Q_BC = Quaternion(w=0.5, x=0.5, y=0.5, z=0.5)
 P1 = (1.0, 2.0, 0.5)
 X_C = (0.0, 1.0, 0.0)
 Y_C = (0.0, 0.0, 1.0)
+PARAMS = HomingParams(avg_samples=50, zero_after_home=False)
+"""The parameters of ``make_calibration``: those in force and those the homing was taught under."""
 
 
 def _point(a: float, b: float) -> Vector3:
@@ -60,8 +62,9 @@ def _point(a: float, b: float) -> Vector3:
     return Vector3(x=x, y=y, z=z)
 
 
-def make_homing() -> Homing:
-    """P1 at (1, 2, 0.5) m; P2 0.5 m along X_c; P3 at 0.2 X_c + 0.3 Y_c from P1."""
+def make_homing(params: HomingParams = PARAMS) -> Homing:
+    """P1 at (1, 2, 0.5) m; P2 0.5 m along X_c; P3 at 0.2 X_c + 0.3 Y_c from P1, taught
+    under ``params``."""
     half = math.sqrt(0.5)
     return Homing(
         p1=Window(
@@ -97,6 +100,7 @@ def make_homing() -> Homing:
             p1_p3_m=math.hypot(0.2, 0.3),
             angle_deg=math.degrees(math.atan2(0.3, 0.2)),
         ),
+        parameters=params,
     )
 
 
@@ -128,7 +132,7 @@ def make_calibration(
         prefix=prefix,
         tracker=tracker,
         saved_at=BASE_TIME + timedelta(seconds=n),
-        parameters=HomingParams(avg_samples=50, zero_after_home=False),
+        parameters=PARAMS,
         homing=make_homing() if homing else None,
         zero=make_zero(n, "homed" if homing else "raw") if zero else None,
     )

@@ -2,8 +2,10 @@
 
 Points are stored in F_b as averaged, so the frame can be recomputed and audited. Version 2
 records the key prefix the file belongs to and both spread figures of each window (the
-peak, which the ``moved`` rule checks, and the RMS); version 1 files are read and upgraded
-(:func:`upgrade_document`).
+peak, which the ``moved`` rule checks, and the RMS); version 3 records, in the homing, the
+parameters its points were taught under, which may differ from those in force when the file
+was saved (a zero taken after a restart with other parameters). Version 1 and 2 files are
+read and upgraded (:func:`upgrade_document`).
 """
 
 from __future__ import annotations
@@ -18,8 +20,8 @@ from .params import HomingParams
 from .payloads import FrameQuality, FrameUncertainty, Matrix3, Quaternion, Vector3
 
 CALIBRATION_FORMAT: Final = "tracker-homing/calibration"
-CALIBRATION_VERSION: Final = 2
-READABLE_VERSIONS: Final = (1, 2)
+CALIBRATION_VERSION: Final = 3
+READABLE_VERSIONS: Final = (1, 2, 3)
 
 _MODEL = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
@@ -68,6 +70,10 @@ class Homing(BaseModel):
     reference: ReferencePose | None = Field(
         None, description="the reference tracker's pose at homing; null without one"
     )
+    parameters: HomingParams = Field(
+        description="the parameters P1, P2 and P3 were taught under: the points, R_bc and "
+        "the quality are checked against these, whatever the parameters in force"
+    )
 
 
 class ZeroOffset(BaseModel):
@@ -98,36 +104,42 @@ class Calibration(CalibrationState):
     """The calibration file of one tracker."""
 
     format: Literal["tracker-homing/calibration"] = CALIBRATION_FORMAT
-    version: Literal[2] = CALIBRATION_VERSION
+    version: Literal[3] = CALIBRATION_VERSION
     prefix: str = Field(description="the key prefix of the service that wrote it")
     tracker: str = Field(pattern=f"^{TRACKER_ID_PATTERN}$")
     saved_at: datetime | None = Field(
         description="when the file was written; null for a state in memory never saved"
     )
-    parameters: HomingParams = Field(description="parameters in force when saved (for audit)")
+    parameters: HomingParams = Field(
+        description="the parameters in force when saved: the zero offset is checked against "
+        "these (the homing against its own)"
+    )
 
 
 def upgrade_document(doc: dict[str, Any], prefix: str) -> dict[str, Any]:
-    """A version-1 document as version 2 (unchanged when it is not version 1).
+    """A version-1 or version-2 document as version 3 (unchanged when it is neither).
 
     Version 1 had no ``prefix`` (the file is taken to belong to ``prefix``, the one it is
     loaded for) and one spread figure per window, the RMS: it becomes ``rms_*`` and, the peak
-    being unknown, also ``spread_*``.
+    being unknown, also ``spread_*``. Versions 1 and 2 had one set of parameters, which the
+    homing was taught under: it becomes the homing's ``parameters`` too.
     """
-    if doc.get("version") != 1 or isinstance(doc.get("version"), bool):
+    version = doc.get("version")
+    if isinstance(version, bool) or version not in (1, 2):
         return doc
 
     def window(w: Any) -> Any:
-        if not isinstance(w, dict) or "rms_mm" in w or "rms_deg" in w:
+        if version != 1 or not isinstance(w, dict) or "rms_mm" in w or "rms_deg" in w:
             return w
         return {**w, "rms_mm": w.get("spread_mm"), "rms_deg": w.get("spread_deg")}
 
-    upgraded = {**doc, "version": 2, "prefix": prefix}
+    upgraded = {**doc, "version": 3} | ({"prefix": prefix} if version == 1 else {})
     homing = doc.get("homing")
     if isinstance(homing, dict):
         upgraded["homing"] = {
             **homing,
             **{p: window(homing.get(p)) for p in ("p1", "p2", "p3") if p in homing},
+            "parameters": homing.get("parameters", doc.get("parameters")),
         }
     if isinstance(doc.get("zero"), dict):
         upgraded["zero"] = window(doc["zero"])

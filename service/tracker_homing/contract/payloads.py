@@ -620,8 +620,12 @@ class Status(BaseModel):
     reference: ReferenceStatus | None = Field(
         description="only with a reference tracker (serve --reference-tracker)"
     )
-    parameters: HomingParams
-    calibration_path: str
+    parameters: HomingParams = Field(description="the parameters in force")
+    taught_parameters: HomingParams | None = Field(
+        description="the parameters the homing in force was taught under (its file's), when "
+        "they differ from `parameters`: its points keep them; null when equal or not homed"
+    )
+    calibration_path: str = Field(description="the calibration file, absolute")
     service: ServiceInfo
     version: str = Field(description="the service's package version")
     mavlink_unrouted: dict[str, Annotated[int, Field(ge=0)]] | None = Field(

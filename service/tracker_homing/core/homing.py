@@ -564,6 +564,7 @@ class TrackerHoming:
             quality=quality,
             uncertainty=uncertainty,
             reference=None if self._reference is None else self._reference(),
+            parameters=params,
         )
         zero = None
         if params.zero_after_home:

@@ -260,6 +260,7 @@ class TrackerCore:
             if result.ok:
                 self._in_force = loaded
                 self._homing_changed(wall, effects)
+                self._log_taught_parameters(effects)
         self._finish(result, holder, wall, effects)
         return effects
 
@@ -275,10 +276,31 @@ class TrackerCore:
                 self._in_force = loaded
                 self._homing_changed(wall, effects)
                 effects.logs.append(("info", f"calibration loaded from {self.calibration_path}"))
+                self._log_taught_parameters(effects)
                 return effects
         self._finish(result, None, wall, effects)
         effects.logs.append(("error", f"calibration not loaded at start: {result.message}"))
         return effects
+
+    def _log_taught_parameters(self, effects: Effects) -> None:
+        """Logs which parameters the loaded homing was taught under, when they are not the
+        ones in force (its points keep them; everything done from now on uses the new)."""
+        taught = self._taught_parameters()
+        if taught is None:
+            return
+        now = self.params.model_dump()
+        changed = ", ".join(
+            f"{name} {value!r} (now {now[name]!r})"
+            for name, value in taught.model_dump().items()
+            if value != now[name]
+        )
+        effects.logs.append(
+            (
+                "warning",
+                f"the homing was taught with other parameters: {changed}; its points keep "
+                "them, the next teach, zero and verify use the ones in force",
+            )
+        )
 
     def count_put(self, kind: PutKind) -> None:
         """Counts a put on a command key by what it did (executed, falling edge, invalid)."""
@@ -429,10 +451,18 @@ class TrackerCore:
             frame_valid=homing.frame_valid,
             reference=self._reference_status(),
             parameters=self.params,
+            taught_parameters=self._taught_parameters(),
             calibration_path=self.calibration_path,
             service=self.service,
             version=self.version,
         )
+
+    def _taught_parameters(self) -> HomingParams | None:
+        """The homing's parameters when they are not the ones in force, else None."""
+        homing = self.homing.state.homing
+        if homing is None or homing.parameters == self.params:
+            return None
+        return homing.parameters
 
     def status_changed(self) -> bool:
         """True once after each change of flags, pending command, tracking or last results

@@ -1,8 +1,10 @@
 """The one validator of a calibration state (contract §6): could teach and zero have made it?
 
 Loading a file, the ``load`` command and every save run exactly this check, with the
-parameters recorded beside the state, so the service never writes a file it would refuse to
-read, and never reads one that its own teach or zero would have refused: every position
+parameters recorded in the state (the homing's points against the parameters they were
+taught under, the zero offset against those in force when it was saved), so the service
+never writes a file it would refuse to read, and never reads one that its own teach or zero
+would have refused: every position
 within the input bounds, P2 and P3 far enough from P1 and P3 off the X axis, each window's
 spread within the limits, ``R_bc`` and the quality figures equal to what the points give,
 unit quaternions, and a zero offset of the kind the state allows.
@@ -34,7 +36,9 @@ within the input bounds (a raw zero offset is a raw position, within MAX_ABS_POS
 
 
 def check_state(state: CalibrationState, params: HomingParams) -> str | None:
-    """Why ``state`` is not one teach and zero could have produced with ``params``, or None."""
+    """Why ``state`` is not one teach and zero could have produced, or None: the homing is
+    checked against the parameters it records (those it was taught under), the zero offset
+    against ``params`` (those in force when it was taken)."""
     for problem in _problems(state, params):
         return problem
     return None
@@ -43,7 +47,7 @@ def check_state(state: CalibrationState, params: HomingParams) -> str | None:
 def _problems(state: CalibrationState, params: HomingParams) -> Iterator[str]:
     homing, zero = state.homing, state.zero
     if homing is not None:
-        yield from _homing_problems(homing, params)
+        yield from _homing_problems(homing, homing.parameters)
     if zero is not None:
         yield from _zero_problems(zero, homing, params)
 

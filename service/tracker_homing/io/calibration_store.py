@@ -2,10 +2,16 @@
 
 A save writes a temporary file in the target's folder, fsyncs it, keeps the previous file
 as ``<name>.bak`` (one generation), renames the temporary file onto the target and fsyncs
-the folder, so a crash at any moment leaves the old or the new file. A target that is not a
-valid calibration is never overwritten: it is kept under ``<name>.invalid-<UTC time>``
-first. Loading is strict (no duplicate keys, no numbers as strings or booleans as counts, no
-NaN or Infinity) and then runs the one validator that teach and zero obey
+the folder, so a crash at any moment leaves the old or the new file. A target that is a
+symbolic link is written through: the file it points to is replaced (its ``.bak`` and
+temporary files beside it) and the link stays. A target that is not a valid calibration is
+never overwritten: it is kept under ``<name>.invalid-<UTC time>`` first; one that belongs to
+another prefix or tracker is never touched (the save fails). Temporary files are named
+``.<name>.<pid>.<start>.<token>.tmp`` (``start``: the process's start time in clock ticks
+after boot), so a later save removes those of a process no longer running even when its PID
+was given to another process since. Loading is strict (no duplicate keys, no numbers as
+strings or booleans as counts, no NaN or Infinity) and then runs the one validator that
+teach and zero obey
 (:func:`tracker_homing.core.validation.check_state`); a save runs it too, so the store never
 writes a file it would refuse to read. Every failure is a :class:`CalibrationError` whose
 message names the file and what is wrong.
@@ -42,6 +48,8 @@ MAX_FILE_BYTES = 1024 * 1024
 
 BACKUP_SUFFIX = ".bak"
 _TEMP_SUFFIX = ".tmp"
+_PROBE = "write-probe"
+_PROBE_RENAMED = "write-probe.renamed"
 _MAX_PID = 2**22  # Linux's pid_max limit
 _HEAD_FIELDS = ("format", "version", "prefix", "tracker", "saved_at", "parameters")
 
@@ -53,11 +61,15 @@ class CalibrationError(Exception):
     sentence for a person naming the file and the problem.
     """
 
-    def __init__(self, code: CalibrationErrorCode, message: str, path: Path) -> None:
+    def __init__(
+        self, code: CalibrationErrorCode, message: str, path: Path, owner: str | None = None
+    ) -> None:
         super().__init__(message)
         self.code: CalibrationErrorCode = code
         self.message = message
         self.path = path
+        self.owner = owner
+        """``prefix/tracker`` of a file that belongs to another prefix or tracker, else None."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +77,7 @@ class SaveReport:
     """What a successful save did, for the service's log."""
 
     path: Path
+    """The file written: the target, or the file its symbolic link points to."""
     moved_aside: Path | None = None
     """Where an invalid previous file was kept, or None."""
     moved_aside_reason: str | None = None
@@ -108,11 +121,16 @@ def load_calibration(
     problem = _check_document(doc)
     if problem is not None:
         raise _invalid(file, problem)
-    owner_prefix = doc.get("prefix", prefix)
-    if owner_prefix != prefix:
-        raise _invalid(file, f"belongs to prefix {owner_prefix!r}, not {prefix!r}")
-    if doc.get("tracker") != tracker_id:
-        raise _invalid(file, f"belongs to tracker {doc.get('tracker')!r}, not {tracker_id!r}")
+    owner_prefix, owner_tracker = doc.get("prefix", prefix), doc.get("tracker")
+    if owner_prefix != prefix or owner_tracker != tracker_id:
+        problem = (
+            f"belongs to prefix {owner_prefix!r}, not {prefix!r}"
+            if owner_prefix != prefix
+            else f"belongs to tracker {owner_tracker!r}, not {tracker_id!r}"
+        )
+        error = _invalid(file, problem)
+        error.owner = f"{str(owner_prefix)[:80]}/{str(owner_tracker)[:80]}"
+        raise error
     upgraded = upgrade_document(doc, prefix)
     try:
         calibration = Calibration.model_validate_json(json.dumps(upgraded), strict=True)
@@ -124,17 +142,37 @@ def load_calibration(
     return calibration
 
 
+def file_to_write(path: str | os.PathLike[str]) -> Path:
+    """The file a save of ``path`` replaces: ``path`` itself, or, when it is a symbolic link,
+    the file the link points to (through every link; it need not exist yet).
+
+    Raises CalibrationError ``save_failed`` for a loop of links.
+    """
+    target = Path(path)
+    if not target.is_symlink():
+        return target
+    real = Path(os.path.realpath(target))
+    if real.is_symlink():
+        raise CalibrationError(
+            "save_failed",
+            f"cannot save calibration file {target}: its symbolic links form a loop",
+            target,
+        )
+    return real
+
+
 def check_writable(folder: Path) -> None:
     """Proves that a calibration can be saved in ``folder``: creates it if needed, writes,
-    fsyncs, renames and removes a probe file. Raises CalibrationError ``save_failed``."""
-    probe = folder / f".write-probe.{os.getpid()}.{secrets.token_hex(4)}{_TEMP_SUFFIX}"
+    fsyncs, renames and removes a probe file; removes the probes of processes killed while
+    doing so. Raises CalibrationError ``save_failed``."""
+    probe = _temp_name(folder, _PROBE)
     step = "creating it"
     try:
         _make_folder(folder)
         step = "writing a file in it"
         _write_synced(probe, b"{}\n")
         step = "renaming a file in it"
-        renamed = probe.with_name(probe.name + ".renamed")
+        renamed = folder / probe.name.replace(f".{_PROBE}.", f".{_PROBE_RENAMED}.", 1)
         os.replace(probe, renamed)
         probe = renamed
         step = "syncing it"
@@ -147,6 +185,7 @@ def check_writable(folder: Path) -> None:
         ) from exc
     finally:
         _unlink_quietly(probe)
+    _remove_stale_temps(folder, ())
 
 
 def save_calibration(
@@ -154,12 +193,14 @@ def save_calibration(
 ) -> SaveReport:
     """Atomically write ``calibration`` to ``path`` (JSON, indent 2, UTF-8, final newline).
 
-    The folder is created if needed. An existing file that is not a valid calibration
-    of this tracker is kept under ``<name>.invalid-<YYYYmmddTHHMMSSZ>`` (``now``, default
-    the current UTC time; a ``-N`` suffix keeps the name unique). Any OS failure raises
-    CalibrationError ``save_failed`` and leaves the old file and no temporary file.
+    A symbolic link is written through (:func:`file_to_write`). The folder is created if
+    needed. An existing file that is not a valid calibration of this tracker is kept under
+    ``<name>.invalid-<YYYYmmddTHHMMSSZ>`` (``now``, default the current UTC time; a ``-N``
+    suffix keeps the name unique); one of another prefix or tracker is left as it is and the
+    save fails. Any failure raises CalibrationError ``save_failed`` and leaves the old file
+    and no temporary file.
     """
-    target = Path(path)
+    target = file_to_write(path)
     check_tracker_id(calibration.tracker)
     dumped = calibration.model_dump(mode="json")
     doc = {k: dumped[k] for k in _HEAD_FIELDS} | dumped  # identification first, for people
@@ -177,7 +218,7 @@ def save_calibration(
         )
     data = (json.dumps(doc, indent=2, ensure_ascii=False, allow_nan=False) + "\n").encode()
     folder = target.parent
-    temp = folder / f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}{_TEMP_SUFFIX}"
+    temp = _temp_name(folder, target.name)
     aside: _Aside | None = None
     backup: Path | None = None
     replaced = False
@@ -196,17 +237,21 @@ def save_calibration(
         replaced = True
         step = "syncing its folder (the new file is in place but may not be durable)"
         _fsync_dir(folder)
-    except OSError as exc:
+    except (OSError, CalibrationError) as exc:
         if not replaced:
             _unlink_quietly(temp)
             if aside is not None:
                 aside.undo(target)
+        if isinstance(exc, CalibrationError):
+            raise
         raise CalibrationError(
             "save_failed",
             f"cannot save calibration file {target}: {_os_reason(exc)} (while {step})",
             target,
         ) from exc
-    removed, housekeeping_error = _remove_stale_temps(folder, target.name)
+    removed, housekeeping_error = _remove_stale_temps(
+        folder, (target.name + BACKUP_SUFFIX, target.name)
+    )
     return SaveReport(
         path=target,
         moved_aside=aside.path if aside else None,
@@ -352,7 +397,7 @@ def _keep_backup(target: Path, folder: Path) -> Path | None:
     if not os.path.lexists(target):
         return None
     backup = target.with_name(target.name + BACKUP_SUFFIX)
-    temp = folder / f".{backup.name}.{os.getpid()}.{secrets.token_hex(4)}{_TEMP_SUFFIX}"
+    temp = _temp_name(folder, backup.name)
     try:
         os.link(target, temp, follow_symlinks=False)
     except OSError as exc:
@@ -370,13 +415,23 @@ def _keep_backup(target: Path, folder: Path) -> Path | None:
 def _move_aside_if_invalid(
     target: Path, tracker_id: str, prefix: str, now: datetime | None
 ) -> _Aside | None:
-    """Keep an existing invalid target under a unique ``.invalid-<UTC time>`` name."""
+    """Keep an existing invalid target under a unique ``.invalid-<UTC time>`` name; raise
+    CalibrationError ``save_failed`` when it belongs to another prefix or tracker."""
     try:
         load_calibration(target, tracker_id, prefix)
         return None
     except CalibrationError as exc:
         if exc.code == "no_file":
             return None
+        if exc.owner is not None:
+            raise CalibrationError(
+                "save_failed",
+                f"refusing to overwrite {exc.message[0].lower()}{exc.message[1:]}: it is the "
+                f"calibration of {exc.owner}; give each service its own file ({{prefix}} and "
+                "{id} in --calibration-path)",
+                target,
+                exc.owner,
+            ) from None
         reason = exc.message
     stamp = (now or datetime.now(timezone.utc)).astimezone(timezone.utc)
     base = f"{target.name}.invalid-{stamp:%Y%m%dT%H%M%SZ}"
@@ -409,25 +464,23 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _remove_stale_temps(folder: Path, name: str) -> tuple[int, str | None]:
-    """Remove temporary files of ``name`` (and of its backup) left by saves of processes no
-    longer running: (how many, why it failed or None). Never raises: housekeeping must not
-    fail a save that succeeded."""
-    prefixes = (f".{name}{BACKUP_SUFFIX}.", f".{name}.")  # the longer one first
+def _temp_name(folder: Path, owner: str) -> Path:
+    """A fresh temporary file name of ``owner`` (a file name, or the write probe)."""
+    pid = os.getpid()
+    start = _start_ticks(pid) or 0
+    return folder / f".{owner}.{pid}.{start}.{secrets.token_hex(4)}{_TEMP_SUFFIX}"
+
+
+def _remove_stale_temps(folder: Path, names: tuple[str, ...]) -> tuple[int, str | None]:
+    """Remove the temporary files of ``names`` and the write probes left in ``folder`` by
+    processes no longer running: (how many, why it failed or None). Never raises:
+    housekeeping must not fail a save that succeeded."""
+    owners = sorted((*names, _PROBE, _PROBE_RENAMED), key=len, reverse=True)  # longest first
     removed = 0
     try:
         for entry in os.listdir(folder):
-            if not (entry.startswith(prefixes) and entry.endswith(_TEMP_SUFFIX)):
-                continue
-            head = next(p for p in prefixes if entry.startswith(p))
-            fields = entry[len(head) : -len(_TEMP_SUFFIX)].split(".")
-            pid_text = fields[0]
-            if len(fields) != 2 or not (pid_text.isascii() and pid_text.isdigit()):
-                continue
-            if len(pid_text) > 10 or not 0 < int(pid_text) <= _MAX_PID:
-                continue
-            pid = int(pid_text)
-            if pid == os.getpid() or _process_alive(pid):
+            creator = _temp_creator(entry, owners)
+            if creator is None or _creator_running(*creator):
                 continue
             if _unlink_quietly(folder / entry):
                 removed += 1
@@ -436,7 +489,29 @@ def _remove_stale_temps(folder: Path, name: str) -> tuple[int, str | None]:
     return removed, None
 
 
-def _process_alive(pid: int) -> bool:
+def _temp_creator(entry: str, owners: list[str]) -> tuple[int, int] | None:
+    """``(pid, start)`` of the process that named the temporary file ``entry`` of one of
+    ``owners`` (``start`` 0 for names without it, made by earlier versions), else None."""
+    if not entry.endswith(_TEMP_SUFFIX):
+        return None
+    owner = next((o for o in owners if entry.startswith(f".{o}.")), None)
+    if owner is None:
+        return None
+    *numbers, _token = entry[len(owner) + 2 : -len(_TEMP_SUFFIX)].split(".")
+    if len(numbers) not in (1, 2) or not all(
+        n.isascii() and n.isdigit() and len(n) <= 20 for n in numbers
+    ):
+        return None
+    pid, start = int(numbers[0]), int(numbers[1]) if len(numbers) == 2 else 0
+    return (pid, start) if 0 < pid <= _MAX_PID else None
+
+
+def _creator_running(pid: int, start: int) -> bool:
+    """Whether the process that named a temporary file (``pid``, its start time ``start``
+    in clock ticks after boot, 0 when not known) still runs. Where /proc tells start times,
+    a PID given to another process since does not count: its start time differs."""
+    if start != 0 and _start_ticks(os.getpid()) is not None:
+        return _start_ticks(pid) == start
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -444,6 +519,20 @@ def _process_alive(pid: int) -> bool:
     except OSError:  # EPERM: alive but not ours; anything else: keep the file
         return True
     return True
+
+
+def _start_ticks(pid: int) -> int | None:
+    """When process ``pid`` started, in clock ticks after boot (field 22 of /proc/PID/stat),
+    or None when it is not running or /proc cannot tell."""
+    try:
+        stat_line = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return None
+    fields = stat_line.rpartition(b")")[2].split()  # the name in parentheses may hold spaces
+    try:
+        return int(fields[19])
+    except (IndexError, ValueError):
+        return None
 
 
 def _unlink_quietly(path: Path) -> bool:

@@ -35,7 +35,13 @@ from ..core.homing import failure
 from ..core.requests import command_name, parse_get, parse_put, query_parameters
 from ..core.samples import Sample
 from ..core.tracker import ReferenceConfig, TrackerCore
-from .calibration_store import CalibrationError, calibration_path, check_writable
+from .calibration_store import (
+    CalibrationError,
+    calibration_path,
+    check_writable,
+    file_to_write,
+    load_calibration,
+)
 from .health import HealthFile
 from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
 from .reference_feed import ReferenceFeed
@@ -112,8 +118,16 @@ class HomingService:
 
             self._ros2 = Ros2Node(session, settings)
         ros2 = self._ros2
+        if not Path(settings.calibration_path).is_absolute():
+            log.info(
+                "calibration path %s is relative: its files are under the working folder %s "
+                "(a start from another folder uses other files)",
+                settings.calibration_path,
+                Path.cwd(),
+                extra={"tracker": "-"},
+            )
         for tracker in settings.trackers:
-            path = calibration_path(settings.calibration_path, tracker, self.prefix)
+            path = calibration_path(settings.calibration_path, tracker, self.prefix).absolute()
             core = TrackerCore(
                 self.prefix,
                 tracker,
@@ -452,15 +466,33 @@ def configure_logging(level: int = logging.INFO) -> None:
     root.setLevel(level)
 
 
-def check_calibration_folders(settings: ServiceSettings) -> None:
-    """Raises :class:`ServiceError` unless every tracker's calibration folder is writable."""
-    folders = {
-        calibration_path(settings.calibration_path, t, settings.prefix).parent
-        for t in settings.trackers
-    }
-    for folder in sorted(folders):
+def check_calibration_files(settings: ServiceSettings) -> None:
+    """Raises :class:`ServiceError` unless every tracker's calibration folder is writable
+    and its file is its own: not another prefix's or tracker's, not shared by two trackers
+    (symbolic links followed)."""
+    files: dict[Path, str] = {}
+    for tracker in settings.trackers:
+        path = calibration_path(settings.calibration_path, tracker, settings.prefix)
         try:
-            check_writable(Path(folder))
+            written = file_to_write(path).absolute()
+            load_calibration(path, tracker, settings.prefix)
+        except CalibrationError as exc:
+            if exc.code == "save_failed":
+                raise ServiceError(exc.message) from None
+            if exc.owner is not None:
+                raise ServiceError(
+                    f"{exc.message}: another service's file; give each service and tracker "
+                    "its own ({prefix} and {id} in --calibration-path)"
+                ) from None
+        if written in files:
+            raise ServiceError(
+                f"trackers {files[written]!r} and {tracker!r} would share the calibration file "
+                f"{written}; give each its own"
+            )
+        files[written] = tracker
+    for folder in sorted({file.parent for file in files}):
+        try:
+            check_writable(folder)
         except CalibrationError as exc:
             raise ServiceError(
                 f"{exc.message}; fix the folder's permissions or choose another --calibration-path"
@@ -500,7 +532,7 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
         stop, lambda name: log.info("%s received: stopping", name, extra={"tracker": "-"})
     )
     try:
-        check_calibration_folders(settings)
+        check_calibration_files(settings)
         check_ros2_packages(settings)
     except ServiceError as exc:
         log.error("cannot serve: %s", exc, extra={"tracker": "-"})

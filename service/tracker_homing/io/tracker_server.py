@@ -31,7 +31,12 @@ from ..core.homing import OutputPose, failure
 from ..core.requests import PutKind, Request
 from ..core.samples import TOO_LARGE, Sample, parse_raw
 from ..core.tracker import Effects, LoadFailure, TrackerCore
-from .calibration_store import CalibrationError, load_calibration, save_calibration
+from .calibration_store import (
+    CalibrationError,
+    file_to_write,
+    load_calibration,
+    save_calibration,
+)
 from .mavlink_udp import MavlinkSender
 from .reference_feed import ReferenceFeed
 
@@ -354,6 +359,12 @@ class TrackerServer:
             return LoadFailure("no_file" if exc.code == "no_file" else "invalid_file", exc.message)
 
     def _load_at_start(self) -> None:
+        if self.path.is_symlink():
+            self.log.info(
+                "calibration file %s is a symbolic link to %s: saves replace that file",
+                self.path,
+                file_to_write(self.path),
+            )
         if not self.path.exists():
             self.log.info("no calibration file %s yet: serving the raw pose", self.path)
             return
