@@ -33,6 +33,8 @@ from tracker_homing.io.calibration_store import (
     MAX_FILE_BYTES,
     CalibrationError,
     calibration_path,
+    check_writable,
+    file_to_write,
     load_calibration,
     save_calibration,
 )
@@ -527,3 +529,161 @@ def test_stale_temp_files_of_dead_processes_are_removed(tmp_path: Path) -> None:
             assert alive.stdin is not None
             alive.stdin.close()
             alive.wait(timeout=CHILD_TIMEOUT_S)
+
+
+def _start_ticks(pid: int) -> int:
+    """Field 22 of /proc/PID/stat (proc(5)), read here independently of the store."""
+    text = Path(f"/proc/{pid}/stat").read_text()
+    return int(text[text.rindex(")") + 2 :].split()[19])
+
+
+def test_a_pid_given_to_another_process_keeps_no_stale_temp(tmp_path: Path) -> None:
+    """A temp file of a killed save whose PID now runs another process (pid_max wraps):
+    the start time in its name is not that process's, so the next save removes it."""
+    with subprocess.Popen(
+        [sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE
+    ) as alive:
+        try:
+            start = _start_ticks(alive.pid)
+            reused = [
+                tmp_path / f".vive1.json.{alive.pid}.{start - 1}.0badc0de.tmp",
+                tmp_path / f".vive1.json.bak.{alive.pid}.{start + 1}.0badc0de.tmp",
+            ]
+            live = tmp_path / f".vive1.json.{alive.pid}.{start}.0badc0de.tmp"
+            for p in (*reused, live):
+                p.write_bytes(b"{partial")
+            report = save_calibration(tmp_path / "vive1.json", make_calibration())
+            assert report.stale_temps_removed == 2
+            assert not any(p.exists() for p in reused) and live.exists()
+        finally:
+            assert alive.stdin is not None
+            alive.stdin.close()
+            alive.wait(timeout=CHILD_TIMEOUT_S)
+
+
+def test_the_store_names_its_temp_files_with_the_process_start_time(tmp_path: Path) -> None:
+    """A save killed after writing its temp file leaves pid and start time in the name."""
+    script = (
+        "import os, sys\n"
+        "from pathlib import Path\n"
+        "from tracker_homing.io import calibration_store as store\n"
+        "from support.calibration import make_calibration\n"
+        "real = store.os.replace\n"
+        "def kill_at_rename(src, dst):\n"
+        "    if str(src).endswith('.tmp') and not str(src).startswith(str(Path(dst)) + '.'):\n"
+        "        os._exit(9)\n"
+        "    real(src, dst)\n"
+        "store.os.replace = kill_at_rename\n"
+        "print(os.getpid(), flush=True)\n"
+        "store.save_calibration(Path(sys.argv[1]), make_calibration())\n"
+    )
+    child = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "vive1.json")],
+        capture_output=True,
+        text=True,
+        timeout=CHILD_TIMEOUT_S,
+        env={**os.environ, "PYTHONPATH": str(HELPER.parents[1])},
+        check=False,
+    )
+    assert child.returncode == 9, child.stderr
+    (left,) = temp_files(tmp_path)
+    pid = int(child.stdout)
+    assert re.fullmatch(rf"\.vive1\.json\.{pid}\.\d+\.[0-9a-f]{{8}}\.tmp", left), left
+    assert save_calibration(tmp_path / "vive1.json", make_calibration()).stale_temps_removed == 1
+    assert temp_files(tmp_path) == []
+
+
+def test_write_probes_of_killed_starts_are_removed(tmp_path: Path) -> None:
+    """`serve` proves the folder writable with a probe file; one left by a kill at start is
+    removed by the next check and by the next save; a running process's probe is kept."""
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=CHILD_TIMEOUT_S,
+    )
+    dead_pid = int(dead.stdout)
+    own = f"{os.getpid()}.{_start_ticks(os.getpid())}"
+    stale = [
+        tmp_path / f".write-probe.{dead_pid}.12345.0badc0de.tmp",
+        tmp_path / f".write-probe.renamed.{os.getpid()}.1.0badc0de.tmp",
+    ]
+    live = tmp_path / f".write-probe.{own}.0badc0de.tmp"
+    for p in (*stale, live):
+        p.write_bytes(b"{}\n")
+    check_writable(tmp_path)
+    assert not any(p.exists() for p in stale) and live.exists()
+    stale[0].write_bytes(b"{}\n")
+    assert save_calibration(tmp_path / "vive1.json", make_calibration()).stale_temps_removed == 1
+    assert sorted(os.listdir(tmp_path)) == [live.name, "vive1.json"]
+
+
+# --- symbolic links ----------------------------------------------------------------------
+
+
+def test_a_symlinked_file_is_written_through(tmp_path: Path) -> None:
+    """The link stays a link; the file it points to is replaced, its backup beside it."""
+    storage, cells = tmp_path / "storage", tmp_path / "cells"
+    storage.mkdir()
+    cells.mkdir()
+    target = storage / "vive1.json"
+    link = cells / "vive1.json"
+    save_calibration(target, make_calibration(1))
+    link.symlink_to(target)
+    stale = storage / ".vive1.json.999999.1.0badc0de.tmp"  # a crashed save beside the target
+    stale.write_bytes(b"{partial")
+    report = save_calibration(link, make_calibration(2))
+    assert report.path == target and report.backup == storage / "vive1.json.bak"
+    assert link.is_symlink() and os.readlink(link) == str(target)
+    assert load_calibration(target, TRACKER) == make_calibration(2)
+    assert load_calibration(storage / "vive1.json.bak", TRACKER) == make_calibration(1)
+    assert os.listdir(cells) == ["vive1.json"]
+    assert sorted(os.listdir(storage)) == ["vive1.json", "vive1.json.bak"]
+    assert load_calibration(link, TRACKER) == make_calibration(2)
+
+
+def test_a_chain_of_links_and_a_dangling_link_are_followed(tmp_path: Path) -> None:
+    (tmp_path / "storage").mkdir()
+    target = tmp_path / "storage" / "new" / "vive1.json"  # not there yet, nor its folder
+    middle = tmp_path / "middle.json"
+    link = tmp_path / "vive1.json"
+    middle.symlink_to(target)
+    link.symlink_to(middle)
+    assert file_to_write(link) == target
+    save_calibration(link, make_calibration(3))
+    assert link.is_symlink() and middle.is_symlink()
+    assert load_calibration(target, TRACKER) == make_calibration(3)
+
+
+def test_a_loop_of_links_is_not_saved_over(tmp_path: Path) -> None:
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.symlink_to(b)
+    b.symlink_to(a)
+    with pytest.raises(CalibrationError) as info:
+        save_calibration(a, make_calibration())
+    assert info.value.code == "save_failed" and "loop" in info.value.message
+    assert a.is_symlink() and b.is_symlink()
+    assert sorted(os.listdir(tmp_path)) == ["a.json", "b.json"]
+
+
+# --- files of another service ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("prefix", "tracker", "owner"),
+    [("cellB", TRACKER, "prefix 'cellA', not 'cellB'"), ("cellA", "vive2", "tracker 'vive1'")],
+)
+def test_a_file_of_another_prefix_or_tracker_is_never_moved_aside(
+    prefix: str, tracker: str, owner: str, tmp_path: Path
+) -> None:
+    path = tmp_path / "vive1.json"
+    save_calibration(path, make_calibration(1, prefix="cellA"))
+    theirs = path.read_bytes()
+    with pytest.raises(CalibrationError) as info:
+        save_calibration(path, make_calibration(2, prefix=prefix, tracker=tracker))
+    assert info.value.code == "save_failed"
+    assert str(path) in info.value.message and owner in info.value.message
+    assert info.value.owner == f"cellA/{TRACKER}"
+    assert path.read_bytes() == theirs
+    assert sorted(os.listdir(tmp_path)) == ["vive1.json"]

@@ -2,9 +2,9 @@
 
 Each test drives a real ``tracker-homing serve`` process over Zenoh on loopback and would fail
 on the service as it was before the fix it checks: a stray file in the calibration folder, two
-cells sharing one file, two services for one tracker, put payloads that only look like
-triggers, a teach that is cancelled, a verify, a reset then zero that must keep the homing's
-file as ``.bak``.
+cells sharing one file (the second never moves the first's aside), two services for one
+tracker, put payloads that only look like triggers, a teach that is cancelled, a verify, a
+reset then zero that must keep the homing's file as ``.bak``.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from support.processes import LoggedProcess
-from support.service import CLI, ServiceProcess, served
+from support.service import CLI, ServiceProcess, open_cell, served
 from support.sessions import free_port, get_json, open_session, wait_until
 from tracker_homing.contract.keys import TrackerKeys
 from tracker_homing.io.calibration_store import load_calibration
@@ -48,7 +48,8 @@ def test_a_stray_temp_file_never_stops_the_tracker(stray: str, tmp_path: Path) -
 
 
 def test_two_cells_never_share_a_calibration_file(tmp_path: Path) -> None:
-    """The default path holds the prefix; a file of another prefix is refused by name."""
+    """The default path holds the prefix; it is relative to the working folder, so the
+    service logs the absolute path and status gives it."""
     env_cwd = tmp_path / "cwd"
     env_cwd.mkdir()
     ports = free_port(), free_port()
@@ -65,36 +66,67 @@ def test_two_cells_never_share_a_calibration_file(tmp_path: Path) -> None:
             proc.wait_for_log(" under ", 30.0)
         a = env_cwd / "calibration" / "cellA" / "vive1.json"
         b = env_cwd / "calibration" / "cellB" / "vive1.json"
+        for proc, file in zip(procs, (a, b), strict=True):
+            proc.wait_for_log(f"no calibration file {file} yet", 5.0)
+            proc.wait_for_log(f"its files are under the working folder {env_cwd}", 5.0)
         with open_session("client", connect=[f"tcp/127.0.0.1:{ports[0]}"]) as session:
             replies = get_json(session, "cellA/vive1/status")
-            assert replies and replies[0][1]["calibration_path"] == "calibration/cellA/vive1.json"
+            assert replies and replies[0][1]["calibration_path"] == str(a)
         with open_session("client", connect=[f"tcp/127.0.0.1:{ports[1]}"]) as session:
             replies = get_json(session, "cellB/vive1/status")
-            assert replies and replies[0][1]["calibration_path"] == "calibration/cellB/vive1.json"
+            assert replies and replies[0][1]["calibration_path"] == str(b)
     finally:
         for proc in procs:
             assert proc.stop() == 0, proc.log()
     assert not a.exists() and not b.exists()
 
 
-def test_a_file_of_another_prefix_is_refused_with_its_name(tmp_path: Path) -> None:
+def test_a_file_of_another_prefix_stops_the_second_cell_at_start(tmp_path: Path) -> None:
+    """Two cells given one path template: B never moves A's file aside; it exits 2 naming
+    the file and the prefix it belongs to, and A's file is untouched."""
     with served(tmp_path, [*ARGS, "--prefix", "cellA"], prefix="cellA") as cell:
         cell.home()
     file = tmp_path / "vive1.json"
+    theirs = file.read_bytes()
     assert load_calibration(file, "vive1", "cellA").homing is not None
-    with served(tmp_path, [*ARGS, "--prefix", "cellB"], prefix="cellB") as cell:
-        status = cell.status()
-        assert status["home_done"] is False  # B does not serve A's frame as homed
-        assert status["last_error"]["error"] == "invalid_file"
-        assert "belongs to prefix 'cellA', not 'cellB'" in status["last_error"]["message"]
-        ok, reply = cell.command("load")
-        assert not ok and reply["error"] == "invalid_file", reply
-        # B's next homing moves A's file aside instead of overwriting it silently.
-        cell.home()
-    kept = [p.name for p in tmp_path.iterdir() if ".invalid-" in p.name]
-    assert len(kept) == 1, kept
-    assert load_calibration(tmp_path / kept[0], "vive1", "cellA").prefix == "cellA"
-    assert load_calibration(file, "vive1", "cellB").prefix == "cellB"
+    second = LoggedProcess(
+        [
+            *CLI,
+            "serve",
+            "--prefix",
+            "cellB",
+            "--calibration-path",
+            str(tmp_path / "{id}.json"),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+        ]
+    )
+    code = second.wait_exit(20.0)
+    log = second.log()
+    assert code == 2, log
+    assert f"calibration file {file} belongs to prefix 'cellA', not 'cellB'" in log, log
+    assert "Traceback" not in log, log
+    assert file.read_bytes() == theirs
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["vive1.json"]
+
+
+def test_a_file_of_another_prefix_is_never_moved_aside_by_a_save(tmp_path: Path) -> None:
+    """Both cells started before either had a file: B's save is refused by name, A's file
+    stays, and nothing is moved aside."""
+    cell_b = ServiceProcess(tmp_path, [*ARGS, "--prefix", "cellB"])
+    with served(tmp_path, [*ARGS, "--prefix", "cellA"], prefix="cellA") as cell_a, cell_b:
+        cell_a.home()
+        file = tmp_path / "vive1.json"
+        theirs = file.read_bytes()
+        with open_cell(cell_b, cell_b.endpoint, prefix="cellB") as cell:
+            cell.move((0.1, 0.0, 0.0))
+            ok, reply = cell.command("zero")
+            assert not ok and reply["error"] == "save_failed", reply
+            assert str(file) in reply["message"] and "prefix 'cellA'" in reply["message"], reply
+            assert cell.status()["zero_done"] is False
+        assert file.read_bytes() == theirs
+        assert not any(".invalid-" in p.name for p in tmp_path.iterdir())
+        assert cell_a.status()["home_done"] is True
 
 
 def test_a_second_service_for_the_same_tracker_exits_2_naming_the_first(tmp_path: Path) -> None:
