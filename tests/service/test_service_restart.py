@@ -99,16 +99,16 @@ def test_a_homing_taught_under_other_parameters_stays_usable(tmp_path: Path) -> 
     stricter = [*SERVE, "--min-point-distance-m", "0.6", "--max-spread-mm", str(spread_mm)]
     with served(tmp_path, stricter, noise_mm=0.01) as cell:  # a zero within the new limit
         cell.service.wait_for_log("calibration loaded from")
-        line = cell.service.wait_for_log("taught with other parameters")
-        assert "min_point_distance_m 0.02 (now 0.6)" in line, line
-        assert f"max_spread_mm 5.0 (now {spread_mm})" in line, line
+        cell.move((0.1, 0.1, 0.05))
+        code, reply, err = cell.cli("zero")
+        assert code == 0 and reply["zero_done"] is True, (reply, err)
         status = cell.status()
         assert status["home_done"] is True and status["last_error"] is None, status
         assert status["parameters"]["min_point_distance_m"] == 0.6
         assert status["taught_parameters"] == taught.parameters.model_dump(mode="json")
-        cell.move((0.1, 0.1, 0.05))
-        code, reply, err = cell.cli("zero")
-        assert code == 0 and reply["zero_done"] is True, (reply, err)
+        line = cell.service.wait_for_log("taught with other parameters")
+        assert "min_point_distance_m 0.02 (now 0.6)" in line, line
+        assert f"max_spread_mm 5.0 (now {spread_mm})" in line, line
     saved = load_calibration(tmp_path / "vive1.json", "vive1")
     assert saved.homing == taught.homing  # the points and the parameters they were taught under
     assert saved.parameters.min_point_distance_m == 0.6 and saved.zero is not None
@@ -131,7 +131,6 @@ def test_saves_write_through_a_symlinked_calibration_file(tmp_path: Path) -> Non
     link, target = cells / "vive1.json", storage / "vive1.json"
     link.symlink_to(target)  # dangling until the first save
     with ServiceProcess(cells, SERVE) as service, open_cell(service, service.endpoint) as cell:
-        service.wait_for_log(f"{link} is a symbolic link to {target}")
         cell.home()
         assert link.is_symlink() and load_calibration(target, "vive1").homing is not None
         homed = load_calibration(target, "vive1")
@@ -139,6 +138,7 @@ def test_saves_write_through_a_symlinked_calibration_file(tmp_path: Path) -> Non
         code, reply, err = cell.cli("zero")
         assert code == 0 and reply["zero_done"] is True, (reply, err)
     assert link.is_symlink() and os.readlink(link) == str(target)
+    assert f"{link} is a symbolic link to {target}" in "\n".join(service.lines)
     assert sorted(os.listdir(cells)) == ["vive1.json"]
     assert sorted(os.listdir(storage)) == ["vive1.json", "vive1.json.bak"]
     assert load_calibration(storage / "vive1.json.bak", "vive1") == homed
