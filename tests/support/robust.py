@@ -572,8 +572,15 @@ class KillLoop:
         figures.unreported_new += after > reported
 
     def final_check(self) -> None:
-        """A last restart loads the last file; its next save removes the stale temp files."""
+        """A last restart loads the last file; its next save removes the stale temp files,
+        also those whose PID now runs another process (planted: this test's own PID, with a
+        start time that is not its own, as a killed save leaves once the PIDs wrap)."""
         before = self.file_index()
+        pid = os.getpid()
+        stat_line = Path(f"/proc/{pid}/stat").read_text()
+        start = int(stat_line[stat_line.rindex(")") + 2 :].split()[19])  # proc(5) field 22
+        for name in (self.path.name, f"{self.path.name}.bak", "write-probe"):
+            (self.folder / f".{name}.{pid}.{start - 1}.0badc0de.tmp").write_bytes(b"{partial")
         with self.service() as service:
             self.check_loaded(before)
             mark = service.log_mark()
