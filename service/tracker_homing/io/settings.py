@@ -73,7 +73,8 @@ class ServiceSettings(HomingParams, BaseSettings):
     )
     calibration_path: Annotated[str, CliOption("TEMPLATE")] = Field(
         "calibration/{prefix}/{id}.json",
-        description="calibration file; {prefix} and {id} are substituted",
+        description="calibration file; {prefix} and {id} are substituted; a relative path "
+        "is taken from the working folder (the log at start gives the absolute one)",
     )
     loss_timeout_s: float = Field(
         0.5, ge=0.05, le=3600.0, description="no sample for this long: tracking is lost [s]"
