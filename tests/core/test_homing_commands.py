@@ -32,6 +32,7 @@ from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import CancelResult, VerifyResult
 from tracker_homing.core.homing import Phase, Proposal, ProposalPending, VerifyTarget
 from tracker_homing.core.samples import Sample
+from tracker_homing.core.validation import check_state
 
 TOL_MM = 1e-6
 
@@ -232,3 +233,28 @@ def test_a_reset_or_load_during_verify_ends_it() -> None:
     ended, _ = cell.th.reset()
     assert ended is not None and error_of(ended, "cancelled").command == "verify"
     error_of(cell.th.start_verify(cell.now, VerifyTarget(point=1)), "not_homed")
+
+
+# --- a homing under other parameters ----------------------------------------------------------
+
+
+def test_a_homing_loaded_under_stricter_parameters_zeroes_and_saves_with_its_own() -> None:
+    """Taught with |P1P2| = 0.8 m under the default minimum, loaded where P2 must be 1 m
+    away: it loads, and the zero's proposal is a state the validator accepts (the points
+    against the parameters they were taught under, the zero against the current ones)."""
+    taught = Cell()
+    taught.home()
+    homing = taught.th.state.homing
+    assert homing is not None and homing.parameters == taught.th.params
+    stricter = HomingParams(avg_samples=N, min_point_distance_m=1.0)
+    assert check_state(CalibrationState(homing=homing), stricter) is None  # its own parameters
+    cell = Cell(stricter)
+    assert cell.th.load(CalibrationState(homing=homing), taught.th.params).ok
+    proposal = cell.zero(still(WORLD, (0.1, 0.2, 0.0), R_P2))
+    assert isinstance(proposal, Proposal)
+    assert proposal.state.homing == homing and proposal.state.zero is not None
+    assert check_state(proposal.state, stricter) is None
+    cell.ok(proposal)
+    # the next homing is taught under the parameters in force: P2 0.8 m from P1 is too close
+    cell.ok(cell.teach(still(WORLD, P1_C, R_P1)))
+    error_of(cell.teach(still(WORLD, P2_C, R_P2)), "too_close")

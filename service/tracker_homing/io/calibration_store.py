@@ -424,10 +424,11 @@ def _move_aside_if_invalid(
         if exc.code == "no_file":
             return None
         if exc.owner is not None:
+            problem = exc.message.removeprefix(f"calibration file {target} ")
             raise CalibrationError(
                 "save_failed",
-                f"refusing to overwrite {exc.message[0].lower()}{exc.message[1:]}: it is the "
-                f"calibration of {exc.owner}; give each service its own file ({{prefix}} and "
+                f"refusing to overwrite calibration file {target}: it {problem} (it is the "
+                f"calibration of {exc.owner}); give each service its own file ({{prefix}} and "
                 "{id} in --calibration-path)",
                 target,
                 exc.owner,
@@ -478,9 +479,10 @@ def _remove_stale_temps(folder: Path, names: tuple[str, ...]) -> tuple[int, str 
     owners = sorted((*names, _PROBE, _PROBE_RENAMED), key=len, reverse=True)  # longest first
     removed = 0
     try:
+        start_times = _start_ticks(os.getpid()) is not None  # /proc tells start times
         for entry in os.listdir(folder):
             creator = _temp_creator(entry, owners)
-            if creator is None or _creator_running(*creator):
+            if creator is None or _creator_running(*creator, start_times):
                 continue
             if _unlink_quietly(folder / entry):
                 removed += 1
@@ -506,11 +508,12 @@ def _temp_creator(entry: str, owners: list[str]) -> tuple[int, int] | None:
     return (pid, start) if 0 < pid <= _MAX_PID else None
 
 
-def _creator_running(pid: int, start: int) -> bool:
+def _creator_running(pid: int, start: int, start_times: bool) -> bool:
     """Whether the process that named a temporary file (``pid``, its start time ``start``
-    in clock ticks after boot, 0 when not known) still runs. Where /proc tells start times,
-    a PID given to another process since does not count: its start time differs."""
-    if start != 0 and _start_ticks(os.getpid()) is not None:
+    in clock ticks after boot, 0 when not known) still runs. Where /proc tells start times
+    (``start_times``), a PID given to another process since does not count: its start time
+    differs."""
+    if start != 0 and start_times:
         return _start_ticks(pid) == start
     try:
         os.kill(pid, 0)
