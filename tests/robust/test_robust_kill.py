@@ -14,6 +14,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import pytest
+
 from support.robust import KillLoop
 from support.sessions import RouterProcess, open_session
 
@@ -21,6 +23,7 @@ KILLS = 50
 SEED = 20251214
 
 
+@pytest.mark.timeout(900)  # 50 service starts: ~2 min on a quiet 2-core machine, 3-5 loaded
 def test_sigkill_during_saves_leaves_a_file_that_loads(
     router: RouterProcess, tmp_path: Path
 ) -> None:

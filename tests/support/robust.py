@@ -415,6 +415,12 @@ class KillFigures:
     elapsed_s: float = 0.0
 
 
+KILL_DEADLINE_S = 120.0
+"""How long :class:`KillLoop` waits for any one event (a start, a status reply, a logged
+save, an exit): a deadline for a hang, never a pause, so it is generous; on a 2-core
+machine loaded by other suites a start alone took more than 20 s."""
+
+
 class KillLoop:
     """SIGKILL a real service during real calibration saves, round after round.
 
@@ -512,7 +518,7 @@ class KillLoop:
         """The running service serves the file of sample ``expected`` (None: no file)."""
         doc = wait_until(
             lambda: next(iter(get_json(self.session, "tracker/vive1/status", timeout_s=2)), None),
-            10.0,
+            KILL_DEADLINE_S,
             0.01,
             "a status reply from the restarted service",
         )
@@ -541,19 +547,19 @@ class KillLoop:
         before = self.file_index()
         started = time.monotonic()
         service = self.service()
-        service.start()
+        service.start(KILL_DEADLINE_S)
         try:
             self.check_loaded(before)  # before the stream flows again: the state as loaded
             figures.start_s.append(time.monotonic() - started)
             mark = service.log_mark()
             self.flow(True)
             wanted = self.rng.randint(1, 3)
-            wait_log_count(service, "calibration saved", wanted, mark, 20.0)
+            wait_log_count(service, "calibration saved", wanted, mark, KILL_DEADLINE_S)
             time.sleep(self.rng.uniform(0.0, 0.003))  # the kill moment, not a synchronisation
         finally:
             assert service.proc is not None
             service.proc.send_signal(signal.SIGKILL)
-            service.proc.wait(10.0)
+            service.proc.wait(KILL_DEADLINE_S)
             self.flow(False)
         assert service.proc.returncode == -signal.SIGKILL, service.proc.returncode
         with self._sent_lock:
@@ -581,15 +587,15 @@ class KillLoop:
         start = int(stat_line[stat_line.rindex(")") + 2 :].split()[19])  # proc(5) field 22
         for name in (self.path.name, f"{self.path.name}.bak", "write-probe"):
             (self.folder / f".{name}.{pid}.{start - 1}.0badc0de.tmp").write_bytes(b"{partial")
-        with self.service() as service:
+        with self.service().start(KILL_DEADLINE_S) as service:
             self.check_loaded(before)
             mark = service.log_mark()
             self.flow(True)
-            wait_log_count(service, "calibration saved", 1, mark, 20.0)
+            wait_log_count(service, "calibration saved", 1, mark, KILL_DEADLINE_S)
             self.flow(False)
             wait_until(
                 lambda: not any(n.endswith(".tmp") for n in os.listdir(self.folder)),
-                10.0,
+                KILL_DEADLINE_S,
                 0.01,
                 "stale temporary files removed by a later save",
             )
