@@ -68,7 +68,7 @@ def test_two_cells_never_share_a_calibration_file(tmp_path: Path) -> None:
         b = env_cwd / "calibration" / "cellB" / "vive1.json"
         for proc, file in zip(procs, (a, b), strict=True):
             proc.wait_for_log(f"no calibration file {file} yet", 5.0)
-            proc.wait_for_log(f"its files are under the working folder {env_cwd}", 5.0)
+            proc.wait_for_log(f"is relative to the working folder {env_cwd} ", 5.0)
         with open_session("client", connect=[f"tcp/127.0.0.1:{ports[0]}"]) as session:
             replies = get_json(session, "cellA/vive1/status")
             assert replies and replies[0][1]["calibration_path"] == str(a)

@@ -120,7 +120,7 @@ class HomingService:
         ros2 = self._ros2
         if not Path(settings.calibration_path).is_absolute():
             log.info(
-                "calibration path %s is relative: its files are under the working folder %s "
+                "calibration path %s is relative to the working folder %s "
                 "(a start from another folder uses other files)",
                 settings.calibration_path,
                 Path.cwd(),
