@@ -101,7 +101,10 @@ def test_a_file_of_another_prefix_stops_the_second_cell_at_start(tmp_path: Path)
             f"tcp/127.0.0.1:{free_port()}",
         ]
     )
-    code = second.wait_exit(20.0)
+    try:
+        code = second.wait_exit(20.0)
+    finally:
+        second.stop()
     log = second.log()
     assert code == 2, log
     assert f"calibration file {file} belongs to prefix 'cellA', not 'cellB'" in log, log

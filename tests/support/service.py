@@ -76,9 +76,14 @@ class ServiceProcess:
         return cmd + self.args
 
     def start(self, timeout_s: float = 20.0) -> ServiceProcess:
-        """Starts the process and waits for its ready line."""
-        self.launch()
-        self.wait_for_log(READY_LINE, timeout_s)
+        """Starts the process and waits for its ready line; a process that is not ready in
+        time is stopped (never left running after the test)."""
+        process = self.launch()
+        try:
+            self.wait_for_log(READY_LINE, timeout_s)
+        except BaseException:
+            process.stop(signal.SIGKILL)
+            raise
         return self
 
     def launch(self) -> LoggedProcess:
