@@ -31,7 +31,10 @@ $(STAMP): $(RUNTIME)
 demo: $(RUNTIME)
 	$(BIN)/python -m tracker_homing.sim.demo
 
-test: lint typecheck pytest
+# Two stages, each with a line saying how long it took (.ci/stage).
+test: $(STAMP)
+	@.ci/stage lint $(MAKE) --no-print-directory lint typecheck
+	@.ci/stage tests $(MAKE) --no-print-directory pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check service tests bench deploy
