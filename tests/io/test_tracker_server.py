@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
+import orjson
 import pytest
 import zenoh
 
@@ -30,6 +31,7 @@ from support.sessions import (
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import CommandError, ServiceInfo
 from tracker_homing.core.homing import OutputPose
+from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import TrackerCore
 from tracker_homing.io.tracker_server import PoseListener, TrackerServer, answering
@@ -183,3 +185,39 @@ def test_answering_replies_whatever_the_handler_raises(
         code,
         message,
     )
+
+
+def test_statuses_leave_in_the_order_they_were_built(sessions: Sessions, tmp_path: Path) -> None:
+    """Commands from several threads each change the status (a new last result); the statuses
+    published must arrive numbered in increasing order, none older after a newer one."""
+    server = _server(sessions.server, tmp_path)
+    per_thread = 150
+    start = threading.Barrier(THREADS)
+
+    def cancel() -> None:
+        start.wait(10.0)
+        for _ in range(per_thread):
+            server.command(Request("cancel"), None)
+
+    with Collector(sessions.peer, "tracker/vive1/status") as statuses:
+        publisher = sessions.server.declare_publisher("tracker/vive1/status")
+        try:
+            wait_until(lambda: is_matching(publisher), 10.0, what="the status subscriber")
+        finally:
+            publisher.undeclare()
+        threads = [threading.Thread(target=cancel) for _ in range(THREADS)]
+        try:
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join(30.0)
+            # The last status published is numbered one below the one a query builds now.
+            last = orjson.loads(server.status())["status_seq"] - 1
+            statuses.wait_for_match(
+                lambda item: item.json()["status_seq"] == last, 30.0, what="the last status"
+            )
+            seqs = [item.json()["status_seq"] for item in statuses.items()]
+        finally:
+            server.close()
+    assert len(seqs) >= THREADS * per_thread // 2  # DROP may lose some; never reorder them
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)

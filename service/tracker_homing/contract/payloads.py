@@ -594,6 +594,11 @@ class Status(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra=_status_schema)
 
     tracker: TrackerId
+    status_seq: int = Field(
+        ge=1,
+        description="numbers the status documents of this tracker that this service process "
+        "built, publications and query replies alike: of two, the higher is the newer",
+    )
     frame: Literal["raw", "homed"] = Field(description="the frame of the homed poses")
     home_done: bool
     zero_done: bool

@@ -131,6 +131,7 @@ class TrackerCore:
         self._last_result: Any = None
         self._last_verify: RecordedVerify | None = None
         self._signature: tuple[Any, ...] | None = None
+        self._status_seq = 0
         self._closed = False
 
     # --- samples (the hot path) ------------------------------------------------------
@@ -387,11 +388,13 @@ class TrackerCore:
     # --- documents -------------------------------------------------------------------
 
     def status(self, now: float) -> Status:
-        """The status document (contract §5)."""
+        """The status document (contract §5), numbered: each call gets the next ``status_seq``."""
         homing, tracking = self.homing, self.tracking
         pending = homing.pending
+        self._status_seq += 1
         return Status(
             tracker=self.tracker,
+            status_seq=self._status_seq,
             frame="homed" if homing.home_done else "raw",
             home_done=homing.home_done,
             zero_done=homing.zero_done,

@@ -114,6 +114,9 @@ class TrackerServer:
         self._reference_feed = reference_feed
         self._on_calibration_changed = on_calibration_changed
         self._lock = threading.Lock()
+        self._status_turn = threading.Lock()
+        """Held from building a status under ``_lock`` until it is put: statuses leave in the
+        order they were built."""
         self._outbox: list[tuple[bytes, OutputPose]] = []
         self._publishing = False
         self._replies: queue.SimpleQueue[tuple[Replier, CommandResult] | None] = queue.SimpleQueue()
@@ -285,19 +288,24 @@ class TrackerServer:
         return calibration.model_dump_json().encode()
 
     def _publish_status_if_changed(self) -> None:
+        """Publishes the status when it changed. The status turn is taken before the tracker's
+        lock is released, so a status built later never leaves before this one (a DROP put
+        waits at most Zenoh's wait_before_drop)."""
         with self._lock:
             if not self.core.status_changed():
                 return
             doc = self.core.status(time.monotonic())
-        if self._status is not None:
-            self._status.put(self._status_json(doc, None))
+            self._status_turn.acquire()
+        try:
+            if self._status is not None:
+                self._status.put(self._status_json(doc, None))
+        finally:
+            self._status_turn.release()
 
     def _status_json(self, doc: Status, mavlink_unrouted: dict[str, int] | None) -> bytes:
         out = None if self._mavlink_out is None else MavlinkOutStats(**self._mavlink_out.stats())
         doc = doc.model_copy(update={"mavlink_unrouted": mavlink_unrouted, "mavlink_out": out})
-        absent = {
-            name for name in ("mavlink_unrouted", "mavlink_out") if getattr(doc, name) is None
-        }
+        absent = {name for name in _MAVLINK_FIELDS if getattr(doc, name) is None}
         return doc.model_dump_json(exclude=absent).encode()
 
     # --- effects ------------------------------------------------------------------------
