@@ -1,9 +1,10 @@
 """The one-shot client commands: teach, zero, verify, cancel, reset, load, status,
-calibration, and ``sim goto`` / ``sim base``.
+calibration, export, and ``sim goto`` / ``sim base``.
 
-Each prints the reply JSON on stdout (``status`` on a terminal: a summary, unless
-``--json``) and exits with :class:`~tracker_homing.contract.exit_codes.ExitCode`: 0 ok, 1 an
-error reply, 2 a usage error, 3 no reply / unreachable / more than one service answered.
+Each prints the reply JSON on stdout (``status`` on a terminal: a summary, and ``export``:
+the exported text, unless ``--json``) and exits with
+:class:`~tracker_homing.contract.exit_codes.ExitCode`: 0 ok, 1 an error reply, 2 a usage
+error, 3 no reply / unreachable / more than one service answered.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ HANDLERS: dict[str, Handler] = {
     "load": lambda c, a, t: c.command("load", timeout_s=t),
     "status": lambda c, a, t: c.status(timeout_s=t),
     "calibration": lambda c, a, t: c.calibration(timeout_s=t),
+    "export": lambda c, a, t: c.export(a.format, a.inverse, timeout_s=t),
     "goto": lambda c, a, t: c.sim_goto((a.x, a.y, a.z), a.rpy_deg, timeout_s=t),
     "base": lambda c, a, t: c.sim_base(a.translate_mm, a.rotate_deg, timeout_s=t),
 }
@@ -101,6 +103,10 @@ def report(reply: Reply, args: argparse.Namespace) -> ExitCode:
     summary = command == "status" and not args.json and sys.stdout.isatty()
     if summary and reply.ok and isinstance(reply.doc, dict):
         sys.stdout.write(format_status(reply.doc) + "\n")
+        sys.stdout.flush()
+        return ExitCode.OK
+    if command == "export" and not args.json and reply.ok and isinstance(reply.doc, dict):
+        sys.stdout.write(f"{reply.doc['text']}\n")  # the text to paste, as it is
         sys.stdout.flush()
         return ExitCode.OK
     print_json(reply.doc)

@@ -97,6 +97,29 @@ def _add_averaging_options(sub: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_export(commands: argparse._SubParsersAction[Any], timeout_s: float) -> None:
+    from ..core.export import EXPORT_FORMATS
+
+    export = _add_client(
+        commands,
+        "export",
+        "print the taught frame (F_c in F_b) for a robot controller, URDF or tf2",
+        timeout_s,
+    )
+    export.add_argument(
+        "--format",
+        required=True,
+        choices=EXPORT_FORMATS,
+        help="matrix: 4x4 [m]; xyz-quat: x y z qx qy qz qw [m]; kuka: X Y Z A B C [mm, deg]; "
+        "abb: wobjdata [mm, q1..q4]; fanuc: X Y Z W P R [mm, deg]; urdf: <origin xyz rpy>; "
+        "tf2: static_transform_publisher arguments; json",
+    )
+    export.add_argument(
+        "--inverse", action="store_true", help="F_b in F_c instead (the inverse transform)"
+    )
+    export.add_argument("--json", action="store_true", help="the whole reply as JSON")
+
+
 def _add_sim(commands: argparse._SubParsersAction[Any]) -> None:
     from ..io.client import DEFAULT_TIMEOUT_S
     from .sim import add_sim_arguments
@@ -190,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub = _add_client(commands, name, text, DEFAULT_TIMEOUT_S)
         if name == "status":
             sub.add_argument("--json", action="store_true", help="JSON even on a terminal")
+    _add_export(commands, DEFAULT_TIMEOUT_S)
     watch = commands.add_parser("watch", help="show the live homed pose")
     add_tracker_options(watch)
     add_connection_options(watch, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")

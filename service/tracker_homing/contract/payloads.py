@@ -345,6 +345,21 @@ class VerifyResult(_Ok, _Window, _Flags):
     within_tolerance: bool
 
 
+ExportFormat = Literal["matrix", "xyz-quat", "kuka", "abb", "fanuc", "urdf", "tf2", "json"]
+"""The conventions ``cmd/export`` writes the taught frame in (contract §10)."""
+
+
+class ExportResult(_Ok):
+    """The taught frame as text for another system (read-only: changes nothing)."""
+
+    command: Literal["export"]
+    format: ExportFormat
+    inverse: bool = Field(description="false: F_c in F_b (parent F_b); true: F_b in F_c")
+    parent: str = Field(description="the frame the exported pose is expressed in")
+    child: str = Field(description="the frame whose pose is exported")
+    text: str = Field(description="the frame in the format's own notation, to paste as is")
+
+
 class CommandFailure(BaseModel):
     """A command that failed (without the ``tracker`` field, as recorded in ``status``)."""
 
@@ -390,6 +405,10 @@ class CancelReply(CancelResult, _Replied):
 
 class VerifyReply(VerifyResult, _Replied):
     """Ok reply: a point verified."""
+
+
+class ExportReply(ExportResult, _Replied):
+    """Ok reply: the taught frame exported."""
 
 
 class CommandError(CommandFailure):
@@ -455,10 +474,11 @@ CommandReply = Annotated[
     | Annotated[ResetReply, Tag("reset")]
     | Annotated[LoadReply, Tag("load")]
     | Annotated[CancelReply, Tag("cancel")]
-    | Annotated[VerifyReply, Tag("verify")],
+    | Annotated[VerifyReply, Tag("verify")]
+    | Annotated[ExportReply, Tag("export")],
     Discriminator(_result_tag),
 ]
-"""The ok reply to ``get`` on ``cmd/<name>``: one of seven shapes (exactly one matches)."""
+"""The ok reply to ``get`` on ``cmd/<name>``: one of eight shapes (exactly one matches)."""
 
 RecordedResult = Annotated[
     Annotated[RecordedTeachPoint, Tag("teach-point")]
@@ -479,6 +499,7 @@ CommandResult = (
     | LoadResult
     | CancelResult
     | VerifyResult
+    | ExportResult
     | CommandFailure
 )
 """What a command produces: one ok result or a failure (the reply without ``tracker``)."""

@@ -388,6 +388,11 @@ class TrackerClient:
         """The calibration in force (the file's schema)."""
         return self.request(self.keys.calibration, "calibration", timeout_s=timeout_s)
 
+    def export(self, fmt: str, inverse: bool, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """The taught frame in format ``fmt`` (F_c in F_b; ``inverse``: F_b in F_c)."""
+        params = {"format": fmt, "inverse": "true" if inverse else "false"}
+        return self.request(self.keys.cmd("export"), "export", params=params, timeout_s=timeout_s)
+
     def command(self, name: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
         """``reset``, ``load`` or ``cancel``: one reply."""
         return self.request(self.keys.cmd(name), name, timeout_s=timeout_s)

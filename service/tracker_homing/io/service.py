@@ -29,8 +29,9 @@ import zenoh
 
 from .. import __version__
 from ..contract.exit_codes import ExitCode
-from ..contract.keys import TrackerKeys, is_tracker_id, split_key
-from ..contract.payloads import ServiceInfo
+from ..contract.keys import EXPORT, TrackerKeys, is_tracker_id, split_key
+from ..contract.payloads import CommandFailure, ServiceInfo
+from ..core.export import parse_export
 from ..core.homing import failure
 from ..core.requests import command_name, parse_get, parse_put, query_parameters
 from ..core.samples import Sample
@@ -244,6 +245,15 @@ class HomingService:
         if routed is None:
             return
         server, rest = routed
+        if rest[-1] == EXPORT:
+            export = parse_export(
+                query_parameters(str(query.parameters)),
+                self.settings.ros2_base_frame.replace("{id}", server.tracker),
+                self.settings.ros2_frame.replace("{id}", server.tracker),
+            )
+            result = export if isinstance(export, CommandFailure) else server.export(export)
+            reply(query, server.tracker, result)
+            return
         name = command_name(rest[-1])
         if name is None:
             reply(
@@ -252,8 +262,8 @@ class HomingService:
                 failure(
                     rest[-1][:80],
                     "bad_request",
-                    f"unknown command {rest[-1][:80]!r}; use teach, zero, reset, load, cancel "
-                    "or verify",
+                    f"unknown command {rest[-1][:80]!r}; use teach, zero, reset, load, cancel, "
+                    "verify or export",
                 ),
             )
             return

@@ -27,6 +27,7 @@ import zenoh
 from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
 from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
+from ..core.export import ExportRequest, export_homing
 from ..core.homing import OutputPose, failure
 from ..core.requests import PutKind, Request
 from ..core.samples import TOO_LARGE, Sample, parse_raw
@@ -280,6 +281,12 @@ class TrackerServer:
         with self._lock:
             doc = self.core.status(time.monotonic())
         return self._status_json(doc, mavlink_unrouted)
+
+    def export(self, request: ExportRequest) -> CommandResult:
+        """The taught frame in force as ``request`` asks (read-only)."""
+        with self._lock:
+            homing = self.core.calibration().homing
+        return export_homing(homing, request)
 
     def calibration(self) -> bytes:
         """The calibration in force, in the file's schema (``saved_at`` null if never saved)."""
