@@ -108,7 +108,7 @@ def test_a_quick_command_waiting_for_its_reply_stops(
         cli = _start(procs, "status", "--connect", endpoint, "--timeout", "60")
         mimic.wait_for("status")
         stopped_within(cli, sig, 3)
-        assert "interrupted while waiting for the reply to status" in "\n".join(cli.err)
+        assert "interrupted while waiting for the reply to status" in cli.stderr_tail()
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=SIG_IDS)
