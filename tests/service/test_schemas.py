@@ -521,7 +521,7 @@ def test_schemas_reject_what_the_contract_forbids(captured: Captured) -> None:
     assert schema_errors("homed-pose", _with(pose, zyx_deg=[0.0, 0.0]))
 
     calibration = captured.first("calibration", "file homed")
-    assert schema_errors("calibration", _with(calibration, version=3))
+    assert schema_errors("calibration", _with(calibration, version=4))
     assert schema_errors("calibration", _without(calibration, "format"))
 
 
