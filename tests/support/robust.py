@@ -578,9 +578,11 @@ class KillLoop:
         figures.unreported_new += after > reported
 
     def final_check(self) -> None:
-        """A last restart loads the last file; its next save removes the stale temp files,
-        also those whose PID now runs another process (planted: this test's own PID, with a
-        start time that is not its own, as a killed save leaves once the PIDs wrap)."""
+        """A last restart loads the last file; its saves remove the stale temp files, also
+        those whose PID now runs another process (planted: this test's own PID, with a start
+        time that is not its own, as a killed save leaves once the PIDs wrap). Checked once
+        the service has stopped cleanly, so that a save still in flight (a temp file of the
+        running service) cannot be taken for a stale one."""
         before = self.file_index()
         pid = os.getpid()
         stat_line = Path(f"/proc/{pid}/stat").read_text()
@@ -593,13 +595,11 @@ class KillLoop:
             self.flow(True)
             wait_log_count(service, "calibration saved", 1, mark, KILL_DEADLINE_S)
             self.flow(False)
-            wait_until(
-                lambda: not any(n.endswith(".tmp") for n in os.listdir(self.folder)),
-                KILL_DEADLINE_S,
-                0.01,
-                "stale temporary files removed by a later save",
-            )
-        assert sorted(os.listdir(self.folder)) == ["vive1.json", "vive1.json.bak"]
+            code = service.stop(timeout_s=KILL_DEADLINE_S)
+        names = sorted(os.listdir(self.folder))
+        log = "\n".join(service.lines[-20:])
+        assert code == 0, (code, log)
+        assert names == ["vive1.json", "vive1.json.bak"], (names, log)
         self.file_index()
         kill_index_of(load_calibration(self.folder / "vive1.json.bak", "vive1"))
 
