@@ -87,6 +87,7 @@ def keep_thread_state() -> None:
     _RX_THREAD.pinned = True
 
 
+_CLOSE_WAIT_S = 2.0  # close waits this long at most for a homed put in progress
 _LOG_EVERY_S = 60.0  # a failure on the sample path is logged once per this period
 _MAVLINK_FIELDS = ("mavlink_unrouted", "mavlink_out")  # in status only where MAVLink is used
 
@@ -121,6 +122,8 @@ class TrackerServer:
         self._on_calibration_changed = on_calibration_changed
         self._lock = threading.Lock()
         self._status_turn = threading.Lock()
+        self._turn_ended = threading.Condition(self._lock)
+        """Notified when a publishing turn ends (close waits for it before undeclaring)."""
         """Held from building a status under ``_lock`` until it is put: statuses leave in the
         order they were built."""
         self._outbox: list[tuple[bytes, OutputPose]] = []
@@ -169,10 +172,15 @@ class TrackerServer:
             self._raw.undeclare()
         if self._token is not None:
             self._token.undeclare()
-        if self._homed is not None:
-            self._homed.undeclare()
-        if self._status is not None:
-            self._status.undeclare()
+        with self._lock:  # closed: no new publishing turn starts; the one in progress ends
+            self._turn_ended.wait_for(lambda: not self._publishing, timeout=_CLOSE_WAIT_S)
+            homed, self._homed = self._homed, None
+        if homed is not None:
+            homed.undeclare()
+        with self._status_turn:  # a status put in progress ends first; none starts after
+            status, self._status = self._status, None
+        if status is not None:
+            status.undeclare()
 
     # --- samples ------------------------------------------------------------------------
 
@@ -236,6 +244,7 @@ class TrackerServer:
                 batch, self._outbox = self._outbox, []
                 if not batch:
                     self._publishing = False
+                    self._turn_ended.notify_all()
                     return
             for payload, pose in batch:
                 try:
