@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
-import pytest
+import math
 
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from support.cells import P1_C, R_P1, WORLD, Cell, still
+from support.strategies import PROPERTY_SETTINGS
+from tracker_homing.contract.calibration import CalibrationState
+from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import CommandFailure
-from tracker_homing.core.homing import VerifyTarget
+from tracker_homing.core.homing import Proposal, TrackerHoming, VerifyTarget
 from tracker_homing.core.requests import (
     Request,
     classify_put,
@@ -115,6 +123,24 @@ def test_get_parameters() -> None:
         ("verify", {}, b'{"expected": {"x": 1e999, "y": 0, "z": 0}}', "not JSON"),
         ("verify", {}, b"[1]", '{"point": N}'),
         ("verify", {}, b"nope", "not JSON"),
+        # Digits that str.isdigit() or int() take but the grammar is ASCII (issue 19).
+        ("verify", {"point": "²"}, None, "1, 2 or 3"),
+        ("verify", {"point": "٣"}, None, "1, 2 or 3"),
+        ("verify", {"point": "1_0"}, None, "1, 2 or 3"),
+        ("teach", {"samples": "٣"}, None, "ASCII digits"),
+        ("teach", {"samples": "²"}, None, "ASCII digits"),
+        ("teach", {"samples": "1_0"}, None, "ASCII digits"),
+        ("teach", {"samples": " 5"}, None, "ASCII digits"),
+        ("teach", {"samples": "9" * 40}, None, "ASCII digits"),
+        ("zero", {"timeout": "١"}, None, "ASCII digits"),
+        ("zero", {"timeout": "nan"}, None, "ASCII digits"),
+        ("zero", {"timeout": "-inf"}, None, "ASCII digits"),
+        ("zero", {"timeout": "1_0"}, None, "ASCII digits"),
+        ("verify", {}, b'{"point": 1.0}', "1, 2 or 3"),
+        ("verify", {}, b'{"expected": {"x": NaN, "y": 0, "z": 0}}', "not JSON"),
+        ("verify", {}, b'{"expected": {"x": 1e400, "y": 0, "z": 0}}', "not JSON"),
+        ("verify", {}, b'{"expected": {"x": true, "y": 0, "z": 0}}', "finite numbers"),
+        ("verify", {}, b"[" * 2000 + b"]" * 2000, "not JSON"),
         ("verify", {}, b" " * 5000 + b"{}", "larger than"),
     ],
 )
@@ -125,3 +151,94 @@ def test_bad_requests(
     assert isinstance(result, CommandFailure)
     assert result.error == "bad_request" and result.command == name
     assert why in result.message, result.message
+
+
+def test_numbers_in_ascii_digits_are_taken() -> None:
+    assert parse_get("teach", {"samples": "+7", "timeout": "1e1"}, None) == Request(
+        "teach", 7, 10.0
+    )
+    assert parse_get("zero", {"timeout": ".5"}, None) == Request("zero", None, 0.5)
+    assert parse_get("zero", {"timeout": "-0"}, None) == Request("zero", None, -0.0)
+    assert parse_get("verify", {"point": "02"}, None) == Request(
+        "verify", verify=VerifyTarget(point=2)
+    )
+
+
+def _homed_state() -> CalibrationState:
+    cell = Cell()
+    cell.home()
+    return cell.th.state
+
+
+HOMED = _homed_state()
+ODD_TEXT = st.one_of(
+    st.text(max_size=12),
+    st.sampled_from(["²", "٣", "１", "-0", "+0", "0x10", "1e308", "1e-400", "NaN", "Infinity",
+                     "9" * 30, "1.", ".", "-", "e5", "1e", "1__0", "\u0033"]),
+)  # fmt: skip
+JSON_ODDITIES = st.sampled_from(
+    [
+        b'{"expected": {"x": 1e306, "y": 0, "z": 0}}',
+        b'{"expected": {"x": 1e308, "y": -1e308, "z": 1e308}}',
+        b'{"expected": {"x": -0.0, "y": -0.0, "z": -0.0}}',
+        b'{"expected": {"x": 5e-324, "y": 0, "z": 0}}',
+        b'{"expected": {"x": 18446744073709551616, "y": 0, "z": 0}}',
+        b'{"expected": {"x": "NaN", "y": 0, "z": 0}}',
+        b'{"expected": [0, 0, 0]}',
+        b'{"point": "2"}',
+        b'{"point": -0}',
+        b'{"point": 3.0}',
+        b'{"point": 9223372036854775807}',
+        b'{"point": {"point": 1}}',
+        b'{"a": ' * 300 + b"1" + b"}" * 300,
+    ]
+)
+
+
+QUERY_PARAMETERS = st.dictionaries(
+    st.sampled_from(["samples", "timeout", "point", "point", "x"]), ODD_TEXT, max_size=3
+)
+
+
+@PROPERTY_SETTINGS
+@given(
+    st.sampled_from(["teach", "zero", "verify", "verify", "reset", "load", "cancel"]),
+    QUERY_PARAMETERS,
+    st.one_of(st.none(), st.binary(max_size=40), JSON_ODDITIES),
+)
+def test_any_query_gets_a_result_without_raising(
+    name: str, parameters: dict[str, str], payload: bytes | None
+) -> None:
+    """Whatever the parameters and payload, a get parses to a request or a ``bad_request``;
+    a started window ends with a result that is not ``internal``. Nothing raises, so the
+    adapter always has something to reply."""
+    request = parse_get(name, parameters, payload)  # type: ignore[arg-type]
+    if isinstance(request, CommandFailure):
+        assert request.error == "bad_request" and request.message
+        return
+    homing = TrackerHoming(HomingParams(avg_samples=4))
+    assert homing.load(HOMED).ok
+    if request.verify is not None:
+        refusal = homing.start_verify(0.0, request.verify, request.samples, request.timeout_s)
+    elif request.name in ("teach", "zero"):
+        start = homing.start_teach if request.name == "teach" else homing.start_zero
+        refusal = start(0.0, request.samples, request.timeout_s)
+    else:
+        return
+    if refusal is not None:
+        assert refusal.error == "bad_request" and refusal.message
+        return
+    pending = homing.pending
+    assert pending is not None and pending.target >= 1
+    assert request.timeout_s is None or (
+        math.isfinite(request.timeout_s) and 0.0 < request.timeout_s <= 3600.0
+    )
+    if pending.target > 64:
+        return
+    finished = None
+    for s in still(WORLD, P1_C, R_P1, n=pending.target):
+        _pose, finished = homing.feed(s, 0.0)
+    assert finished is not None
+    if isinstance(finished, Proposal):
+        return
+    assert finished.ok or finished.error != "internal", finished

@@ -11,7 +11,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -27,15 +27,29 @@ from support.cells import (
     WORLD,
     Cell,
     N,
+    Point,
     World,
     still,
 )
 from support.strategies import PROPERTY_SETTINGS, unit_quaternions
+from tracker_homing.contract.calibration import Calibration
 from tracker_homing.contract.params import HomingParams
-from tracker_homing.contract.payloads import ServiceInfo, TeachHomedResult
+from tracker_homing.contract.payloads import (
+    CommandFailure,
+    CommandResult,
+    ServiceInfo,
+    TeachHomedResult,
+)
 from tracker_homing.core.homing import Proposal, VerifyTarget
-from tracker_homing.core.reference import BaseChange, ReferencePose, ReferenceReading
+from tracker_homing.core.reference import (
+    RELEASE_FRACTION,
+    BaseChange,
+    ReferencePose,
+    ReferenceReading,
+    ReferenceWatch,
+)
 from tracker_homing.core.requests import Request
+from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import ReferenceConfig, TrackerCore
 
 SERVICE = ServiceInfo(
@@ -244,13 +258,248 @@ def test_compensate_mode_keeps_homed_poses_in_the_cell_frame() -> None:
     assert valid is False  # REF lost: no evidence that the correction still holds
 
 
-def test_a_homing_without_a_usable_reference_records_none() -> None:
+def _teach(
+    core: TrackerCore, world: World, point: tuple[Point, Rotation], now: float
+) -> tuple[CommandResult, float]:
+    """Teaches the next point from ``world``'s samples: the one reply, and the time after."""
+    p, r = point
+    effects = core.command(Request("teach"), "query", now, 0.0)
+    results = [result for _holder, result in effects.replies]
+    for s in still(world, p, r):
+        now += 0.004
+        _pose, _payload, sampled = core.sample(s, now, 0.0)
+        if sampled is not None and sampled.save is not None:
+            sampled = core.saved(None, 0.0)
+        results += [] if sampled is None else [result for _holder, result in sampled.replies]
+    assert len(results) == 1, results
+    return results[0], now
+
+
+POINTS = [(P1_C, R_P1), (P2_C, R_P2), (P3_C, R_P3)]
+BUMP = _change((0.9998477, 0.0, 0.0, 0.0174524), [0.02, 0.0, 0.0])  # 20 mm and 2 deg
+
+
+@pytest.mark.parametrize("bumped_before", [2, 3])
+def test_a_base_bumped_between_points_refuses_the_next_point(bumped_before: int) -> None:
+    """Issue 19 defect 1: REF's pose is recorded at every point; a bump after P1 (or P2)
+    refuses the next point with ``reference_moved`` and discards the sequence."""
     ref = Reference()
-    ref.lost = True
     core = _core("watch", ref)
-    now = _home(core, WORLD)
-    assert core.homing.state.homing is not None and core.homing.state.homing.reference is None
+    now = 100.0
+    for index in range(bumped_before - 1):
+        result, now = _teach(core, WORLD, POINTS[index], now)
+        assert result.ok, result
+    moved = _moved(WORLD, BUMP)
+    ref.world = moved  # the base stations moved: REF and the tracker are both seen moved
+    result, now = _teach(core, moved, POINTS[bumped_before - 1], now)
+    assert isinstance(result, CommandFailure) and result.error == "reference_moved", result
+    before, after = (np.array(w.raw(REF_C, R_REF).position) for w in (WORLD, moved))
+    expected_mm = float(np.linalg.norm(after - before)) * 1000.0
+    assert f"moved {expected_mm:.1f} mm / 2.00 deg since P1" in result.message
+    assert "teach again from P1" in result.message
+    assert core.homing.teach_point_order == 0 and not core.homing.home_done
+    for point in POINTS:  # the whole sequence again, in the moved base: a good homing
+        result, now = _teach(core, moved, point, now)
+        assert result.ok, result
+    assert core.homing.home_done
+    probe, valid = _pose_c(core, moved, now)
+    np.testing.assert_allclose(probe, (0.3, 0.2, 0.1), atol=1e-9)
+    assert valid
+
+
+def test_a_reference_moved_less_than_the_limit_during_the_teach_is_accepted() -> None:
+    ref = Reference()
+    core = _core("watch", ref)
+    result, now = _teach(core, WORLD, POINTS[0], 100.0)
+    small = _change((1.0, 0.0, 0.0, 0.0), [0.0029, 0.0, 0.0])  # 2.9 mm < 3 mm
+    ref.world = _moved(WORLD, small)
+    for point in POINTS[1:]:
+        result, now = _teach(core, WORLD, point, now)
+        assert result.ok, result
+    assert core.homing.home_done
+
+
+@pytest.mark.parametrize("lost_at", [1, 2, 3])
+def test_a_missing_reference_refuses_the_point(lost_at: int) -> None:
+    """Issue 19 defect 2: with a reference configured, a point (P3 included) that completes
+    while REF is not tracked is refused ``reference_lost``; the same point is taught again."""
+    ref = Reference()
+    core = _core("watch", ref)
+    now = 100.0
+    for index in range(lost_at - 1):
+        result, now = _teach(core, WORLD, POINTS[index], now)
+        assert result.ok, result
+    ref.lost = True
+    result, now = _teach(core, WORLD, POINTS[lost_at - 1], now)
+    assert isinstance(result, CommandFailure) and result.error == "reference_lost", result
+    assert "ref1 is not tracked" in result.message and f"teach P{lost_at} again" in result.message
+    assert core.homing.teach_point_order == lost_at - 1 and not core.homing.home_done
+    ref.lost = False
+    for point in POINTS[lost_at - 1 :]:
+        result, now = _teach(core, WORLD, point, now)
+        assert result.ok, result
+    homing = core.homing.state.homing
+    assert homing is not None and homing.reference is not None
     core.tick(now, 0.0)
     status = core.status(now)
+    assert status.reference is not None and status.reference.state == "ok"
+    ref.world = _moved(WORLD, BUMP)  # a later bump is now seen
+    core.tick(now, 0.0)
+    assert core.status(now).frame_valid is False
+
+
+def test_a_reference_without_a_full_window_refuses_the_point() -> None:
+    def partial() -> ReferenceReading:
+        return ReferenceReading(mean=None, samples=4, lost=False)
+
+    core = TrackerCore(
+        "tracker",
+        "vive1",
+        HomingParams(avg_samples=N),
+        loss_timeout_s=1.0,
+        calibration_path="x.json",
+        service=SERVICE,
+        version="test",
+        reference=ReferenceConfig("ref1", "watch", partial),
+    )
+    result, _now = _teach(core, WORLD, POINTS[0], 100.0)
+    assert isinstance(result, CommandFailure) and result.error == "reference_lost"
+    assert "only 4 samples" in result.message
+
+
+def test_a_loaded_homing_without_a_reference_pose_is_reported_unwatched() -> None:
+    cell = Cell()
+    cell.home()
+    state = cell.th.state
+    calibration = Calibration(
+        prefix="tracker", tracker="vive1", saved_at=None, parameters=cell.th.params, **dict(state)
+    )
+    core = _core("watch", Reference())
+    effects = core.load_at_start(calibration, 0.0)
+    assert any(
+        level == "warning" and "holds no pose of the reference tracker ref1" in text
+        for level, text in effects.logs
+    ), effects.logs
+    status = core.status(0.0)
     assert status.reference is not None and status.reference.state == "not_recorded"
-    assert status.frame_valid
+
+
+# --- hysteresis of the drift state ----------------------------------------------------------
+
+
+def _pose_at(drift_mm: float, drift_deg: float = 0.0) -> ReferencePose:
+    """REF's pose moved by ``drift_mm`` along x and turned ``drift_deg`` about z."""
+    rotation = Rotation.from_euler("z", drift_deg, degrees=True).as_matrix()
+    return ReferencePose(np.array([drift_mm / 1000.0, 0.0, 0.0]), rotation)
+
+
+STORED = _pose_at(0.0)
+
+
+def _reading(pose: ReferencePose) -> ReferenceReading:
+    return ReferenceReading(mean=pose, samples=N, lost=False)
+
+
+@pytest.mark.parametrize("mode", ["watch", "compensate"])
+def test_the_drift_state_enters_at_the_limit_and_leaves_below_the_release_threshold(
+    mode: str,
+) -> None:
+    watch = ReferenceWatch(mode, limit_mm=3.0, limit_deg=0.5)  # type: ignore[arg-type]
+    release_mm, release_deg = 3.0 * RELEASE_FRACTION, 0.5 * RELEASE_FRACTION
+    steps = [
+        (2.99, 0.0, "ok"),
+        (3.0, 0.0, "drifted"),  # at the limit
+        (2.0, 0.0, "drifted"),  # below the limit, above the release threshold
+        (release_mm, 0.0, "drifted"),  # at the release threshold: still drifted
+        (release_mm - 0.01, 0.0, "ok"),
+        (0.0, 0.5, "drifted"),
+        (0.0, release_deg, "drifted"),
+        (release_mm - 0.01, release_deg - 0.01, "ok"),
+    ]
+    for drift_mm, drift_deg, state in steps:
+        verdict = watch.judge(STORED, _reading(_pose_at(drift_mm, drift_deg)))
+        assert verdict.state == state, (drift_mm, drift_deg, verdict)
+        assert verdict.frame_valid is (mode == "compensate" or state == "ok")
+    watch.judge(STORED, _reading(_pose_at(5.0)))
+    lost = watch.judge(STORED, ReferenceReading(mean=None, samples=0, lost=True))
+    assert lost.state == "lost"
+    back = watch.judge(STORED, _reading(_pose_at(2.0)))  # the hysteresis survives a loss
+    assert back.state == "drifted"
+    rehomed = watch.judge(_pose_at(1.9), _reading(_pose_at(2.0)))  # a new homing: afresh
+    assert rehomed.state == "ok"
+
+
+@settings(PROPERTY_SETTINGS, max_examples=50)
+@given(
+    st.lists(st.floats(-0.9, 0.9), min_size=1, max_size=400),
+    st.sampled_from(["watch", "compensate"]),
+)
+def test_noise_about_the_limit_changes_the_status_at_most_once(
+    noise_mm: list[float], mode: str
+) -> None:
+    """Issue 19 defect 3: REF at exactly the limit with noise well inside the hysteresis band
+    enters ``drifted`` at most once; the status document changes with it at most once."""
+    ref = _Fixed()
+    core = TrackerCore(
+        "tracker",
+        "vive1",
+        HomingParams(avg_samples=N),
+        loss_timeout_s=1.0,
+        calibration_path="x.json",
+        service=SERVICE,
+        version="test",
+        reference=ReferenceConfig("ref1", mode, ref.read),  # type: ignore[arg-type]
+    )
+    now = _home(core, WORLD)
+    core.tick(now, 0.0)
+    core.status_changed()
+    changes = 0
+    for n in noise_mm:
+        ref.offset_mm = 3.0 + n
+        core.tick(now, 0.0)
+        changes += core.status_changed()
+    assert changes <= 1
+
+
+class _Fixed(Reference):
+    """REF in WORLD, moved along F_b's x by ``offset_mm``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.offset_mm = 0.0
+
+    def read(self) -> ReferenceReading:
+        reading = super().read()
+        assert reading.mean is not None
+        shifted = reading.mean.position + np.array([self.offset_mm / 1000.0, 0.0, 0.0])
+        return _reading(ReferencePose(shifted, reading.mean.rotation))
+
+
+# --- a verify whose figures would overflow --------------------------------------------------
+
+
+@pytest.mark.parametrize("x", [1e306, -1e308, 3.5e7, float("nan")])
+def test_an_expected_point_no_homed_point_can_reach_is_refused(x: float) -> None:
+    """Issue 19 defect 4: ``expected`` (1e306, 0, 0) m is finite but its deviation in mm
+    overflows; it is refused ``bad_request`` with a sentence before any window is averaged."""
+    cell = Cell()
+    cell.home()
+    refusal = cell.th.start_verify(cell.now, VerifyTarget(expected_c=(x, 0.0, 0.0)))
+    assert refusal is not None and refusal.error == "bad_request"
+    assert "no homed point is farther from P1" in refusal.message
+    assert not cell.th.waiting_for_avg
+    assert cell.th.start_verify(cell.now, VerifyTarget(expected_c=(3.4e7, 0.0, 0.0))) is None
+
+
+def test_a_window_whose_figures_overflow_still_gets_a_reply() -> None:
+    """Whatever a window's numbers do, the averaging ends with a result (here samples far
+    beyond the input bounds, which the adapters refuse, fed to the core directly)."""
+    cell = Cell()
+    cell.home()
+    assert cell.th.start_verify(cell.now, VerifyTarget(point=1)) is None
+    far = [Sample((1e306, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)) for _ in range(N)]
+    with pytest.warns(RuntimeWarning, match="overflow"):
+        result = cell.window(far)
+    assert isinstance(result, CommandFailure) and result.error == "internal", result
+    assert "verify P1 failed" in result.message and "nothing changed" in result.message
+    assert not cell.th.waiting_for_avg

@@ -63,6 +63,8 @@ ErrorCode = Literal[
     "busy",
     "not_homed",
     "frame_drift",
+    "reference_moved",
+    "reference_lost",
     "too_close",
     "collinear",
     "moved",

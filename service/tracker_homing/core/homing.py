@@ -41,7 +41,14 @@ from ..contract.payloads import (
 )
 from .averaging import WindowMean, average
 from .geometry import FrameRejected, PoseTransform, check_distance, frame_from_points, frame_quality
-from .reference import BaseChange, ReferencePose, carry_point, compensated_homing
+from .reference import (
+    BaseChange,
+    ReferencePose,
+    beyond_limits,
+    carry_point,
+    compensated_homing,
+    drift,
+)
 from .rotations import (
     FloatArray,
     Mat3,
@@ -54,7 +61,7 @@ from .rotations import (
 )
 from .samples import Sample
 from .uncertainty import frame_uncertainty
-from .validation import check_state
+from .validation import MAX_ABS_ZERO_OFFSET_M, check_state
 
 AveragingCommand = Literal["teach", "zero", "verify"]
 
@@ -166,8 +173,9 @@ class OutputPose:
         self.frame_valid = frame_valid
 
 
-ReferenceProvider = Callable[[], StoredReference | None]
-"""Gives the reference tracker's averaged raw pose when a homing completes (or None)."""
+ReferenceProvider = Callable[[], StoredReference | str]
+"""Gives the reference tracker's averaged raw pose when a taught point completes, or a
+sentence saying why there is none (lost, window not full)."""
 
 
 class _Averaging:
@@ -211,6 +219,12 @@ def _transform_for(state: CalibrationState, change: BaseChange | None) -> PoseTr
     return PoseTransform(r_bc=r_bc, p1=p1, p0=p0, r0=r0)
 
 
+def _reference_pose(stored: StoredReference) -> ReferencePose:
+    """A stored reference pose as arrays: p_b [m] and R_b,ref."""
+    rotation = np.array(quat_to_matrix(stored.orientation.wxyz()))
+    return ReferencePose(np.array(stored.position.as_tuple()), rotation)
+
+
 def _quaternion(r: FloatArray) -> Quaternion:
     return Quaternion.of_wxyz(matrix_to_quat(r))
 
@@ -227,6 +241,8 @@ class TrackerHoming:
         self._change: BaseChange | None = None
         self._transform = PoseTransform()
         self._sequence: list[Window] = []
+        self._sequence_reference: StoredReference | None = None
+        """The reference tracker's pose at P1 of the sequence being taught (contract §9)."""
         self._averaging: _Averaging | None = None
         self._proposal: Proposal | None = None
         self._accepted = 0
@@ -357,15 +373,23 @@ class TrackerHoming:
             return failure("verify", "not_homed", "verify needs a homing; teach P1, P2, P3 first")
         if (target.point is None) == (target.expected_c is None):
             return failure("verify", "bad_request", "verify needs a point (1, 2, 3) or expected")
-        if target.expected_c is not None and not all(map(math.isfinite, target.expected_c)):
-            return failure("verify", "bad_request", "expected must be finite numbers [m]")
+        if target.expected_c is not None and not all(
+            math.isfinite(v) and abs(v) <= MAX_ABS_ZERO_OFFSET_M for v in target.expected_c
+        ):
+            shown = ", ".join(f"{v:g}" for v in target.expected_c)
+            return failure(
+                "verify",
+                "bad_request",
+                f"expected must be finite numbers within ±{MAX_ABS_ZERO_OFFSET_M:.4g} m (no homed "
+                f"point is farther from P1), not ({shown}) m",
+            )
         return self._start("verify", now, samples, timeout_s, point=target.point, verify=target)
 
     def reset(self) -> tuple[CommandFailure | None, ResetResult]:
         """Forgets homing and zeroing in memory: (the cancelled averaging's result, reset's)."""
         self._enter("reset")
         ended = self._end_averaging("cancelled", "was cancelled by reset")
-        self._sequence = []
+        self._clear_sequence()
         self._set_state(CalibrationState())
         return ended, ResetResult(
             ok=True,
@@ -405,7 +429,7 @@ class TrackerHoming:
         problem = check_state(state, params or self.params)
         if problem is not None:
             return failure("load", "invalid_file", f"the calibration is inconsistent: {problem}")
-        self._sequence = []
+        self._clear_sequence()
         self._set_state(CalibrationState(homing=state.homing, zero=state.zero))
         return LoadResult(ok=True, command="load", message="calibration loaded", **self._flags())
 
@@ -415,9 +439,7 @@ class TrackerHoming:
         homing = self._state.homing
         if homing is None or homing.reference is None:
             return None
-        ref = homing.reference
-        rotation = np.array(quat_to_matrix(ref.orientation.wxyz()))
-        return ReferencePose(np.array(ref.position.as_tuple()), rotation)
+        return _reference_pose(homing.reference)
 
     def compensate(self, change: BaseChange | None) -> None:
         """Carries the homing through a change of F_b measured by a reference tracker (None:
@@ -429,7 +451,7 @@ class TrackerHoming:
         """Applies a proposal once it has been saved."""
         self._resolve(proposal)
         if proposal.result.command == "teach":
-            self._sequence = []
+            self._clear_sequence()
         self._set_state(proposal.state)
         return proposal.result
 
@@ -495,7 +517,18 @@ class TrackerHoming:
         )
 
     def _complete(self, avg: _Averaging) -> CommandResult | Proposal:
+        """The result of a full window; it always has one, so its caller always gets a reply."""
         self._averaging = None
+        try:
+            return self._judge_window(avg)
+        except (ArithmeticError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
+            return failure(
+                avg.command,
+                "internal",
+                f"{avg.what()} failed: {type(exc).__name__}: {str(exc)[:200]}; nothing changed",
+            )
+
+    def _judge_window(self, avg: _Averaging) -> CommandResult | Proposal:
         mean = average(avg.positions, avg.quats)
         window = mean.window
         limits = self.params
@@ -526,12 +559,56 @@ class TrackerHoming:
         except FrameRejected as rejected:
             return failure("teach", rejected.code, rejected.message)
 
-    def _taught(self, point: int, mean: WindowMean) -> TeachPointResult | Proposal:
+    def _clear_sequence(self) -> None:
+        self._sequence = []
+        self._sequence_reference = None
+
+    def _reference_at(self, point: int) -> StoredReference | CommandFailure | None:
+        """The reference tracker's pose for taught point ``point`` (None: no reference is
+        configured), or the refusal: ``reference_lost`` when it is not tracked now,
+        ``reference_moved`` when it moved from where it was at P1 by a drift limit or more
+        (the base moved during the teach: the sequence is discarded)."""
+        if self._reference is None:
+            return None
+        reading = self._reference()
+        if isinstance(reading, str):
+            return failure(
+                "teach",
+                "reference_lost",
+                f"P{point} refused: {reading}; the reference is recorded at every point, so "
+                f"that a base station moved during the teach is seen: bring it into view and "
+                f"teach P{point} again",
+            )
+        first = self._sequence_reference
+        if point == 1 or first is None:
+            return reading
+        drift_mm, drift_deg = drift(_reference_pose(first), _reference_pose(reading))
+        limits = self.params
+        if not beyond_limits(
+            drift_mm, drift_deg, limits.reference_drift_mm, limits.reference_drift_deg
+        ):
+            return reading
+        self._clear_sequence()
+        return failure(
+            "teach",
+            "reference_moved",
+            f"P{point} refused: the reference tracker {reading.tracker} moved {drift_mm:.1f} mm "
+            f"/ {drift_deg:.2f} deg since P1 (limits {limits.reference_drift_mm:g} mm / "
+            f"{limits.reference_drift_deg:g} deg): the base stations moved during the teach, so "
+            "the points taught so far are discarded; teach again from P1",
+        )
+
+    def _taught(self, point: int, mean: WindowMean) -> TeachPointResult | CommandFailure | Proposal:
         window = mean.window
+        reference = self._reference_at(point)
+        if isinstance(reference, CommandFailure):
+            return reference
         if point == 2:
             p1 = np.array(self._sequence[0].position.as_tuple())
             check_distance(p1, mean.position, "P2", self.params.min_point_distance_m)
         if point < 3:
+            if point == 1:
+                self._sequence_reference = reference
             self._sequence.append(window)
             return TeachPointResult(
                 ok=True,
@@ -563,7 +640,7 @@ class TrackerHoming:
             r_bc=r_bc.tolist(),
             quality=quality,
             uncertainty=uncertainty,
-            reference=None if self._reference is None else self._reference(),
+            reference=reference,
         )
         zero = None
         if params.zero_after_home:

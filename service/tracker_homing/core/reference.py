@@ -154,11 +154,27 @@ class ReferenceVerdict:
     frame_valid: bool
 
 
+RELEASE_FRACTION = 0.5
+"""The drift state's hysteresis (contract §9): it enters ``drifted`` when either drift reaches
+its limit and leaves it only once both are below this fraction of their limits (3 mm and
+0.5 deg by default: back to ``ok`` below 1.5 mm and 0.25 deg), so REF's noise about a drift at
+the limit cannot make the state, the frame validity and the status flap."""
+
+
+def beyond_limits(drift_mm: float, drift_deg: float, limit_mm: float, limit_deg: float) -> bool:
+    """Whether a drift reaches either limit (the rule that enters ``drifted`` and refuses a
+    point with ``reference_moved``)."""
+    return drift_mm >= limit_mm or drift_deg >= limit_deg
+
+
 class ReferenceWatch:
     """Turns REF's readings into a verdict (contract §9), one reading at a time.
 
-    ``watch``: beyond either limit the frame is not valid until REF is back within them (or
-    the tracker is homed again); a lost REF keeps the last validity, there is no evidence.
+    The state enters ``drifted`` when a drift reaches its limit and leaves it only once both
+    drifts are below ``RELEASE_FRACTION`` of their limits (hysteresis); a lost REF keeps it.
+    ``watch``: while drifted the frame is not valid (until REF is back below the release
+    thresholds, or the tracker is homed again, which stores a new REF pose); a lost REF keeps
+    the last validity, there is no evidence.
     ``compensate``: the measured change T = T_now · T_stored⁻¹ is applied whatever its size;
     the frame stays valid while REF is tracked and turns invalid when it is lost (the last
     correction stays in force).
@@ -169,6 +185,8 @@ class ReferenceWatch:
         self.limit_mm = limit_mm
         self.limit_deg = limit_deg
         self._verdict = ReferenceVerdict("not_recorded", None, None, None, True)
+        self._drifted = False
+        self._judged: ReferencePose | None = None
 
     @property
     def verdict(self) -> ReferenceVerdict:
@@ -178,24 +196,46 @@ class ReferenceWatch:
     def reset(self) -> ReferenceVerdict:
         """No reference pose in force (no homing, or one taught without REF)."""
         self._verdict = ReferenceVerdict("not_recorded", None, None, None, True)
+        self._drifted = False
+        self._judged = None
         return self._verdict
 
     def judge(self, stored: ReferencePose | None, reading: ReferenceReading) -> ReferenceVerdict:
-        """The verdict for REF's pose at homing ``stored`` and its reading now."""
-        last = self._verdict
+        """The verdict for REF's pose at homing ``stored`` and its reading now.
+
+        A ``stored`` pose other than the last one judged (a new homing) starts afresh.
+        """
         if stored is None:
             return self.reset()
+        if not _same_pose(stored, self._judged):
+            self.reset()
+            self._judged = stored
+        last = self._verdict
         if reading.lost or reading.mean is None:
             valid = last.frame_valid if self.mode == "watch" else False
             verdict = ReferenceVerdict("lost", last.drift_mm, last.drift_deg, last.change, valid)
         else:
             drift_mm, drift_deg = drift(stored, reading.mean)
-            drifted = drift_mm > self.limit_mm or drift_deg > self.limit_deg
-            state: ReferenceState = "drifted" if drifted else "ok"
+            if self._drifted:
+                released = RELEASE_FRACTION
+                self._drifted = not (
+                    drift_mm < released * self.limit_mm and drift_deg < released * self.limit_deg
+                )
+            else:
+                self._drifted = beyond_limits(drift_mm, drift_deg, self.limit_mm, self.limit_deg)
+            state: ReferenceState = "drifted" if self._drifted else "ok"
             if self.mode == "compensate":
                 change = base_change(stored, reading.mean)
                 verdict = ReferenceVerdict(state, drift_mm, drift_deg, change, True)
             else:
-                verdict = ReferenceVerdict(state, drift_mm, drift_deg, None, not drifted)
+                verdict = ReferenceVerdict(state, drift_mm, drift_deg, None, not self._drifted)
         self._verdict = verdict
         return verdict
+
+
+def _same_pose(a: ReferencePose, b: ReferencePose | None) -> bool:
+    return (
+        b is not None
+        and np.array_equal(a.position, b.position)
+        and np.array_equal(a.rotation, b.rotation)
+    )

@@ -31,6 +31,13 @@ _PARAMETERS: dict[str, frozenset[str]] = {
     "verify": frozenset({"samples", "timeout", "point"}),
 }
 _MAX_REQUEST_PAYLOAD = 4096
+_WHOLE_NUMBER = re.compile(r"[+-]?[0-9]{1,18}")
+_DECIMAL_NUMBER = re.compile(
+    r"[+-]?(?:[0-9]{1,40}(?:\.[0-9]{0,40})?|\.[0-9]{1,40})(?:[eE][+-]?[0-9]{1,4})?"
+)
+"""Parameter grammars: ASCII digits only. Python's ``int`` and ``float`` also take other
+scripts' digits (``٣``), underscores, spaces, ``nan`` and ``inf``, and ``str.isdigit`` takes
+``²``, which ``int`` then refuses: a parameter is a number only when it matches these."""
 
 
 @dataclass(frozen=True)
@@ -67,16 +74,21 @@ def parse_get(
             "bad_request",
             f"unknown parameter(s) {', '.join(unknown)[:200]} for {name}; accepted: {accepted}",
         )
-    try:
-        samples = int(parameters["samples"]) if "samples" in parameters else None
-        timeout = float(parameters["timeout"]) if "timeout" in parameters else None
-    except ValueError:
+    samples_text, timeout_text = parameters.get("samples"), parameters.get("timeout")
+    if samples_text is not None and not _WHOLE_NUMBER.fullmatch(samples_text):
         return failure(
             name,
             "bad_request",
-            "samples must be a whole number and timeout a number of seconds, got "
-            f"{str(parameters)[:200]}",
+            f"samples must be a whole number in ASCII digits, not {samples_text[:40]!r}",
         )
+    if timeout_text is not None and not _DECIMAL_NUMBER.fullmatch(timeout_text):
+        return failure(
+            name,
+            "bad_request",
+            f"timeout must be a number of seconds in ASCII digits, not {timeout_text[:40]!r}",
+        )
+    samples = None if samples_text is None else int(samples_text)
+    timeout = None if timeout_text is None else float(timeout_text)
     if name != "verify":
         return Request(name, samples, timeout)
     target = _verify_target(parameters.get("point"), payload)
@@ -132,7 +144,7 @@ def _verify_target(point_text: str | None, payload: bytes | None) -> VerifyTarge
     if point_text is not None:
         if point is not None:
             return _bad_verify("give the point once, as a parameter or in the payload")
-        point = int(point_text) if point_text.strip().isdigit() else point_text
+        point = int(point_text) if _WHOLE_NUMBER.fullmatch(point_text) else point_text
     expected = doc.get("expected") if doc else None
     if (point is None) == (expected is None):
         return _bad_verify("give a point (1, 2 or 3) or an expected position, not both")

@@ -260,6 +260,7 @@ class TrackerCore:
             if result.ok:
                 self._in_force = loaded
                 self._homing_changed(wall, effects)
+                self._warn_if_unwatched(effects)
         self._finish(result, holder, wall, effects)
         return effects
 
@@ -275,6 +276,7 @@ class TrackerCore:
                 self._in_force = loaded
                 self._homing_changed(wall, effects)
                 effects.logs.append(("info", f"calibration loaded from {self.calibration_path}"))
+                self._warn_if_unwatched(effects)
                 return effects
         self._finish(result, None, wall, effects)
         effects.logs.append(("error", f"calibration not loaded at start: {result.message}"))
@@ -320,12 +322,32 @@ class TrackerCore:
         if self.reference is not None:
             self._judge_reference(wall, effects)
 
-    def _reference_now(self) -> StoredReference | None:
-        """REF's averaged raw pose for a homing that completes now (None: REF not usable)."""
+    def _warn_if_unwatched(self, effects: Effects) -> None:
+        """A loaded homing taught without the configured reference: say that nothing watches it."""
+        homing = self.homing
+        if self.reference is not None and homing.home_done and homing.stored_reference is None:
+            effects.logs.append(
+                (
+                    "warning",
+                    f"the homing in force holds no pose of the reference tracker "
+                    f"{self.reference.tracker}, so nothing watches its frame "
+                    "(status.reference.state not_recorded): teach it again to record one",
+                )
+            )
+
+    def _reference_now(self) -> StoredReference | str:
+        """REF's averaged raw pose for a taught point that completes now, or why there is none."""
         assert self.reference is not None
         reading = self.reference.read()
-        if reading.lost or reading.mean is None:
-            return None
+        if reading.lost:
+            return (
+                f"the reference tracker {self.reference.tracker} is not tracked (no recent sample)"
+            )
+        if reading.mean is None:
+            return (
+                f"the reference tracker {self.reference.tracker} has sent only {reading.samples} "
+                "samples since it was last lost, not a full window"
+            )
         return StoredReference(
             tracker=self.reference.tracker,
             position=Vector3.of(reading.mean.position),
