@@ -11,7 +11,9 @@ the service.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,7 +55,10 @@ class Rig:
         return replies[0]
 
     def status(self) -> dict[str, Any]:
-        replies = get_json(self.session, "tracker/vive1/status", timeout_s=5.0)
+        return self.tracker_status("vive1")
+
+    def tracker_status(self, tracker: str) -> dict[str, Any]:
+        replies = get_json(self.session, f"tracker/{tracker}/status", timeout_s=5.0)
         assert replies and replies[0][0], replies
         doc: dict[str, Any] = replies[0][1]
         return doc
@@ -256,3 +261,103 @@ def test_ros2_publishes_no_pose_while_the_frame_is_not_valid(tmp_path: Path) -> 
             published = {stamp(item) for item in ros_poses.items()}
         assert published.isdisjoint(ros.ros_time(p["stamp"]) for p in invalid)
         assert {ros.ros_time(p["stamp"]) for p in valid} <= published
+
+
+def _teach_reply(r: Rig, p_c: tuple[float, float, float]) -> tuple[bool, Any]:
+    r.goto(p_c)
+    return r.command("teach")
+
+
+def test_a_base_bumped_during_teaching_refuses_the_next_point(tmp_path: Path) -> None:
+    """Issue 19 defect 1: teach P1, bump the base 20 mm, teach P2: refused ``reference_moved``
+    (the sequence is discarded); taught again from P1 in the moved base, the homing is true."""
+    with rig(tmp_path, ["vive1", "ref1"], "--reference-tracker", "ref1") as r:
+        ok, reply = _teach_reply(r, TEACH[0])
+        assert ok and reply["point"] == 1, reply
+        r.bump(BaseOffset(translate_mm=BUMP_MM))
+        ok, reply = _teach_reply(r, TEACH[1])
+        assert not ok and reply["error"] == "reference_moved", reply
+        assert "moved 20.0 mm" in reply["message"] and "teach again from P1" in reply["message"]
+        status = r.status()
+        assert status["teach_point_order"] == 0 and status["home_done"] is False, status
+        for point, p_c in enumerate(TEACH, 1):
+            ok, reply = _teach_reply(r, p_c)
+            assert ok and reply["point"] == point, reply
+        probe = (0.1, 0.2, 0.05)  # true F_c position [m]
+        poses = r.goto(probe)
+        mean = np.mean([[p["position"][k] for k in "xyz"] for p in poses], axis=0)
+        assert float(np.linalg.norm(mean - np.array(probe))) * 1000.0 < 1.0
+        assert all(p["frame_valid"] for p in poses)
+        assert r.status()["reference"]["state"] == "ok"
+
+
+def test_a_reference_not_tracked_at_p3_refuses_it(tmp_path: Path) -> None:
+    """Issue 19 defect 2: ref1 silent when P3 completes: refused ``reference_lost``, P3 is
+    taught again once ref1 streams, and a later bump is flagged."""
+    with rig(tmp_path, ["vive1", "ref1"], "--reference-tracker", "ref1") as r:
+        for p_c in TEACH[:2]:
+            ok, reply = _teach_reply(r, p_c)
+            assert ok, reply
+        ref_sim = r.cell.trackers["ref1"]
+        ref_sim.pause()
+        wait_until(
+            lambda: r.tracker_status("ref1")["tracking"] == "lost" or None,
+            WAIT_S,
+            0.05,
+            "ref1 lost",
+        )
+        ok, reply = _teach_reply(r, TEACH[2])
+        assert not ok and reply["error"] == "reference_lost", reply
+        assert "ref1 is not tracked" in reply["message"] and "teach P3 again" in reply["message"]
+        status = r.status()
+        assert status["teach_point_order"] == 2 and status["home_done"] is False, status
+        first = ref_sim.samples_sent
+        ref_sim.resume()
+        wait_until(  # a full window of ref1 (N samples) after it came back, and some
+            lambda: ref_sim.samples_sent >= first + 2 * N or None, WAIT_S, 0.01, "ref1 back"
+        )
+        ok, reply = _teach_reply(r, TEACH[2])
+        assert ok and reply["point"] == 3, reply
+        status = r.status()
+        assert status["reference"]["state"] == "ok" and status["frame_valid"] is True
+        r.bump(_bump())
+        wait_until(
+            lambda: r.status()["frame_valid"] is False or None, WAIT_S, 0.05, "the bump flagged"
+        )
+
+
+@pytest.mark.parametrize("mode", ["watch", "compensate"])
+def test_the_frame_does_not_flap_with_the_base_moved_by_the_limit(
+    tmp_path: Path, mode: str
+) -> None:
+    """Issue 19 defect 3: the base moved by exactly the limit (3 mm) with the simulator's
+    noise: over 10 s the status changes at most twice (it used to flip 16 times in watch mode
+    and 30 in compensate mode), and the homed poses' frame_valid at most twice."""
+    args = ["--reference-tracker", "ref1", "--reference-mode", mode]
+    with rig(tmp_path, ["vive1", "ref1"], *args) as r:
+        r.home()
+        assert r.status()["reference"]["state"] == "ok"
+        with (
+            Collector(r.session, "tracker/vive1/status") as statuses,
+            Collector(r.session, "tracker/vive1/homed") as homed,
+        ):
+            r.bump(BaseOffset(translate_mm=(3.0, 0.0, 0.0)))
+            end = time.monotonic() + 10.0
+            while (left := end - time.monotonic()) > 0:  # the whole 10 s: count what happens
+                with contextlib.suppress(AssertionError):
+                    statuses.wait_for(statuses.count + 1, left)
+            changes = [doc["reference"]["state"] for doc in statuses.values()]
+            drift_errors = sum(
+                1
+                for doc in statuses.values()
+                if (doc["last_error"] or {}).get("error") == "frame_drift"
+                and doc["reference"]["state"] == "drifted"
+            )
+            flags = [pose["frame_valid"] for pose in homed.values()]
+        assert len(changes) <= 2, changes
+        assert drift_errors <= 1
+        assert len(flags) > 1000  # 10 s at 500 Hz
+        flips = sum(1 for a, b in itertools.pairwise(flags) if a != b)
+        assert flips <= 2, flips
+        drift_mm = r.status()["reference"]["drift_mm"]
+        assert drift_mm == pytest.approx(3.0, abs=0.3)  # the base is at the limit indeed
