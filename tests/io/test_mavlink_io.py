@@ -125,6 +125,8 @@ def test_parse_endpoint() -> None:
         ("udpin:127.0.0.1:", "expected udpin:HOST:PORT"),
         ("udpin:127.0.0.1:port", "invalid port"),
         ("udpin:127.0.0.1:70000", "invalid port"),
+        ("udpin:127.0.0.1:²", "invalid port"),  # str.isdigit() takes it, int() does not
+        ("udpin:127.0.0.1:١٤٥٥٠", "invalid port"),
     ]:
         with pytest.raises(ValueError, match=match):
             parse_endpoint(bad, "udpin")

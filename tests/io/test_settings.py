@@ -344,6 +344,8 @@ def test_build_config_keeps_a_files_endpoints_unless_told(tmp_path: Path) -> Non
         ("tcpp/127.0.0.1:7447", "unknown protocol 'tcpp'"),
         ("tcp/127.0.0.1", "use tcp/HOST:PORT with a port 0 … 65535"),
         ("tcp/127.0.0.1:99999", "use tcp/HOST:PORT with a port 0 … 65535"),
+        ("tcp/127.0.0.1:٧٤٤٧", "use tcp/HOST:PORT with a port 0 … 65535"),  # not ASCII
+        ("tcp/127.0.0.1:²", "use tcp/HOST:PORT with a port 0 … 65535"),
     ],
 )
 def test_bad_endpoints_are_one_sentence(endpoint: str, words: str) -> None:

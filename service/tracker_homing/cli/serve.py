@@ -92,7 +92,7 @@ def _check_listeners(endpoints: list[str]) -> None:
             continue
         host, _, port_text = address.split("?")[0].split("#")[0].rpartition(":")
         host = host.strip("[]")
-        if not port_text.isdigit() or int(port_text) == 0:
+        if not (port_text.isascii() and port_text.isdigit()) or int(port_text) == 0:
             continue
         try:
             infos = socket.getaddrinfo(host, int(port_text), type=socket.SOCK_STREAM)

@@ -75,7 +75,7 @@ def parse_endpoint(text: str, scheme: str) -> tuple[str, int]:
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
     low = 0 if scheme == "udpin" else 1
-    if not port_text.isdigit() or not low <= int(port_text) <= 65535:
+    if not (port_text.isascii() and port_text.isdigit()) or not low <= int(port_text) <= 65535:
         raise ValueError(f"invalid port in MAVLink endpoint {text!r}: use {low}..65535")
     return host, int(port_text)
 

@@ -30,7 +30,7 @@ RECONNECT = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_fact
 
 ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial")
 _HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
-_HOST_PORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.%\w]+\]|[^\s:\[\]/?#]+):(?P<port>\d{1,5})")
+_HOST_PORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.%\w]+\]|[^\s:\[\]/?#]+):(?P<port>[0-9]{1,5})")
 _CONFIG_SUFFIXES = (".json", ".json5", ".yaml", ".yml")
 # " at /root/.cargo/git/checkouts/zenoh-.../orchestrator.rs:388." and the like
 _RUST_LOCATION = re.compile(r"\s*\bat\s+\S+\.rs:\d+(?::\d+)?\.?")
