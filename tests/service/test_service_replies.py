@@ -1,7 +1,7 @@
 """Every query gets a reply within its timeout, whatever its parameters and payload (issue 19).
 
 One real service, homed from a simulated tracker, answers hypothesis-drawn queries on
-``cmd/{teach,zero,verify,cancel,load}``, ``status`` and ``calibration``: parameters with
+``cmd/{teach,zero,verify,cancel,load,export}``, ``status`` and ``calibration``: parameters with
 huge numbers, digits of other scripts (``²``, ``٣``), negative zero, NaN spelled out,
 underscores; payloads with huge or odd numbers, wrong types, deep nesting. Each query gets
 exactly one reply within its timeout; a window the service legitimately started and still
@@ -32,7 +32,7 @@ from support.service import Cell, run_cli, served
 QUERY_TIMEOUT_S = 10.0
 STARTED_S = 1.0
 """A query still unanswered after this long is checked for a window in progress."""
-COMMANDS = ["teach", "zero", "verify", "verify", "verify", "cancel", "load"]
+COMMANDS = ["teach", "zero", "verify", "verify", "verify", "cancel", "load", "export"]
 DOCUMENTS = ["status", "calibration"]
 
 ODD_VALUES = st.one_of(
@@ -45,12 +45,26 @@ ODD_VALUES = st.one_of(
 )  # fmt: skip
 PARAMETERS = st.one_of(
     st.lists(
-        st.tuples(st.sampled_from(["samples", "timeout", "point", "point", "x"]), ODD_VALUES),
+        st.tuples(
+            st.sampled_from(["samples", "timeout", "point", "point", "format", "inverse", "x"]),
+            ODD_VALUES,
+        ),
         max_size=3,
     ).map(lambda pairs: ";".join(f"{k}={v}" for k, v in pairs)),
-    st.sampled_from(["", "samples=5000", "samples=3;timeout=0.001", "point=1", "point=3"]),
+    st.sampled_from(
+        [
+            "",
+            "samples=5000",
+            "samples=3;timeout=0.001",
+            "point=1",
+            "point=3",
+            "format=kuka",
+            "format=json;inverse=true",
+            "format=urdf;inverse=²",
+        ]
+    ),
 )
-NUMBERS = st.one_of(
+NUMBERS: st.SearchStrategy[Any] = st.one_of(
     st.sampled_from([1e306, -1e306, 1e308, -1.7976931348623157e308, 5e-324, -0.0, 3.5e7, 3.4e7]),
     st.floats(allow_nan=False, allow_infinity=False),
     st.integers(-(2**70), 2**70),
