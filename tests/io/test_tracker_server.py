@@ -29,12 +29,12 @@ from support.sessions import (
     wait_until,
 )
 from tracker_homing.contract.params import HomingParams
-from tracker_homing.contract.payloads import CommandError, ServiceInfo
+from tracker_homing.contract.payloads import CancelResult, CommandError, ServiceInfo
 from tracker_homing.core.homing import OutputPose
 from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import TrackerCore
-from tracker_homing.io.tracker_server import PoseListener, TrackerServer, answering
+from tracker_homing.io.tracker_server import PoseListener, TrackerServer, answering, reply
 
 THREADS = 4
 PER_THREAD = 500
@@ -221,3 +221,30 @@ def test_statuses_leave_in_the_order_they_were_built(sessions: Sessions, tmp_pat
             server.close()
     assert len(seqs) >= THREADS * per_thread // 2  # DROP may lose some; never reorder them
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
+def test_a_result_that_cannot_be_encoded_is_answered_internal(sessions: Sessions) -> None:
+    """The reply to a query is never silence: a result whose fields cannot be serialised
+    (built here without validation) goes out as an ``internal`` error, at once."""
+    valid = CancelResult(
+        ok=True,
+        command="cancel",
+        message="nothing to cancel",
+        cancelled=None,
+        home_done=False,
+        zero_done=False,
+        teach_point_order=0,
+    )
+    broken = valid.model_copy(update={"cancelled": object()})  # model_copy does not validate
+
+    def handler(query: zenoh.Query) -> None:
+        reply(query, "vive1", broken)
+
+    queryable = sessions.server.declare_queryable("tracker/vive1/cmd/cancel", handler)
+    try:
+        [(ok, doc)] = get_json_when_ready(sessions.peer, "tracker/vive1/cmd/cancel")
+    finally:
+        queryable.undeclare()
+    error = CommandError.model_validate(doc)
+    assert not ok and (error.tracker, error.command, error.error) == ("vive1", "cancel", "internal")
+    assert error.message.startswith("the reply could not be encoded")

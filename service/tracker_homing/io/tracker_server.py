@@ -419,9 +419,18 @@ def answering(
 
 
 def reply(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:
-    """Replies ``result`` (ok: ``reply``, failure: ``reply_err``) with ``tracker``, then drops."""
-    payload = orjson.dumps({"tracker": tracker, **result.model_dump(mode="json")})
+    """Replies ``result`` (ok: ``reply``, failure: ``reply_err``) with ``tracker``, then drops.
+
+    A result that cannot be encoded is answered ``internal`` instead: the query always ends
+    with a reply, never with silence until the client's timeout.
+    """
     try:
+        try:
+            payload = orjson.dumps({"tracker": tracker, **result.model_dump(mode="json")})
+        except (TypeError, ValueError) as exc:  # orjson.JSONEncodeError is a TypeError
+            _log.exception("the %s reply could not be encoded", result.command)
+            result = failure(result.command, "internal", f"the reply could not be encoded: {exc}")
+            payload = orjson.dumps({"tracker": tracker, **result.model_dump(mode="json")})
         if result.ok:
             query.reply(query.key_expr, payload, encoding=JSON)
         else:
