@@ -272,6 +272,10 @@ def test_results_in_words() -> None:
     )
     refusal = {"ok": False, "command": "teach", "error": "too_close", "message": "P2 is 5.0 mm"}
     assert describe_outcome(False, refusal) == "Teach refused (too_close): P2 is 5.0 mm"
+    lost = {**refusal, "error": "reference_lost", "message": "P3 refused: ref1 is not tracked"}
+    assert describe_outcome(False, lost) == (
+        "Teach refused (reference_lost): P3 refused: ref1 is not tracked"
+    )
     verify = {
         "ok": True,
         "command": "verify",

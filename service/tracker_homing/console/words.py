@@ -16,7 +16,16 @@ from .poses import Pose
 
 DEFAULT_AVG_TIMEOUT_S = 10.0
 # error codes that mean "the service would not do it" rather than "it did not happen"
-REFUSALS = ("busy", "too_close", "collinear", "moved", "bad_request", "unknown_tracker")
+REFUSALS = (
+    "busy",
+    "too_close",
+    "collinear",
+    "moved",
+    "reference_moved",
+    "reference_lost",
+    "bad_request",
+    "unknown_tracker",
+)
 POINT_HINTS = {
     1: "P1, the origin of the frame",
     2: "P2, a point on the +X axis",
