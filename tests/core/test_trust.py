@@ -503,3 +503,36 @@ def test_a_window_whose_figures_overflow_still_gets_a_reply() -> None:
     assert isinstance(result, CommandFailure) and result.error == "internal", result
     assert "verify P1 failed" in result.message and "nothing changed" in result.message
     assert not cell.th.waiting_for_avg
+
+
+def _zero(core: TrackerCore, world: World, now: float) -> tuple[CommandResult, float]:
+    """Zeroes on ``world``'s samples at P1: the one reply, and the time after."""
+    effects = core.command(Request("zero"), "query", now, 0.0)
+    results = [result for _holder, result in effects.replies]
+    for s in still(world, P1_C, R_P1):
+        now += 0.004
+        _pose, _payload, sampled = core.sample(s, now, 0.0)
+        if sampled is not None and sampled.save is not None:
+            sampled = core.saved(None, 0.0)
+        results += [] if sampled is None else [result for _holder, result in sampled.replies]
+    assert len(results) == 1, results
+    return results[0], now
+
+
+def test_zero_is_refused_while_the_frame_is_not_valid() -> None:
+    """A zero taken while the reference says the base moved would store an offset in a wrong
+    frame that later passes for a good one: refused ``frame_drift``; zero works once it is back."""
+    ref = Reference()
+    core = _core("watch", ref)
+    now = _home(core, WORLD)
+    moved = _moved(WORLD, BUMP)
+    ref.world = moved
+    core.tick(now, 0.0)
+    assert core.status(now).frame_valid is False
+    result, now = _zero(core, moved, now)
+    assert isinstance(result, CommandFailure) and result.error == "frame_drift", result
+    assert not core.homing.zero_done
+    ref.world = WORLD
+    core.tick(now, 0.0)
+    result, now = _zero(core, WORLD, now)
+    assert result.ok and core.homing.zero_done, result

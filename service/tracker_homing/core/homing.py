@@ -668,8 +668,16 @@ class TrackerHoming:
         self._proposal = Proposal(CalibrationState(homing=homing, zero=zero), result)
         return self._proposal
 
-    def _zeroed(self, mean: WindowMean) -> Proposal:
+    def _zeroed(self, mean: WindowMean) -> Proposal | CommandFailure:
         homing = self._state.homing
+        if homing is not None and not self.frame_valid:
+            return failure(
+                "zero",
+                "frame_drift",
+                "zero refused: the homed frame is not valid now (the reference tracker says the "
+                "base moved, or it is lost), so the offset would be taken in a wrong frame; put "
+                "the base back or home again, then zero",
+            )
         if homing is None:
             p0, r0 = mean.position, mean.rotation
         else:
