@@ -63,6 +63,12 @@ def _bridge(args: argparse.Namespace, stop: threading.Event) -> int:
     return run_bridge(args, stop)
 
 
+def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .feed import run_feed
+
+    return run_feed(args, stop)
+
+
 def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from .serve import run_serve
 
@@ -151,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     from ..console.cli import add_console_arguments
     from ..io.client import DEFAULT_AVERAGING_TIMEOUT_S, DEFAULT_TIMEOUT_S
+    from .feed import add_feed_arguments
     from .health import add_health_arguments
     from .serve import add_serve_arguments
 
@@ -204,6 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
     bridge.add_argument("--convention", choices=CONVENTIONS, default=CONVENTIONS[0])
     bridge.add_argument("--mavlink-tracker", action="append", default=[], metavar="SYSID:COMPID=ID")
     bridge.set_defaults(run=_bridge)
+    feed = commands.add_parser(
+        "feed", help="real trackers in: motion capture (mocap) or SteamVR (openvr)"
+    )
+    add_feed_arguments(feed, _feed)
     console = commands.add_parser(
         "console", help="the operator console (a web page)", description="The operator console."
     )
