@@ -197,6 +197,7 @@ def run_feed_mocap(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
             with session:
                 publishers = _publishers(session, args.prefix, bodies)
                 connect_by = time.monotonic() + _left(ends, args.timeout)
+                say(f"connecting to {args.system} at {args.host} ...")
                 while not source.wait_connected(POLL_S):
                     if _over(stop, ends):
                         return ExitCode.OK

@@ -19,6 +19,8 @@ import math
 from collections.abc import Sequence
 from typing import Any, Literal
 
+import numpy as np
+
 from ..contract.keys import check_tracker_id
 from ..contract.payloads import quaternion_json, vector_json
 from .rotations import Mat3, Quat, Vec3, matrix_to_quat, quat_multiply, quat_normalize
@@ -99,8 +101,10 @@ def hmd34_pose(m: Sequence[Sequence[float]], up: Up = "y") -> tuple[Vec3, Quat] 
     """An OpenVR ``HmdMatrix34_t`` (row-major 3×4 ``[R | p]``, metres, Y up) as a Z-up pose.
 
     ``m[i][j]`` for row i, column j: the 3×3 block R is the device's orientation in the
-    tracking universe, column 3 its position [m]. None when a number is not finite or R is
-    not a rotation within :data:`ROTATION_TOLERANCE`.
+    tracking universe, column 3 its position [m]. SteamVR's float32 block is a rotation only
+    to about 1e-7, so the orientation is the rotation nearest to it (Frobenius norm: U Vᵀ of
+    its SVD, as scipy's ``Rotation.from_matrix`` reads it). None when a number is not finite
+    or R is not a rotation within :data:`ROTATION_TOLERANCE`.
     """
     rows = [[float(m[i][j]) for j in range(4)] for i in range(3)]
     if not all(math.isfinite(v) for row in rows for v in row):
@@ -113,7 +117,8 @@ def hmd34_pose(m: Sequence[Sequence[float]], up: Up = "y") -> tuple[Vec3, Quat] 
     if _rotation_error(r) > ROTATION_TOLERANCE:
         return None
     position = (rows[0][3], rows[1][3], rows[2][3])
-    return to_z_up(position, matrix_to_quat(r), up)
+    u, _, vt = np.linalg.svd(np.array(r, dtype=np.float64))
+    return to_z_up(position, matrix_to_quat(u @ vt), up)
 
 
 def _rotation_error(r: Mat3) -> float:
