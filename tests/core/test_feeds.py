@@ -130,13 +130,13 @@ def test_hmd34_pose_refuses_a_block_that_is_no_rotation() -> None:
     """A scaled or non-finite 3×3 block is no sample."""
     matrix = _hmd34(Rotation.from_rotvec([0.2, 0.0, 0.0]), np.zeros(3))
     matrix.m[0][0] *= 1.01
-    assert hmd34_pose(matrix.m) is None  # type: ignore[arg-type]
+    assert hmd34_pose(matrix.m) is None
     matrix = _hmd34(Rotation.identity(), np.zeros(3))
     matrix.m[1][3] = math.nan
-    assert hmd34_pose(matrix.m) is None  # type: ignore[arg-type]
+    assert hmd34_pose(matrix.m) is None
     matrix = _hmd34(Rotation.identity(), np.zeros(3))
     matrix.m[2][2] = -1.0  # a reflection
-    assert hmd34_pose(matrix.m) is None  # type: ignore[arg-type]
+    assert hmd34_pose(matrix.m) is None
 
 
 def test_raw_sample_is_what_the_service_accepts() -> None:
