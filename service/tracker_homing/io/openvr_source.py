@@ -10,6 +10,9 @@ its pose is not valid, or its tracking result is anything but ``TrackingResult_R
 
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -61,16 +64,33 @@ def have_openvr() -> bool:
 
 
 def open_system() -> VRSystem:
-    """SteamVR's IVRSystem, joined as a background application; OpenVRError (exit 3) if not."""
+    """SteamVR's IVRSystem, joined as a background application; OpenVRError (exit 3) if not.
+
+    What the OpenVR library writes on stderr while it looks for SteamVR goes into the error's
+    sentence, so that the failure stays one line.
+    """
     import openvr
 
-    try:
-        system: VRSystem = openvr.init(openvr.VRApplication_Background)
-    except openvr.error_code.OpenVRError as exc:
+    with tempfile.TemporaryFile() as said:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(said.fileno(), 2)
+        try:
+            system: VRSystem = openvr.init(openvr.VRApplication_Background)
+        except openvr.error_code.OpenVRError as exc:
+            failure: str | None = type(exc).__name__
+        else:
+            failure = None
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        said.seek(0)
+        words = " ".join(said.read().decode("utf-8", errors="replace").split())
+    if failure is not None:
+        detail = f"{failure}: {words}" if words else failure
         raise OpenVRError(
-            f"cannot reach SteamVR ({type(exc).__name__}: {exc}): is SteamVR running?",
-            ExitCode.NO_REPLY,
-        ) from None
+            f"cannot reach SteamVR ({detail}): is SteamVR running?", ExitCode.NO_REPLY
+        )
     return system
 
 
