@@ -14,13 +14,18 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from typing import Any
 
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import check_prefix, check_tracker_id
 from ..io.client import AmbiguousReply, Reply, TrackerClient, client_config, open_session
 from ..io.zenoh_config import DEFAULT_ENDPOINT
+from .progress import AveragingProgress
 from .status_text import format_status
+
+AVERAGING = frozenset({"teach", "zero", "verify"})
+"""The commands that show a live line on a terminal while their window fills."""
 
 Handler = Callable[[TrackerClient, argparse.Namespace, float], Reply]
 
@@ -87,8 +92,11 @@ def run_client_command(args: argparse.Namespace, stop: threading.Event) -> ExitC
     with session:
         client = TrackerClient(session, args.tracker, args.prefix, stop=stop)
         remaining = max(0.05, deadline - time.monotonic())
+        shown = args.client_command in AVERAGING and sys.stderr.isatty()
+        progress = AveragingProgress(session, client.keys, sys.stderr) if shown else nullcontext()
         try:
-            reply = HANDLERS[args.client_command](client, args, remaining)
+            with progress:
+                reply = HANDLERS[args.client_command](client, args, remaining)
         except AmbiguousReply as exc:
             print_json([{"ok": r.ok, "replier": r.replier, "reply": r.doc} for r in exc.replies])
             raise

@@ -201,6 +201,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_tracker_options(watch)
     add_connection_options(watch, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")
     add_duration_option(watch)
+    watch.add_argument(
+        "--jitter",
+        type=number(int, ge=2, le=100_000),
+        nargs="?",
+        const=100,
+        metavar="N",
+        help="also show the noise of the last N poses [mm, deg]: check it before teaching (100)",
+    )
     watch.set_defaults(run=_watch)
     _add_sim(commands)
     bridge = commands.add_parser("mavlink-bridge", help="MAVLink in, raw samples out on Zenoh")

@@ -23,6 +23,7 @@ from ..contract.payloads import quaternion_json, vector_json
 from ..io.client import Interrupted, client_config, open_session
 from ..io.mavlink_udp import MavlinkReceiver, parse_tracker_map
 from .commands import check_target, say, where
+from .progress import homed_poses, jitter_text, spread_of
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 
@@ -82,16 +83,20 @@ def _decode(payload: bytes) -> Any:
 
 
 def run_watch(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
-    """Show the live homed pose, one line refreshed in place on a terminal (else one per 0.1 s)."""
+    """Show the live homed pose, one line refreshed in place on a terminal (else one per 0.1 s);
+    with ``--jitter N`` also the noise of the last N poses (RMS and peak about their mean)."""
     ends = _ends(args)
     session = _open(args, stop, ends)
     if session is None:
         return ExitCode.OK
     latest: list[bytes] = []
     arrivals: deque[float] = deque(maxlen=10_000)
+    recent: deque[bytes] = deque(maxlen=args.jitter or 1)
 
     def on_pose(sample: zenoh.Sample) -> None:
-        latest[:] = [sample.payload.to_bytes()]
+        payload = sample.payload.to_bytes()
+        latest[:] = [payload]
+        recent.append(payload)
         arrivals.append(time.monotonic())
 
     tty = sys.stdout.isatty()
@@ -105,6 +110,8 @@ def run_watch(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
             line = (
                 format_pose(doc, float(rate)) if isinstance(doc, dict) else f"waiting for {key} ..."
             )
+            if args.jitter:
+                line += "  " + jitter_text(spread_of(homed_poses(map(_decode, list(recent)))))
             sys.stdout.write(f"\r\033[K{line}" if tty else line + "\n")
             sys.stdout.flush()
     if tty:
