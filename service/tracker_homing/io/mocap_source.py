@@ -73,8 +73,8 @@ def read_frames(
     """The child process: connect, then send ``("frame", received, bodies)`` per frame.
 
     Sends ``("connected",)`` once connected, ``("unsupported", version)`` when this build of
-    the library has no such system, ``("error", sentence)`` when it refuses otherwise; ends
-    when the pipe breaks (the parent is gone).
+    the library has no such system, ``("error", sentence)`` when it refuses otherwise or a
+    frame fails (then ends); ends when the pipe breaks (the parent is gone).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent answers Ctrl-C for both
     _die_with_parent()
@@ -92,7 +92,11 @@ def read_frames(
     pipe.send(("connected",))
     with contextlib.suppress(BrokenPipeError, EOFError, OSError):
         while True:
-            mocap.waitForNextFrame()
+            try:
+                mocap.waitForNextFrame()
+            except RuntimeError as exc:  # the system went away: say so, end
+                pipe.send(("error", str(exc)))
+                return
             received = time.time()
             bodies: dict[str, BodyPose] = {}
             for name, body in mocap.rigidBodies.items():
