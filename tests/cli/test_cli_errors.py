@@ -73,6 +73,17 @@ USAGE_CASES: list[tuple[list[str], str]] = [
     (["sim", "base", "--rotate-deg", "0", "0", "x"], "--rotate-deg: must be a number"),
     (["mavlink-bridge", "--mavlink-in", "bogus"], "udpin"),
     (["dance"], "invalid choice: 'dance'"),
+    (
+        ["feed", "mocap", "--system", "mock", "--body", "a=vive1", "--connect", BAD_ENDPOINT],
+        "use tcp/HOST:PORT",
+    ),
+    (["feed", "mocap", "--system", "mock", "--body", "a"], "--body: 'a' is not NAME=ID"),
+    (["feed", "mocap", "--system", "mock", "--body", "a=v", "--prefix", "a/*"], "--prefix"),
+    (["feed", "mocap", "--system", "kinect", "--body", "a=v"], "invalid choice: 'kinect'"),
+    (["feed", "mocap", "--system", "mock", "--body", "a=v", "--option", "x"], "KEY=VALUE"),
+    (["feed", "openvr", "--rate", "0"], "--rate: must be > 0"),
+    (["feed", "openvr", "--device", "LHR-1=a", "--device", "LHR-1=b"], "given twice"),
+    (["watch", "--jitter", "1"], "--jitter: must be >= 2"),
 ]
 
 
@@ -123,6 +134,7 @@ UNREACHABLE: list[list[str]] = [
     ["sim", "base", "--translate-mm", "20", "0", "0"],
     ["watch"],
     ["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0"],
+    ["feed", "mocap", "--system", "mock", "--body", "tool=vive1"],
 ]
 
 

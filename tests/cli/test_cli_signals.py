@@ -63,6 +63,7 @@ OPENING_CASES: list[tuple[list[str], int]] = [
     (["sim", "goto", "0", "0", "0"], 3),
     (["watch"], 0),
     (["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0"], 0),
+    (["feed", "mocap", "--system", "mock", "--body", "tool=vive1"], 0),
 ]
 
 
@@ -281,6 +282,8 @@ DURATION_CASES: list[tuple[list[str], bool, int]] = [
     (["watch"], True, 0),
     (["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0"], False, 3),
     (["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0"], True, 0),
+    (["feed", "mocap", "--system", "mock", "--body", "tool=vive1"], False, 3),
+    (["feed", "mocap", "--system", "mock", "--body", "tool=vive1"], True, 0),
     (["sim", "--mode", "client"], False, 3),
     (["sim"], True, 0),
 ]
