@@ -189,6 +189,8 @@ def run_feed_mocap(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
     source = MocapSource(args.system, config, list(bodies))
     sent = dict.fromkeys(bodies, 0)
     frames = 0
+    if stop.is_set():  # stopped while starting up: no child to start and end
+        return ExitCode.OK
     try:
         with source:
             session = _session(args, stop, ends)
