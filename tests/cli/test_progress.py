@@ -7,8 +7,10 @@ import math
 import os
 import pty
 import re
+import signal
 import subprocess
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,7 +18,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from support.cli import CLI, CliProcess
+from support.cli import CLI, STOP_WITHIN_S, CliProcess
 from support.service import Cell, served
 from tracker_homing.cli.progress import Spread, hold_still, progress_line, spread_of
 
@@ -162,3 +164,18 @@ def test_watch_jitter_shows_the_simulated_noise(cell: Cell) -> None:
     assert rms_deg == pytest.approx(0.05 * math.sqrt(3.0), rel=0.2)
     assert rms_mm < peak_mm < 3.0
     assert rms_deg < peak_deg < 0.5
+
+
+def test_ctrl_c_on_a_terminal_stops_within_a_second(cell: Cell) -> None:
+    """SIGINT while the line is drawn: the cancelled reply, exit 1, within a second, and no
+    traceback from the progress thread (it may be inside a status query then)."""
+    teach = PtyTeach(cell, "--samples", "100000")
+    teach.wait_count(20)
+    sent = time.monotonic()
+    teach.proc.send_signal(signal.SIGINT)
+    code, stdout = teach.finish()
+    took = time.monotonic() - sent
+    assert code == 1, teach.text
+    assert '"error": "cancelled"' in stdout
+    assert took < STOP_WITHIN_S, f"{took:.2f} s"
+    assert "Traceback" not in teach.text and "Exception" not in teach.text

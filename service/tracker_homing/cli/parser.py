@@ -227,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_duration_option(watch)
     watch.add_argument(
         "--jitter",
-        type=number(int, ge=2, le=100_000),
+        type=number(int, ge=2, le=10_000),
         nargs="?",
         const=100,
         metavar="N",

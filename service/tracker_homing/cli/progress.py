@@ -122,6 +122,7 @@ class AveragingProgress:
         self.stream = stream
         self._samples: deque[Sample] = deque(maxlen=MAX_WINDOW)
         self._lock = threading.Lock()
+        self._writing = threading.Lock()
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, name="progress", daemon=True)
         self._subscriber: zenoh.Subscriber[None] | None = None
@@ -161,11 +162,17 @@ class AveragingProgress:
         client = TrackerClient(self.session, self.keys.tracker, self.keys.prefix)
         before: Spread | None = None
         while not self._done.wait(REFRESH_S):
-            line, before = self._line(client, before)
-            if self._done.is_set():
-                break
-            self.stream.write(CLEAR + line)
-            self.stream.flush()
+            try:
+                line, before = self._line(client, before)
+            except Exception:  # e.g. the session closed under a query: the display just ends
+                if self._done.is_set():
+                    return
+                raise
+            with self._writing:
+                if self._done.is_set():  # the command ended meanwhile: its reply comes next
+                    return
+                self.stream.write(CLEAR + line)
+                self.stream.flush()
 
     def __enter__(self) -> AveragingProgress:
         self._subscriber = self.session.declare_subscriber(self.keys.raw, self._on_raw)
@@ -173,9 +180,11 @@ class AveragingProgress:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._done.set()
-        self._thread.join(2.0)
-        self.stream.write(CLEAR)
-        self.stream.flush()
+        # No wait for the thread (it may be inside a status query): once done is set under
+        # the lock, it writes nothing more.
+        with self._writing:
+            self._done.set()
+            self.stream.write(CLEAR)
+            self.stream.flush()
         if self._subscriber is not None:
             self._subscriber.undeclare()
