@@ -189,6 +189,11 @@ def test_mock_feed_errors_are_one_line(service: ServiceProcess) -> None:
     code, _, stderr = bad.finish(timeout_s=30.0)
     assert code == 2, stderr
     _clean_error(stderr)
+    unreadable = CliProcess(*base, "--system", "mock", "--option", "frequency=abc")
+    code, _, stderr = unreadable.finish(timeout_s=30.0)
+    assert code == 2, stderr
+    _clean_error(stderr)
+    assert "could not read a setting of mock (ValueError: stoi)" in stderr
     # Vicon's connect waits for a server forever: --timeout gives up, SIGINT stops it at once
     vicon = CliProcess(*base, "--system", "vicon", "--host", "127.0.0.1", "--timeout", "1.5")
     code, _, stderr = vicon.finish(timeout_s=30.0)

@@ -73,8 +73,9 @@ def read_frames(
     """The child process: connect, then send ``("frame", received, bodies)`` per frame.
 
     Sends ``("connected",)`` once connected, ``("unsupported", version)`` when this build of
-    the library has no such system, ``("error", sentence)`` when it refuses otherwise or a
-    frame fails (then ends); ends when the pipe breaks (the parent is gone).
+    the library has no such system, ``("bad_setting", sentence)`` for a setting it cannot
+    read, ``("error", sentence)`` when it refuses otherwise or a frame fails (then ends);
+    ends when the pipe breaks (the parent is gone).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent answers Ctrl-C for both
     _die_with_parent()
@@ -88,6 +89,9 @@ def read_frames(
             pipe.send(("unsupported", motioncapture.__version__))
         else:
             pipe.send(("error", str(exc)))
+        return
+    except ValueError as exc:  # a setting the library could not read, e.g. frequency=abc
+        pipe.send(("bad_setting", f"{type(exc).__name__}: {exc}"))
         return
     pipe.send(("connected",))
     with contextlib.suppress(BrokenPipeError, EOFError, OSError):
@@ -157,6 +161,12 @@ class MocapSource:
             raise MocapError(
                 f"--system {self.system}: the installed motioncapture {message[1]} was built "
                 f"without {self.system}",
+                ExitCode.USAGE,
+            )
+        if message[0] == "bad_setting":
+            raise MocapError(
+                f"--option: libmotioncapture could not read a setting of {self.system} "
+                f"({message[1]}): {self.config}",
                 ExitCode.USAGE,
             )
         if message[0] == "error":
