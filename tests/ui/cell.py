@@ -13,6 +13,7 @@ import contextlib
 import os
 import signal
 import sys
+import urllib.parse
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,9 +161,24 @@ def start_sim(router: RouterProcess) -> LoggedProcess:
     return sim
 
 
-def start_console(router: RouterProcess, port: int | None = None) -> tuple[LoggedProcess, str]:
-    """`tracker-homing console` on a free port; returns it and the page's URL once served."""
+def served_url(console: LoggedProcess) -> str:
+    """The URL the console printed once serving (with its token when it drew one)."""
+    match = console.wait_for_match(r"console: serving (\S+)", 30.0)
+    return match.group(1)
+
+
+def start_console(
+    router: RouterProcess, *extra: str, port: int | None = None
+) -> tuple[LoggedProcess, str]:
+    """`tracker-homing console` on a free port; returns it and the URL it printed (with its
+    token, as a person copies it) once served."""
     port = port or free_port()
-    console = LoggedProcess([*CLI, "console", "--connect", router.endpoint, "--port", str(port)])
-    console.wait_for_log("console: serving", 30.0)
-    return console, f"http://127.0.0.1:{port}/"
+    options = ["--connect", router.endpoint, "--port", str(port), *extra]
+    console = LoggedProcess([*CLI, "console", *options])
+    return console, served_url(console)
+
+
+def origin_of(url: str) -> str:
+    """``http://host:port`` of a URL."""
+    parts = urllib.parse.urlsplit(url)
+    return f"{parts.scheme}://{parts.netloc}"

@@ -49,7 +49,7 @@ def test_a_host_elsewhere_warns_then_is_refused() -> None:
     # 192.0.2.1 (TEST-NET-1) is no address of this machine: nothing is bound, nothing is sent
     done = _console("--host", "192.0.2.1", "--port", str(free_port()))
     assert done.returncode == 2, done
-    assert "anyone who can reach this machine on the network can teach" in done.stderr
+    assert "anyone who learns the token can teach" in done.stderr
     assert "cannot serve the page on 192.0.2.1" in done.stderr and "Traceback" not in done.stderr
     assert done.stdout == ""
 

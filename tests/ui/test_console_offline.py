@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from .browser import Browser, leaves_loopback, net_log_requests, page_requests, request_urls
-from .cell import Cell
+from .cell import Cell, origin_of
 
 
 def _rect(page: Browser, css: str) -> tuple[int, int, int, int]:
@@ -53,8 +53,9 @@ def test_the_page_loads_with_no_request_leaving_loopback(cell: Cell, tmp_path: P
             picture = np.asarray(Image.open(page.screenshot(tmp_path / "page.png")).convert("RGB"))
             _assert_scene_and_panel(page, picture)
         requests = net_log_requests(net_log)
-        for_page = page_requests(requests, cell.url)
-        assert cell.url in for_page, requests
+        page_url = origin_of(cell.url) + "/"  # where the token's URL redirects
+        for_page = page_requests(requests, page_url)
+        assert page_url in for_page, requests
         assert any(u.startswith("ws://127.0.0.1:") for u in for_page), requests  # from a worker
         assert [u for u in for_page if leaves_loopback(u)] == []
         own = {urllib.parse.urlsplit(r.url).hostname for r in requests if r.url not in for_page}

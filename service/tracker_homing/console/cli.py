@@ -2,7 +2,9 @@
 
 Serves the page on ``--host``/``--port`` (127.0.0.1:8080 by default) until SIGINT/SIGTERM;
 the Zenoh session is a client of ``--connect`` (or of the ``--zenoh-config`` file, e.g. an
-operator's credentials). Logs go to stderr; stdout stays empty.
+operator's credentials). Control needs the console's token: a random one per run, printed
+once in the URL of the ready line (``--token``/``--token-file`` set it; ``--read-only``: none,
+nobody controls). Logs go to stderr; stdout stays empty.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import socket
 import sys
 import threading
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -22,6 +25,7 @@ from ..contract.exit_codes import ExitCode
 from ..contract.keys import DEFAULT_PREFIX, check_prefix
 from ..io.client import client_config
 from ..io.zenoh_config import DEFAULT_ENDPOINT, WAIT_FOREVER, ZenohConfigError
+from .access import Access, new_token
 
 READY = "console: serving"  # the line that tells the page is up (tests wait for it)
 log = logging.getLogger("tracker_homing.console")
@@ -46,7 +50,64 @@ def add_console_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     )
     parser.add_argument("--host", default="127.0.0.1", help="address of the page (127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="port of the page (8080)")
+    parser.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="another origin whose pages may connect, e.g. https://cell-pc behind a reverse "
+        "proxy (repeatable; default: only the console's own)",
+    )
+    authority = parser.add_mutually_exclusive_group()
+    authority.add_argument(
+        "--token", help="the token that lets a page control (default: a random one per run)"
+    )
+    authority.add_argument(
+        "--token-file",
+        type=Path,
+        metavar="FILE",
+        help="read the token from FILE (for services: it is not printed)",
+    )
+    authority.add_argument(
+        "--read-only", action="store_true", help="no page may change anything, whatever token"
+    )
     return parser
+
+
+def console_token(args: argparse.Namespace) -> tuple[str | None, bool]:
+    """(the token, whether to print it in the URL); (None, False) when read-only.
+
+    ValueError with a sentence for an empty token or a token file that cannot be read.
+    """
+    if args.read_only:
+        return None, False
+    if args.token_file is not None:
+        try:
+            token = args.token_file.read_text("utf-8").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"cannot read the token file {args.token_file}: {exc}") from None
+        if not token:
+            raise ValueError(f"the token file {args.token_file} is empty")
+        return token, False
+    if args.token is not None:
+        if not args.token.strip():
+            raise ValueError("the --token is empty")
+        return args.token.strip(), False
+    return new_token(), True
+
+
+def _machine_names() -> tuple[str, ...]:
+    """This machine's names, for a console listening on every address."""
+    return tuple({socket.gethostname(), socket.getfqdn()} - {""})
+
+
+def page_url(host: str, port: int, token: str | None, shown: bool) -> str:
+    """The URL the ready line prints: with the token only when it was drawn for this run."""
+    name = "127.0.0.1" if host in ("0.0.0.0", "") else f"[{host}]" if ":" in host else host
+    base = f"http://{name}:{port}/"
+    if token is None:
+        return f"{base} (read-only)"
+    return f"{base}?token={token}" if shown else f"{base}?token=<the token of --token/--token-file>"
 
 
 def is_loopback(host: str) -> bool:
@@ -82,7 +143,7 @@ def run_console(args: argparse.Namespace, stop: threading.Event) -> int:
     )
     logging.getLogger("websockets").setLevel(logging.WARNING)
     try:
-        import viser
+        import viser  # noqa: F401  (the console extra)
     except ImportError:
         print(
             "tracker-homing console: needs the console extra: "
@@ -95,32 +156,47 @@ def run_console(args: argparse.Namespace, stop: threading.Event) -> int:
 
     if not is_loopback(args.host):
         print(
-            f"tracker-homing console: WARNING: the page listens on {args.host}: anyone who "
-            "can reach this machine on the network can teach, zero and reset the trackers",
+            f"tracker-homing console: WARNING: the page listens on {args.host}: its token "
+            "and traffic cross the network unencrypted (plain HTTP), and anyone who learns "
+            "the token can teach, zero and reset the trackers",
             file=sys.stderr,
         )
     try:
         prefix = check_prefix(args.prefix)
         if not 0 < args.port < 65536:
             raise ValueError(f"invalid port {args.port}")
+        token, shown = console_token(args)
         config = client_config(args.connect, WAIT_FOREVER, args.zenoh_config, reconnect=True)
         check_bindable(args.host, args.port)
+        access = Access.build(args.host, args.port, args.allow_origin, token, _machine_names())
     except (ValueError, ZenohConfigError, zenoh.ZError, OSError) as exc:
         print(f"tracker-homing console: {exc}", file=sys.stderr)
         return ExitCode.USAGE
     where = ", ".join(args.connect or ([str(args.zenoh_config)] if args.zenoh_config else []))
     link = ServiceLink(config, prefix, where or DEFAULT_ENDPOINT)
-    with contextlib.redirect_stdout(sys.stderr):  # viser's banner
-        server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
+    server = _serve(args.host, args.port, access)
     try:
-        page = ConsolePage(server, link)
-        port = server.get_port()  # viser moves on to the next port if it was taken meanwhile
+        if server.get_port() != args.port:  # viser moves on when the port was taken meanwhile
+            raise OSError(f"cannot serve the page on {args.host}:{args.port}: taken meanwhile")
+        page = ConsolePage(server, link, access)
         link.start()
-        log.info("%s http://%s:%d/ (prefix %s)", READY, args.host, port, prefix)
+        url = page_url(args.host, args.port, token, shown)
+        log.info("%s %s (prefix %s)", READY, url, prefix)
         run_page_loop(page, stop)
+    except OSError as exc:
+        print(f"tracker-homing console: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
     finally:
         link.close()
         with contextlib.redirect_stdout(sys.stderr):
             server.stop()
     log.info("console: stopped")
     return ExitCode.OK
+
+
+def _serve(host: str, port: int, access: Access) -> Any:
+    """viser's server, guarded (:func:`.page.serve_console`), its banner kept off stdout."""
+    from .page import serve_console
+
+    with contextlib.redirect_stdout(sys.stderr):
+        return serve_console(host, port, access)

@@ -2,8 +2,10 @@
 
 One client-mode session (connect timeout -1 and fast retry, so it waits for the router
 and comes back after a restart), opened on a thread of its own so that the page is
-served meanwhile. Trackers are discovered from the ``{prefix}/*/alive`` liveliness
-tokens (present while a service serves the tracker) and from ``{prefix}/*/status``.
+served meanwhile. The trackers are those of the ``{prefix}/*/alive`` liveliness tokens
+(present while a service serves the tracker): a token that goes away takes its tracker out
+of the list (it is kept, as not served, among the last ``GONE_KEPT`` gone, so that a page
+showing it says so); statuses are kept only for trackers a token announced.
 Zenoh callbacks only store what arrived; queries (status, calibration, commands) run on
 worker threads, never on the page's thread: a teach is held until its averaging ends.
 Homed poses arrive into a ring of one (Zenoh keeps the newest, in Rust): the console runs
@@ -16,6 +18,7 @@ import dataclasses
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -27,11 +30,11 @@ import zenoh
 from ..contract.keys import TrackerKeys, is_tracker_id, split_key
 from ..io.client import PendingQuery, Reply
 from .poses import NOT_TAUGHT, PoseSample, Taught, parse_calibration, parse_pose
-from .words import StatusView, describe_outcome, parse_status
+from .words import StatusView, describe_outcome, outcome_tone, parse_status
 
 log = logging.getLogger("tracker_homing.console")
 
-MAX_TRACKERS = 256  # tokens or statuses of more ids than this are ignored
+GONE_KEPT = 64  # trackers whose token went away, kept (oldest dropped first) for the pages
 MAX_PAYLOAD_BYTES = 1 << 20
 QUERY_TIMEOUT_S = 5.0
 QUERY_GRACE_S = 0.5  # a query past its timeout is given up this much later
@@ -42,11 +45,13 @@ AVERAGING_COMMANDS = ("teach", "zero", "verify")
 
 @dataclass(frozen=True)
 class Outcome:
-    """A command's result as shown: ok or not, the sentence, when it arrived (monotonic)."""
+    """A command's result as shown: ok or not, the sentence, when it arrived (monotonic), and
+    its tone (ok, warning or error: :func:`~.words.outcome_tone`)."""
 
     ok: bool
     text: str
     at: float
+    tone: str
 
 
 @dataclass
@@ -84,6 +89,7 @@ class ServiceLink:
         self._config = config
         self._lock = threading.Lock()
         self._trackers: dict[str, _Tracker] = {}
+        self._gone: OrderedDict[str, None] = OrderedDict()  # not served, oldest first
         self._session: zenoh.Session | None = None
         self._open_error: str | None = None
         self._closing = False
@@ -149,30 +155,33 @@ class ServiceLink:
 
     # --- what arrives -----------------------------------------------------------------
 
-    def _entry(self, tracker: str) -> _Tracker | None:
-        """The tracker's entry (created when there is room); call with the lock held."""
-        entry = self._trackers.get(tracker)
-        if entry is None and len(self._trackers) < MAX_TRACKERS and is_tracker_id(tracker):
-            entry = self._trackers[tracker] = _Tracker()
-        return entry
-
     def _tracker_of(self, key: str) -> str | None:
         split = split_key(self.prefix, key)
         return None if split is None or not is_tracker_id(split[0]) else split[0]
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         tracker = self._tracker_of(str(sample.key_expr))
-        if tracker is None:
-            return
-        alive = sample.kind != zenoh.SampleKind.DELETE
+        if tracker is not None:
+            self.served(tracker, sample.kind != zenoh.SampleKind.DELETE)
+
+    def served(self, tracker: str, alive: bool) -> None:
+        """A tracker's ``alive`` token appeared (``alive``) or went away."""
         with self._lock:
-            entry = self._entry(tracker)
-            if entry is None:
+            entry = self._trackers.get(tracker)
+            if entry is None and not alive:
                 return
+            if entry is None:
+                entry = self._trackers[tracker] = _Tracker()
             if alive and not entry.alive:  # a service (re)started: its status and results only
                 entry.outcomes, entry.seen_outcome_at = [], (None, None)
                 entry.status = None
             entry.alive = alive
+            self._gone.pop(tracker, None)
+            if not alive:
+                self._gone[tracker] = None
+                while len(self._gone) > GONE_KEPT:
+                    oldest, _ = self._gone.popitem(last=False)
+                    del self._trackers[oldest]
         log.info("console: %s %s", tracker, "served" if alive else "no longer served")
         if alive:
             self.refresh(tracker)
@@ -192,7 +201,7 @@ class ServiceLink:
         if status is None or status.tracker != tracker:
             return
         with self._lock:
-            entry = self._entry(tracker)
+            entry = self._trackers.get(tracker)
             if entry is None or _older(status, entry.status):
                 return
             previous, entry.status = entry.status, status
@@ -215,15 +224,15 @@ class ServiceLink:
             option=orjson.OPT_SORT_KEYS,
         )
         kept = [(k, o) for k, o in entry.outcomes if k != key]
-        outcome = Outcome(ok, describe_outcome(ok, doc), time.monotonic())
+        outcome = Outcome(ok, describe_outcome(ok, doc), time.monotonic(), outcome_tone(ok, doc))
         entry.outcomes = [(key, outcome), *kept][:OUTCOMES_KEPT]
 
     # --- what the page asks for -------------------------------------------------------
 
     def trackers(self) -> list[str]:
-        """Every tracker heard of, sorted."""
+        """Every tracker served now (its ``alive`` token is there), sorted."""
         with self._lock:
-            return sorted(self._trackers)
+            return sorted(t for t, entry in self._trackers.items() if entry.alive)
 
     def snapshot(self, tracker: str) -> TrackerSnapshot:
         """A copy of what is known about ``tracker``, its newest pose decoded (call it from one
@@ -318,12 +327,15 @@ class ServiceLink:
 
     # --- commands ---------------------------------------------------------------------
 
-    def command(self, tracker: str, name: str, parameters: str = "") -> None:
-        """Runs ``cmd/<name>[?parameters]`` on a worker; its outcome joins the tracker's list."""
+    def command(self, tracker: str, name: str, parameters: str = "") -> bool:
+        """Runs ``cmd/<name>[?parameters]`` on a worker; its outcome joins the tracker's list.
+
+        False (nothing sent) for a tracker that is not served now.
+        """
         with self._lock:
             entry = self._trackers.get(tracker)
-            if entry is None or self._closing:
-                return
+            if entry is None or not entry.alive or self._closing:
+                return False
             status = entry.status
             entry.running = name
         held = name in AVERAGING_COMMANDS
@@ -333,6 +345,7 @@ class ServiceLink:
         selector = f"{key}?{parameters}" if parameters else key
         log.info("console: %s on %s", selector, tracker)
         self._commands.submit(self._run_command, tracker, name, selector, timeout_s)
+        return True
 
     def _run_command(self, tracker: str, name: str, selector: str, timeout_s: float) -> None:
         try:

@@ -279,6 +279,16 @@ def _verify(doc: dict[str, Any]) -> str:
     return text
 
 
+def outcome_tone(ok: bool, doc: dict[str, Any]) -> str:
+    """How a result reads: ``ok``, ``warning`` (done, but a verify OUTSIDE its tolerance) or
+    ``error`` (refused or failed)."""
+    if not ok:
+        return "error"
+    if doc.get("command") == "verify" and doc.get("within_tolerance") is not True:
+        return "warning"
+    return "ok"
+
+
 def describe_outcome(ok: bool, doc: dict[str, Any]) -> str:
     """A command's reply (or ``status.last_result``/``last_error``) as a sentence."""
     command = str(doc["command"]) if isinstance(doc.get("command"), str) else "command"
