@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -80,3 +81,20 @@ def test_without_viser_it_says_which_extra_to_install() -> None:
     done = _console(code=code)
     assert done.returncode == 2, done
     assert "pip install 'tracker-homing[console]'" in done.stderr
+
+
+def test_bad_authority_options_are_refused_in_one_line(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.token"
+    empty.write_text("\n", "utf-8")
+    cases = (
+        (["--token", "short"], "16 to 256 characters"),
+        (["--token", "a token with spaces in it"], "16 to 256 characters"),
+        (["--token-file", str(tmp_path / "missing")], "cannot read the token file"),
+        (["--token-file", str(empty)], "16 to 256 characters"),
+        (["--allow-origin", "cell-pc"], "invalid --allow-origin"),
+        (["--read-only", "--token", "a-token-of-16-chars"], "not allowed with"),
+    )
+    for args, words in cases:
+        done = _console(*args, "--port", str(free_port()))
+        assert done.returncode == 2 and words in done.stderr, (args, done)
+        assert "Traceback" not in done.stderr and done.stdout == ""

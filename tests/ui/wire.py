@@ -177,6 +177,16 @@ class WirePage:
         )
         return uuid
 
+    def options(self) -> tuple[str, ...]:
+        """The trackers the page's selector lists."""
+        uuid = self.selector()
+        with self._lock:
+            return tuple(self.components[uuid]["props"]["options"])
+
+    def wait_listed(self, trackers: tuple[str, ...]) -> None:
+        """Waits until the selector lists exactly ``trackers``."""
+        self.wait(f"the selector to list {trackers}", lambda: self.options() == trackers)
+
     # --- what a page sends --------------------------------------------------------------
 
     def click(self, uuid: str, **props: Any) -> None:

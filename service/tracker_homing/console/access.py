@@ -13,12 +13,15 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import re
 import secrets
 import urllib.parse
 from dataclasses import dataclass
 from http.cookies import CookieError, SimpleCookie
 
 TOKEN_BYTES = 24  # 48 hex digits, as Jupyter's
+# a token set by hand: long enough not to be guessed, and safe in a URL and a cookie
+TOKEN_PATTERN = re.compile(r"[A-Za-z0-9._~-]{16,256}")
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 DEFAULT_PORTS = {"http": 80, "https": 443}
@@ -27,6 +30,16 @@ DEFAULT_PORTS = {"http": 80, "https": 443}
 def new_token() -> str:
     """A random token (48 hex digits) for one run of the console."""
     return secrets.token_hex(TOKEN_BYTES)
+
+
+def check_token(token: str, where: str) -> str:
+    """``token`` when it is usable (16 to 256 of ``A-Z a-z 0-9 . _ ~ -``), else ValueError."""
+    if TOKEN_PATTERN.fullmatch(token) is None:
+        raise ValueError(
+            f"{where}: a token is 16 to 256 characters of A-Z, a-z, 0-9 and . _ ~ - "
+            "(e.g. the output of: openssl rand -hex 24)"
+        )
+    return token
 
 
 def _is_ip(name: str) -> bool:

@@ -25,7 +25,7 @@ from ..contract.exit_codes import ExitCode
 from ..contract.keys import DEFAULT_PREFIX, check_prefix
 from ..io.client import client_config
 from ..io.zenoh_config import DEFAULT_ENDPOINT, WAIT_FOREVER, ZenohConfigError
-from .access import Access, new_token
+from .access import Access, check_token, new_token
 
 READY = "console: serving"  # the line that tells the page is up (tests wait for it)
 log = logging.getLogger("tracker_homing.console")
@@ -77,7 +77,8 @@ def add_console_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
 def console_token(args: argparse.Namespace) -> tuple[str | None, bool]:
     """(the token, whether to print it in the URL); (None, False) when read-only.
 
-    ValueError with a sentence for an empty token or a token file that cannot be read.
+    ValueError with a sentence for a token too short or of other characters, or a token
+    file that cannot be read.
     """
     if args.read_only:
         return None, False
@@ -86,13 +87,9 @@ def console_token(args: argparse.Namespace) -> tuple[str | None, bool]:
             token = args.token_file.read_text("utf-8").strip()
         except (OSError, UnicodeDecodeError) as exc:
             raise ValueError(f"cannot read the token file {args.token_file}: {exc}") from None
-        if not token:
-            raise ValueError(f"the token file {args.token_file} is empty")
-        return token, False
+        return check_token(token, f"the token file {args.token_file}"), False
     if args.token is not None:
-        if not args.token.strip():
-            raise ValueError("the --token is empty")
-        return args.token.strip(), False
+        return check_token(args.token, "--token"), False
     return new_token(), True
 
 
