@@ -129,8 +129,8 @@ def test_a_tokenless_page_cannot_change_anything(cell: Cell, tmp_path: Path) -> 
             mark = cell.console.log_mark()
             for page in (stranger, guesser):
                 page.wait_text("state", "Homing done")  # it reads the state
-                page.wait_text("access", "Read-only page")
                 assert not set(page.buttons()) & CONTROLS, page.buttons()
+                page.wait_text("access", "Read-only page")
                 for uuid in controls.values():  # the operator's buttons, clicked from here
                     page.click(uuid)
                 page.choose("vive1/../x")  # refused and logged after the clicks above
