@@ -5,8 +5,10 @@ They need the service's ``cmd/cancel`` and ``cmd/verify`` (SPEC 4, 5 and 9).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
+from .browser import Browser
 from .cell import P1, P2, P3, Cell
 
 LONG = ["--avg-samples", "5000", "--avg-timeout-s", "120"]  # a 20 s window at 250 Hz
@@ -74,3 +76,22 @@ def test_verify_each_point_shows_its_deviation(cell: Cell, tmp_path: Path) -> No
         assert abs(result["deviation_mm"] - 4.0) < 1.0, result
         assert abs(result["deviation_c_mm"]["x"] - 4.0) < 1.0, result
         page.wait_text("results", "OUTSIDE")
+        outside, within = (_row_colour(page, words) for words in ("OUTSIDE", "within"))
+        print(f"verify rows: OUTSIDE in {outside}, within in {within}")
+        assert outside != within, "a verify OUTSIDE its tolerance looks like one within it"
+        red, green, _blue = outside
+        assert red > green, f"a verify OUTSIDE its tolerance shown in {outside} (green: success)"
+
+
+def _row_colour(page: Browser, words: str) -> tuple[int, int, int]:
+    """The text colour (r, g, b) of the first result row that contains ``words``."""
+    colour: str = page.driver.execute_script(
+        "const rows = [...document.querySelectorAll('[data-console=\"results\"] div')]"
+        "  .filter(r => r.innerText.includes(arguments[0]));"
+        "return rows.length ? getComputedStyle(rows[0]).color : '';",
+        words,
+    )
+    found = re.fullmatch(r"rgba?\((\d+), (\d+), (\d+)(?:, [\d.]+)?\)", colour)
+    assert found is not None, f"no result row with {words!r} ({colour!r})"
+    red, green, blue = (int(v) for v in found.groups())
+    return red, green, blue

@@ -10,7 +10,7 @@ import pytest
 import zenoh
 from scipy.spatial.transform import Rotation
 
-from tracker_homing.console.link import ServiceLink
+from tracker_homing.console.link import GONE_KEPT, ServiceLink
 from tracker_homing.console.poses import (
     NOT_TAUGHT,
     base_pose,
@@ -23,6 +23,7 @@ from tracker_homing.console.poses import (
 from tracker_homing.console.words import (
     describe_outcome,
     next_teach_point,
+    outcome_tone,
     parse_status,
     pose_numbers,
     state_sentence,
@@ -293,6 +294,7 @@ def test_a_status_reply_older_than_a_publication_is_dropped() -> None:
     predates (1 sample, ok) must not bring the old state back."""
     link = ServiceLink(zenoh.Config(), "tracker", "nowhere")  # never started: no session
     try:
+        link.served("vive1", True)  # its alive token
         newer = _status(tracking="ok", samples={"accepted": 1, "rejected": 0})
         older = _status(tracking="never", samples={"accepted": 0, "rejected": 0})
         link._store_status("vive1", orjson.dumps(newer))
@@ -302,5 +304,42 @@ def test_a_status_reply_older_than_a_publication_is_dropped() -> None:
         link._store_status("vive1", orjson.dumps({**newer, "tracking": "lost"}))
         status = link.snapshot("vive1").status
         assert status is not None and status.tracking == "lost"  # as many samples: newer
+    finally:
+        link.close()
+
+
+def test_a_verify_outside_its_tolerance_reads_as_a_warning() -> None:
+    outside = {
+        "ok": True,
+        "command": "verify",
+        "point": 2,
+        "deviation_mm": 4.02,
+        "tolerance_mm": 2.0,
+        "within_tolerance": False,
+    }
+    assert outcome_tone(True, outside) == "warning"
+    assert outcome_tone(True, {**outside, "within_tolerance": True, "deviation_mm": 0.4}) == "ok"
+    assert outcome_tone(True, {"ok": True, "command": "zero", "message": "zeroed"}) == "ok"
+    assert outcome_tone(False, {"ok": False, "command": "teach", "error": "too_close"}) == "error"
+
+
+def test_the_tracker_list_follows_liveliness_and_keeps_the_newest_gone() -> None:
+    link = ServiceLink(zenoh.Config(), "tracker", "nowhere")  # never started: no session
+    try:
+        ghosts = [f"ghost{n:03d}" for n in range(300)]
+        for ghost in ghosts:
+            link.served(ghost, True)
+            link._store_status(ghost, orjson.dumps(_status(tracker=ghost)))
+        assert link.trackers() == ghosts
+        link._store_status("stranger", orjson.dumps(_status(tracker="stranger")))
+        assert "stranger" not in link.trackers()  # a status alone announces nothing
+        for ghost in ghosts:
+            link.served(ghost, False)
+        assert link.trackers() == []
+        link.served("vive1", True)
+        assert link.trackers() == ["vive1"]
+        kept = [g for g in ghosts if link.snapshot(g).status is not None]
+        assert kept == ghosts[-GONE_KEPT:]  # the oldest gone went first
+        assert not link.snapshot(ghosts[-1]).alive
     finally:
         link.close()
