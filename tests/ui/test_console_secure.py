@@ -16,7 +16,7 @@ from support.service import ServiceProcess
 from support.sessions import free_port, get_json_when_ready
 
 from .browser import Browser
-from .cell import CLI, TRACKER, key
+from .cell import CLI, TRACKER, key, served_url
 
 AVG_TIMEOUT_S = 1.0  # a denied command waits for its reply this long + the console's margin
 
@@ -27,8 +27,7 @@ def _console(role: str, endpoint: str) -> tuple[LoggedProcess, str]:
     console = LoggedProcess(
         [*CLI, "console", "--zenoh-config", config, "--connect", endpoint, "--port", str(port)]
     )
-    console.wait_for_log("console: serving", 30.0)
-    return console, f"http://127.0.0.1:{port}/"
+    return console, served_url(console)  # with the console's token: the page controls
 
 
 def _status(session: Any) -> dict[str, Any]:
