@@ -7,16 +7,21 @@ service did is checked over Zenoh, never through the console.
 
 from __future__ import annotations
 
+import contextlib
 import http.client
+import sys
 import urllib.parse
 from pathlib import Path
 from typing import Any
 
 import pytest
+import viser
 import zenoh
 from websockets.exceptions import InvalidStatus
 
-from support.sessions import get_json_when_ready
+from support.sessions import free_port, get_json_when_ready
+from tracker_homing.console.access import Access
+from tracker_homing.console.page import HandshakeGuard, guarded_serve
 
 from .cell import Cell, key, origin_of, start_console
 from .wire import WirePage, open_socket
@@ -289,3 +294,24 @@ def test_an_allowed_origin_gets_through(cell: Cell) -> None:
             open_socket(url, "https://other.cell.example", _cookie(url)).close()
     finally:
         console.stop()
+
+
+def test_viser_serves_through_the_guarded_function() -> None:
+    """The one place that reaches into viser: it must still start its server through
+    websockets' ``serve`` (else the console refuses to run), and a refusal must reach the
+    handshake, in this process too."""
+    port = free_port()
+    access = Access.build("127.0.0.1", port, [], "a-token-of-16-chars")
+    guard = HandshakeGuard(access)
+    with contextlib.redirect_stdout(sys.stderr), guarded_serve(guard) as used:
+        server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    try:
+        assert used, "viser no longer starts through websockets.asyncio.server.serve"
+        url = f"http://127.0.0.1:{port}/"
+        with pytest.raises(InvalidStatus):
+            open_socket(url, "http://evil.example").close()
+        assert guard.refused == 1
+        open_socket(url, f"http://127.0.0.1:{port}").close()
+    finally:
+        with contextlib.redirect_stdout(sys.stderr):
+            server.stop()

@@ -171,7 +171,11 @@ def run_console(args: argparse.Namespace, stop: threading.Event) -> int:
         return ExitCode.USAGE
     where = ", ".join(args.connect or ([str(args.zenoh_config)] if args.zenoh_config else []))
     link = ServiceLink(config, prefix, where or DEFAULT_ENDPOINT)
-    server = _serve(args.host, args.port, access)
+    try:
+        server = _serve(args.host, args.port, access)
+    except RuntimeError as exc:  # a viser the console cannot guard: never serve unguarded
+        print(f"tracker-homing console: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
     try:
         if server.get_port() != args.port:  # viser moves on when the port was taken meanwhile
             raise OSError(f"cannot serve the page on {args.host}:{args.port}: taken meanwhile")

@@ -160,7 +160,7 @@ class HandshakeGuard:
 
 
 @contextlib.contextmanager
-def _guarded_serve(guard: HandshakeGuard) -> Iterator[list[bool]]:
+def guarded_serve(guard: HandshakeGuard) -> Iterator[list[bool]]:
     """While viser starts, its ``websockets.asyncio.server.serve`` runs ``guard`` before its
     own ``process_request`` (viser 1.x offers no hook of its own); the list says whether it
     was used. The one place that reaches into how viser serves: tests/ui checks it."""
@@ -196,7 +196,7 @@ def serve_console(host: str, port: int, access: Access) -> viser.ViserServer:
     RuntimeError (after stopping it) when viser did not serve through the guarded function:
     the console never runs unguarded.
     """
-    with _guarded_serve(HandshakeGuard(access)) as used:
+    with guarded_serve(HandshakeGuard(access)) as used:
         server = viser.ViserServer(host=host, port=port, verbose=False)
     if not used:
         server.stop()
