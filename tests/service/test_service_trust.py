@@ -331,8 +331,8 @@ def test_the_frame_does_not_flap_with_the_base_moved_by_the_limit(
     tmp_path: Path, mode: str
 ) -> None:
     """Issue 19 defect 3: the base moved by exactly the limit (3 mm) with the simulator's
-    noise: over 10 s the status changes at most twice (it used to flip 16 times in watch mode
-    and 30 in compensate mode), and the homed poses' frame_valid at most twice."""
+    noise: over 10 s the status changes at most twice, and the homed poses' frame_valid at
+    most twice (before the hysteresis this rig saw 56 status changes in either mode)."""
     # A long loss timeout: a stall of this loaded test machine is no loss (a change of its own).
     args = ["--reference-tracker", "ref1", "--reference-mode", mode, "--loss-timeout-s", "5"]
     with rig(tmp_path, ["vive1", "ref1"], *args) as r:
