@@ -102,6 +102,9 @@ def rig(folder: Path, trackers: list[str], *args: str) -> Iterator[Rig]:
             cell.trackers["ref1"].move_to(REF_C)
         with Collector(session, "tracker/vive1/homed") as homed, cell:
             homed.wait_for(1, WAIT_S)
+            if "ref1" in trackers:  # the service has a full window of ref1 before any teach
+                with Collector(session, "tracker/ref1/homed") as ref_poses:
+                    ref_poses.wait_for(N + 1, WAIT_S)
             yield Rig(service, session, cell, homed)
 
 
