@@ -144,10 +144,11 @@ def test_a_held_teach_without_a_cancel_reply_stops_with_3(
 def test_watch_waiting_for_poses_stops(
     sig: int, peer: tuple[str, zenoh.Session], procs: list[CliProcess]
 ) -> None:
-    endpoint, _ = peer
-    cli = _start(procs, "watch", "--connect", endpoint)
-    cli.wait_stdout("waiting for tracker/vive1/homed")
-    stopped_within(cli, sig, 0)
+    endpoint, session = peer
+    with MimicService(session):  # a service for vive1 that publishes no pose
+        cli = _start(procs, "watch", "--connect", endpoint)
+        cli.wait_stdout("waiting for tracker/vive1/homed")
+        stopped_within(cli, sig, 0)
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=SIG_IDS)
@@ -206,10 +207,11 @@ def test_watch_streaming_stops(
     publisher = threading.Thread(target=_publish_poses, args=(session, stop))
     publisher.start()
     try:
-        cli = _start(procs, "watch", "--connect", endpoint)
-        line = cli.wait_stdout(r"vive1 homed .* x +100\.00 y +200\.00 z +300\.00 mm")
-        assert "[H-3-]" in line
-        stopped_within(cli, sig, 0)
+        with MimicService(session):  # answers status: a service owns vive1
+            cli = _start(procs, "watch", "--connect", endpoint)
+            line = cli.wait_stdout(r"vive1 homed .* x +100\.00 y +200\.00 z +300\.00 mm")
+            assert "[H-3-]" in line
+            stopped_within(cli, sig, 0)
     finally:
         stop.set()
         publisher.join(10)
@@ -296,14 +298,15 @@ def test_duration_is_honoured_connected_or_not(
 ) -> None:
     endpoint = peer[0] if reachable else _dead()
     timeout = [] if argv[0] == "sim" else ["--timeout", "60"]
-    cli = CliProcess("-v", *argv, "--connect", endpoint, *timeout, "--duration", "1")
-    try:
-        cli.wait_stderr(OPENING)
-        opening = time.monotonic()
-        got, _, stderr = cli.finish(30.0)
-        took = time.monotonic() - opening
-    finally:
-        cli.kill()
+    with MimicService(peer[1]):  # watch, once connected, waits only for a served tracker
+        cli = CliProcess("-v", *argv, "--connect", endpoint, *timeout, "--duration", "1")
+        try:
+            cli.wait_stderr(OPENING)
+            opening = time.monotonic()
+            got, _, stderr = cli.finish(30.0)
+            took = time.monotonic() - opening
+        finally:
+            cli.kill()
     print(f"{' '.join(argv)}: exit {got} {took:.2f} s after opening (--duration 1)")
     assert got == code, stderr
     assert took < 1.0 + 2.0  # the duration, then the interpreter's exit (about 0.4 s)

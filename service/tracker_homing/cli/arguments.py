@@ -5,13 +5,19 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import NoReturn
 
 from ..contract.exit_codes import ExitCode
 from ..contract.keys import DEFAULT_PREFIX, DEFAULT_TRACKER
-from ..io.zenoh_config import DEFAULT_ENDPOINT
+from ..io.settings import endpoints_of_variable, env_name
+from ..io.zenoh_config import DEFAULT_ENDPOINT, ZenohConfigError, check_endpoint
+
+CONNECT_VARIABLE = env_name("connect")
+"""``TRACKER_HOMING_CONNECT``: the endpoint(s) of every client command without --connect."""
+ZENOH_CONFIG_VARIABLE = env_name("zenoh_config")
+"""``TRACKER_HOMING_ZENOH_CONFIG``: the Zenoh config file without --zenoh-config."""
 
 
 class Parser(argparse.ArgumentParser):
@@ -59,16 +65,27 @@ def add_tracker_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix ({DEFAULT_PREFIX})")
 
 
+def add_source_defaults(parser: argparse.ArgumentParser) -> None:
+    """Where ``--connect`` and ``--zenoh-config`` came from, for messages: the flags, unless
+    :func:`connection_from_environment` took them from the environment."""
+    parser.set_defaults(connect_source="--connect", zenoh_config_source="--zenoh-config")
+
+
 def add_connection_options(parser: argparse.ArgumentParser, timeout_s: float, what: str) -> None:
     """``--connect``, ``--zenoh-config`` and ``--timeout`` (``what`` it bounds)."""
+    add_source_defaults(parser)
     parser.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"Zenoh endpoint of serve or a router (repeatable; default {DEFAULT_ENDPOINT})",
+        help="Zenoh endpoint of serve or a router (repeatable; default "
+        f"{CONNECT_VARIABLE}, else {DEFAULT_ENDPOINT})",
     )
     parser.add_argument(
-        "--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config (e.g. credentials)"
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help=f"Zenoh JSON5 config (e.g. credentials; default {ZENOH_CONFIG_VARIABLE})",
     )
     parser.add_argument(
         "--timeout",
@@ -87,3 +104,47 @@ def add_duration_option(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="stop after S seconds, connected or not (default: until SIGINT/SIGTERM)",
     )
+
+
+def connection_from_environment(
+    args: argparse.Namespace, environ: Mapping[str, str]
+) -> argparse.Namespace:
+    """``--connect`` and ``--zenoh-config`` of a command that was given neither flag, from
+    ``TRACKER_HOMING_CONNECT`` (one endpoint, or a JSON list as ``serve`` reads it) and
+    ``TRACKER_HOMING_ZENOH_CONFIG``; a flag wins over its variable.
+
+    Sets ``args.connect_source`` and ``args.zenoh_config_source`` (defaults of
+    :func:`add_source_defaults`) to the variable it used, for messages. ZenohConfigError
+    naming the variable for a value that is not endpoints.
+    """
+    text = environ.get(CONNECT_VARIABLE)
+    if args.connect is None and text is not None:
+        args.connect = _endpoints(text)
+        args.connect_source = CONNECT_VARIABLE
+    path = environ.get(ZENOH_CONFIG_VARIABLE)
+    if args.zenoh_config is None and path is not None:
+        if not path.strip():
+            raise ZenohConfigError(f"{ZENOH_CONFIG_VARIABLE}: is empty; name a file or unset it")
+        args.zenoh_config = Path(path)
+        args.zenoh_config_source = ZENOH_CONFIG_VARIABLE
+    return args
+
+
+def _endpoints(text: str) -> list[str]:
+    example = f'e.g. {DEFAULT_ENDPOINT} or ["{DEFAULT_ENDPOINT}"]'
+    try:
+        value = endpoints_of_variable(text)
+    except ValueError:
+        raise ZenohConfigError(
+            f"{CONNECT_VARIABLE}: not a JSON list of endpoints ({example})"
+        ) from None
+    if not isinstance(value, list) or not all(isinstance(item, str) for item in value):
+        raise ZenohConfigError(
+            f"{CONNECT_VARIABLE}: must be one endpoint or a JSON list of them ({example})"
+        )
+    for endpoint in value:
+        try:
+            check_endpoint(endpoint)
+        except ZenohConfigError as exc:
+            raise ZenohConfigError(f"{CONNECT_VARIABLE}: {exc}") from None
+    return value

@@ -60,7 +60,12 @@ HANDLERS: dict[str, Handler] = {
 def where(args: argparse.Namespace) -> str:
     """The endpoints a client command connects to, for messages."""
     if args.connect:
-        return ", ".join(args.connect)
+        endpoints = ", ".join(args.connect)
+        return (
+            endpoints
+            if args.connect_source == "--connect"
+            else f"{endpoints} ({args.connect_source})"
+        )
     if args.zenoh_config is not None:
         return f"the endpoints of {args.zenoh_config}"
     return DEFAULT_ENDPOINT
@@ -82,7 +87,9 @@ def run_client_command(args: argparse.Namespace, stop: threading.Event) -> ExitC
     """Run ``args.client_command`` against ``{prefix}/{tracker}``; print; the exit code."""
     check_target(args)
     deadline = time.monotonic() + args.timeout
-    config = client_config(args.connect, args.timeout, args.zenoh_config)
+    config = client_config(
+        args.connect, args.timeout, args.zenoh_config, config_label=args.zenoh_config_source
+    )
     session = open_session(config, timeout_s=args.timeout, stop=stop, where=where(args))
     with session:
         client = TrackerClient(session, args.tracker, args.prefix, stop=stop)

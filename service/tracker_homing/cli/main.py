@@ -39,10 +39,13 @@ def run(argv: Sequence[str] | None = None) -> int:
     from ..contract.exit_codes import CommandFailed, ExitCode
     from ..io.settings import SettingsError
     from ..io.zenoh_config import ZenohConfigError
+    from .arguments import connection_from_environment
     from .parser import Run, build_parser
 
     try:
         args = build_parser().parse_args(argv)
+        if args.command != "serve" and hasattr(args, "connect"):  # serve reads its settings
+            connection_from_environment(args, os.environ)
         if args.verbose and args.command != "serve":  # serve configures its own logging
             logging.basicConfig(level=logging.DEBUG, stream=sys.stderr, format="%(message)s")
         run: Run = args.run

@@ -26,6 +26,7 @@ from ..io.settings import (
     describe_range,
     load_settings,
     option_flag,
+    source_of,
 )
 from ..io.zenoh_config import ZenohConfigError, check_endpoint, service_config
 
@@ -124,7 +125,13 @@ def run_serve(args: argparse.Namespace, stop: threading.Event) -> int:
         if getattr(args, name) is not None
     }
     settings = load_settings(args.config, **overrides)
-    config = service_config(settings.mode, settings.listen, settings.connect, settings.zenoh_config)
+    config = service_config(
+        settings.mode,
+        settings.listen,
+        settings.connect,
+        settings.zenoh_config,
+        config_label=source_of("zenoh_config", overrides, args.config),
+    )
     listen = json.loads(config.get_json("listen/endpoints") or "[]")
     if isinstance(listen, list):
         for endpoint in listen:

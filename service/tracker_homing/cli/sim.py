@@ -41,7 +41,13 @@ from ..sim.simulator import (
     parse_base_json,
     parse_pose_json,
 )
-from .arguments import add_duration_option, number
+from .arguments import (
+    CONNECT_VARIABLE,
+    ZENOH_CONFIG_VARIABLE,
+    add_duration_option,
+    add_source_defaults,
+    number,
+)
 
 log = logging.getLogger("tracker_homing.sim")
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -64,15 +70,19 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT} "
-        "unless --listen or --zenoh-config is given)",
+        help=f"Zenoh endpoint to connect to (repeatable; default {CONNECT_VARIABLE}, else "
+        f"{DEFAULT_ENDPOINT} unless --listen or --zenoh-config is given)",
     )
     parser.add_argument(
         "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)"
     )
     parser.add_argument(
-        "--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config (options win)"
+        "--zenoh-config",
+        default=None,
+        metavar="FILE",
+        help=f"Zenoh JSON5 config (options win; default {ZENOH_CONFIG_VARIABLE})",
     )
+    add_source_defaults(parser)
     parser.add_argument(
         "--rate",
         type=number(gt=0.0, le=10_000.0),
@@ -213,6 +223,7 @@ def sim_zenoh_config(namespace: argparse.Namespace) -> zenoh.Config:
         connect_timeout_s=WAIT_FOREVER,
         reconnect=True,
         multicast_scouting=False,
+        config_label=namespace.zenoh_config_source,
     )
 
 

@@ -2,7 +2,10 @@
 
 Both stop within a fraction of a second of SIGINT/SIGTERM or at ``--duration``, in every
 state (connecting included), and exit 0 then; 3 when Zenoh cannot be reached within
-``--timeout`` (or ``--duration`` ends first); 2 for a usage error.
+``--timeout`` (or ``--duration`` ends first); 2 for a usage error. ``watch`` first asks
+the tracker's status, as ``status`` does: when no service owns the tracker it says so at
+once and exits as ``status`` would (1 when services answer that they do not serve it, 3
+when nobody answers).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import zenoh
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import TrackerKeys
 from ..contract.payloads import quaternion_json, vector_json
-from ..io.client import Interrupted, client_config, open_session
+from ..io.client import Interrupted, NoReply, TrackerClient, client_config, open_session
 from ..io.mavlink_udp import MavlinkReceiver, parse_tracker_map
 from .commands import check_target, say, where
 
@@ -38,7 +41,13 @@ def _open(
     check_target(args)
     timeout = args.timeout if ends is None else min(args.timeout, ends - time.monotonic())
     timeout = max(0.0, timeout)
-    config = client_config(args.connect, timeout, args.zenoh_config, reconnect=True)
+    config = client_config(
+        args.connect,
+        timeout,
+        args.zenoh_config,
+        reconnect=True,
+        config_label=args.zenoh_config_source,
+    )
     try:
         return open_session(config, timeout_s=timeout, stop=stop, where=where(args))
     except Interrupted:
@@ -81,8 +90,30 @@ def _decode(payload: bytes) -> Any:
         return None
 
 
+def _refusal(
+    session: zenoh.Session, args: argparse.Namespace, stop: threading.Event, ends: float | None
+) -> ExitCode | None:
+    """None when a service owns the tracker (it answers its status); else the exit code of
+    ``status`` for the same tracker, its sentence said on stderr (NoReply raised: exit 3)."""
+    timeout = args.timeout if ends is None else min(args.timeout, ends - time.monotonic())
+    client = TrackerClient(session, args.tracker, args.prefix, stop=stop)
+    try:
+        reply = client.status(timeout_s=max(0.05, timeout))
+    except Interrupted:
+        return ExitCode.OK
+    except NoReply:
+        if ends is not None and time.monotonic() >= ends:
+            return ExitCode.OK  # --duration ended first
+        raise
+    if not reply.ok:
+        say(reply.message)  # e.g. unknown_tracker: "this service does not serve tracker ..."
+        return ExitCode.REFUSED
+    return None
+
+
 def run_watch(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
-    """Show the live homed pose, one line refreshed in place on a terminal (else one per 0.1 s)."""
+    """Show the live homed pose, one line refreshed in place on a terminal (else one per 0.1 s),
+    once the tracker's service has answered its status (else the exit code of ``status``)."""
     ends = _ends(args)
     session = _open(args, stop, ends)
     if session is None:
@@ -98,6 +129,9 @@ def run_watch(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
     key = TrackerKeys(args.prefix, args.tracker).homed
     with session:
         session.declare_subscriber(key, on_pose)
+        refused = _refusal(session, args, stop, ends)
+        if refused is not None:
+            return refused
         while _wait(stop, ends, 0.1):
             now = time.monotonic()
             rate = sum(1 for t in list(arrivals) if now - t <= 1.0)

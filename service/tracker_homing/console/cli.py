@@ -21,6 +21,7 @@ import zenoh
 from ..contract.exit_codes import ExitCode
 from ..contract.keys import DEFAULT_PREFIX, check_prefix
 from ..io.client import client_config
+from ..io.settings import env_name
 from ..io.zenoh_config import DEFAULT_ENDPOINT, WAIT_FOREVER, ZenohConfigError
 
 READY = "console: serving"  # the line that tells the page is up (tests wait for it)
@@ -33,7 +34,8 @@ def add_console_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"Zenoh router or service to connect to (repeatable; default {DEFAULT_ENDPOINT})",
+        help="Zenoh router or service to connect to (repeatable; default "
+        f"{env_name('connect')}, else {DEFAULT_ENDPOINT})",
     )
     parser.add_argument(
         "--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})"
@@ -42,8 +44,10 @@ def add_console_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
         "--zenoh-config",
         type=Path,
         metavar="FILE",
-        help="Zenoh JSON5 config (e.g. an operator's credentials); client mode is forced",
+        help="Zenoh JSON5 config (e.g. an operator's credentials; default "
+        f"{env_name('zenoh_config')}); client mode is forced",
     )
+    parser.set_defaults(connect_source="--connect", zenoh_config_source="--zenoh-config")
     parser.add_argument("--host", default="127.0.0.1", help="address of the page (127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="port of the page (8080)")
     return parser
@@ -103,7 +107,13 @@ def run_console(args: argparse.Namespace, stop: threading.Event) -> int:
         prefix = check_prefix(args.prefix)
         if not 0 < args.port < 65536:
             raise ValueError(f"invalid port {args.port}")
-        config = client_config(args.connect, WAIT_FOREVER, args.zenoh_config, reconnect=True)
+        config = client_config(
+            args.connect,
+            WAIT_FOREVER,
+            args.zenoh_config,
+            reconnect=True,
+            config_label=args.zenoh_config_source,
+        )
         check_bindable(args.host, args.port)
     except (ValueError, ZenohConfigError, zenoh.ZError, OSError) as exc:
         print(f"tracker-homing console: {exc}", file=sys.stderr)

@@ -118,11 +118,13 @@ def client_config(
     config_file: Path | None = None,
     *,
     reconnect: bool = False,
+    config_label: str = "--zenoh-config",
 ) -> zenoh.Config:
     """The command line's policy: client mode, multicast scouting off, ``connect`` (default
     tcp/127.0.0.1:7447 unless ``config_file`` names endpoints), fail after ``timeout_s``.
 
     ``reconnect``: a long-running client comes back after its router or peer restarts.
+    ``config_label``: where ``config_file`` came from, for error messages.
     """
     endpoints = list(connect or ([] if config_file is not None else [DEFAULT_ENDPOINT]))
     return build_config(
@@ -133,6 +135,7 @@ def client_config(
         connect_timeout_s=timeout_s,
         reconnect=reconnect,
         multicast_scouting=False,
+        config_label=config_label,
     )
 
 
@@ -142,7 +145,7 @@ def unreachable_message(where: str, timeout_s: float) -> str:
         f"cannot reach Zenoh at {where} within {_secs(timeout_s)} s: is `tracker-homing serve` "
         f"running and listening there (its --listen, default {DEFAULT_ENDPOINT})? This command "
         "connects in client mode: it needs a listening peer such as serve, or a Zenoh router, "
-        "at that endpoint (check --connect)"
+        "at that endpoint (check --connect or TRACKER_HOMING_CONNECT)"
     )
 
 

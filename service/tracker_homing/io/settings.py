@@ -10,6 +10,7 @@ fields; a bad value from any source becomes one sentence naming that source.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from collections.abc import Mapping
@@ -22,6 +23,7 @@ from pydantic.fields import FieldInfo
 from pydantic_core import ErrorDetails, PydanticUndefined
 from pydantic_settings import (
     BaseSettings,
+    EnvSettingsSource,
     PydanticBaseSettingsSource,
     SettingsConfigDict,
     TomlConfigSettingsSource,
@@ -225,6 +227,27 @@ def env_name(name: str) -> str:
     return ENV_PREFIX + name.upper()
 
 
+ENDPOINT_LISTS = ("listen", "connect")
+"""The settings whose environment variable may also be one endpoint rather than a JSON list."""
+
+
+def endpoints_of_variable(text: str) -> Any:
+    """The value of an endpoint-list variable (``TRACKER_HOMING_CONNECT``): a JSON list, or
+    one endpoint (``tcp/127.0.0.1:7447``, which is not JSON). ValueError for bad JSON."""
+    if text.lstrip().startswith("["):
+        return json.loads(text)
+    return [text.strip()]
+
+
+class _EnvironmentSource(EnvSettingsSource):
+    """``TRACKER_HOMING_*`` as pydantic-settings reads it, and one endpoint for a list."""
+
+    def decode_complex_value(self, field_name: str, field: FieldInfo, value: Any) -> Any:
+        if field_name in ENDPOINT_LISTS and isinstance(value, str):
+            return endpoints_of_variable(value)
+        return super().decode_complex_value(field_name, field, value)
+
+
 def _number(value: object) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
@@ -329,6 +352,16 @@ def _env_set(name: str) -> bool:
     return any(key.upper() == wanted for key in os.environ)
 
 
+def source_of(name: str, overrides: Mapping[str, Any], config_file: Path | None) -> str:
+    """Where setting ``name`` came from, as a message names it: its flag (in ``overrides``),
+    its environment variable, or its key in ``config_file``."""
+    if name in overrides:
+        return option_flag(name)
+    if _env_set(name):
+        return env_name(name)
+    return name if config_file is None else f"{name} in {config_file}"
+
+
 def _describe(
     exc: ValidationError,
     overrides: Mapping[str, Any],
@@ -397,7 +430,7 @@ def load_settings(config_file: Path | None = None, **overrides: Any) -> ServiceS
             dotenv_settings: PydanticBaseSettingsSource,
             file_secret_settings: PydanticBaseSettingsSource,
         ) -> tuple[PydanticBaseSettingsSource, ...]:
-            sources = (init_settings, env_settings)
+            sources = (init_settings, _EnvironmentSource(settings_cls))
             return sources if file_source is None else (*sources, file_source)
 
     try:

@@ -86,21 +86,20 @@ def _check_endpoints(endpoints: Sequence[str], option: str) -> None:
             raise ZenohConfigError(f"{option}: {exc}") from None
 
 
-def _load_file(path: Path) -> zenoh.Config:
+def _load_file(path: Path, label: str) -> zenoh.Config:
     if not path.exists():
-        raise ZenohConfigError(f"--zenoh-config {path}: no such file")
+        raise ZenohConfigError(f"{label} {path}: no such file")
     if not path.is_file():
-        raise ZenohConfigError(f"--zenoh-config {path}: not a file")
+        raise ZenohConfigError(f"{label} {path}: not a file")
     if path.suffix not in _CONFIG_SUFFIXES:
         raise ZenohConfigError(
-            f"--zenoh-config {path}: name a Zenoh config file ending in "
-            f"{', '.join(_CONFIG_SUFFIXES)}"
+            f"{label} {path}: name a Zenoh config file ending in {', '.join(_CONFIG_SUFFIXES)}"
         )
     try:
         config: zenoh.Config = zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
         raise ZenohConfigError(
-            f"--zenoh-config {path}: not a valid Zenoh config ({zenoh_error_text(exc)})"
+            f"{label} {path}: not a valid Zenoh config ({zenoh_error_text(exc)})"
         ) from None
     return config
 
@@ -122,6 +121,7 @@ def build_config(
     reconnect: bool = False,
     multicast_scouting: bool | None = False,
     extra: Mapping[str, Any] | None = None,
+    config_label: str = "--zenoh-config",
 ) -> zenoh.Config:
     """The one Zenoh config builder.
 
@@ -131,7 +131,8 @@ def build_config(
     router or peer (:data:`WAIT_FOREVER`: as long as it takes; None: Zenoh's default).
     ``reconnect``: keep retrying connect endpoints (every 0.1 s backing off to 1 s) instead
     of failing. ``multicast_scouting`` None keeps the file's. ``extra`` maps config paths to
-    JSON values, applied last. ZenohConfigError (one sentence) for a bad endpoint or file.
+    JSON values, applied last. ZenohConfigError (one sentence) for a bad endpoint or file;
+    ``config_label`` names where ``config_file`` came from in it (a flag, a variable).
     """
     _check_endpoints(listen, "--listen")
     _check_endpoints(connect, "--connect")
@@ -139,8 +140,8 @@ def build_config(
     if config_file is None:
         config: zenoh.Config = zenoh.Config()
     else:
-        config = _load_file(Path(config_file))
-        source = f"--zenoh-config {config_file}"
+        config = _load_file(Path(config_file), config_label)
+        source = f"{config_label} {config_file}"
     settings: dict[str, Any] = {}
     if multicast_scouting is not None:
         settings["scouting/multicast/enabled"] = multicast_scouting
@@ -168,6 +169,7 @@ def service_config(
     listen: Sequence[str],
     connect: Sequence[str],
     config_file: Path | None = None,
+    config_label: str = "--zenoh-config",
 ) -> zenoh.Config:
     """The service's policy: ``config_file`` (or the embedded default), then the options.
 
@@ -186,4 +188,5 @@ def service_config(
         connect_timeout_s=WAIT_FOREVER,
         reconnect=True,
         multicast_scouting=False if config_file is None else None,
+        config_label=config_label,
     )
