@@ -1,5 +1,7 @@
 # Two commands for a newcomer: `make demo` and `make test`. Both create .venv when needed.
 PYTHON ?= python3
+DEMO_PORT ?=
+CONSOLE_ARGS ?=
 BENCH_ARGS ?=
 SOAK_ARGS ?=
 UV_VERSION ?= 0.13.8
@@ -11,7 +13,7 @@ RUNTIME := $(VENV)/.runtime
 STAMP   := $(VENV)/.installed
 ZENOH_CLI := $(CACHE)/zenoh-cli-$(ZENOH_CLI_VERSION)
 
-.PHONY: demo test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
+.PHONY: demo console test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
 	test-docker test-interop clean
 
 # Two stamps: the runtime dependencies (enough for `make demo`), and the test extras on top
@@ -28,8 +30,19 @@ $(STAMP): $(RUNTIME)
 	$(BIN)/python -m pip install --quiet -e '.[test,ui-test]'
 	touch $(STAMP)
 
+# The demo's service listens on DEMO_PORT of 127.0.0.1 (make variable or environment), else on
+# a free port.
 demo: $(RUNTIME)
-	$(BIN)/python -m tracker_homing.sim.demo
+	$(BIN)/python -m tracker_homing.sim.demo $(if $(DEMO_PORT),--port $(DEMO_PORT))
+
+# The operator console with its extra (viser) on http://127.0.0.1:8080, for the service at
+# TRACKER_HOMING_CONNECT (default tcp/127.0.0.1:7447); CONSOLE_ARGS for more options.
+$(VENV)/.console: $(RUNTIME)
+	$(BIN)/python -m pip install --quiet -e '.[console]'
+	touch $@
+
+console: $(VENV)/.console
+	$(BIN)/tracker-homing console $(CONSOLE_ARGS)
 
 test: lint typecheck pytest
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import socket
 import subprocess
 import sys
@@ -11,15 +12,16 @@ from pathlib import Path
 import pytest
 
 from support.service import ServiceProcess
-from support.sessions import get_json_when_ready, open_session
+from support.sessions import free_port, get_json_when_ready, open_session
 from tracker_homing.sim.demo import DemoFailed, demo_service
 
 DEMO = [sys.executable, "-m", "tracker_homing.sim.demo"]
 OLD_DEFAULT_PORT = 7447
+REPO = Path(__file__).resolve().parents[2]
 
 
-def _run_demo() -> tuple[int, str, str]:
-    done = subprocess.run(DEMO, capture_output=True, text=True, timeout=180, check=False)
+def _run_demo(*args: str) -> tuple[int, str, str]:
+    done = subprocess.run([*DEMO, *args], capture_output=True, text=True, timeout=180, check=False)
     return done.returncode, done.stdout, done.stderr
 
 
@@ -77,3 +79,37 @@ def test_a_service_that_does_not_start_fails_the_demo_in_one_line(tmp_path: Path
     message = str(caught.value)
     assert message.startswith(f"the service on {endpoint} did not start: tracker-homing: ")
     assert "cannot listen there" in message and "\n" not in message
+
+
+def test_the_demo_runs_on_the_port_it_is_given() -> None:
+    port = free_port()
+    code, stdout, stderr = _run_demo("--port", str(port))
+    _assert_demo_passed(code, stdout, stderr)
+    assert f"service (peer, tcp/127.0.0.1:{port})" in stdout
+
+
+@pytest.mark.parametrize("port", ["0", "65536", "http"])
+def test_a_bad_demo_port_is_one_line_and_exit_2(port: str) -> None:
+    code, stdout, stderr = _run_demo("--port", port)
+    assert (code, stdout) == (2, "")
+    assert stderr == f"tracker-homing demo: --port: must be a TCP port 1 … 65535 (got {port!r})\n"
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="no make")
+def test_make_demo_takes_demo_port_as_a_variable_or_from_the_environment() -> None:
+    def demo_line(*args: str, env: dict[str, str] | None = None) -> str:
+        done = subprocess.run(
+            ["make", "-n", "-C", str(REPO), "demo", *args],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=True,
+            env=env,
+        )
+        [line] = [x for x in done.stdout.splitlines() if "tracker_homing.sim.demo" in x]
+        return line.strip()
+
+    assert demo_line("DEMO_PORT=7500").endswith("tracker_homing.sim.demo --port 7500")
+    env = {"PATH": "/usr/bin:/bin", "DEMO_PORT": "7501"}
+    assert demo_line(env=env).endswith("tracker_homing.sim.demo --port 7501")
+    assert demo_line(env={"PATH": "/usr/bin:/bin"}).endswith("tracker_homing.sim.demo")

@@ -1,6 +1,7 @@
 """`make demo`: the service homing a simulated tracker, end to end, on a port of its own.
 
-Starts `tracker-homing serve` (peer mode, listening on a free port of 127.0.0.1, no router)
+Starts `tracker-homing serve` (peer mode, listening on a free port of 127.0.0.1 or on
+``--port``, make's ``DEMO_PORT``; no router)
 as a child process, waits until it has announced that it serves and is still alive, then,
 through the service's Zenoh interface only and only on that port, teaches P1, P2, P3 of a
 simulated tracker with a hidden base frame and prints the homed pose of a few known
@@ -11,6 +12,7 @@ leaves nothing running; a service that does not start, or dies, fails it with on
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import math
 import queue
@@ -20,9 +22,9 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import orjson
 import zenoh
@@ -125,9 +127,28 @@ def _pose_after(poses: queue.Queue[dict[str, Any]], seq: int, timeout_s: float =
             return doc
 
 
-def main() -> int:
-    """Runs the demo; returns the exit code (0, or 1 with one line on stderr)."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"tracker-homing demo: {message.removeprefix('argument ')}\n")
+
+
+def _port(text: str) -> int:
+    if not text.isdecimal() or not 1 <= int(text) <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a TCP port 1 … 65535 (got {text!r})")
+    return int(text)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the demo; returns the exit code (0; 1 with one line on stderr; 2 for a bad
+    ``--port``)."""
+    parser = _Parser(
+        prog="tracker-homing demo", description="The service homing a simulated tracker."
+    )
+    parser.add_argument(
+        "--port", type=_port, help="the service's port on 127.0.0.1 (default: a free one)"
+    )
+    port = parser.parse_args(argv).port
+    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
     print(f"tracker-homing demo: service (peer, {endpoint}) + simulated tracker\n")
     try:
         with (
