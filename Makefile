@@ -13,7 +13,7 @@ RUNTIME := $(VENV)/.runtime
 STAMP   := $(VENV)/.installed
 ZENOH_CLI := $(CACHE)/zenoh-cli-$(ZENOH_CLI_VERSION)
 
-.PHONY: demo console test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
+.PHONY: demo console worked-session test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
 	test-docker test-interop clean
 
 # Two stamps: the runtime dependencies (enough for `make demo`), and the test extras on top
@@ -43,6 +43,11 @@ $(VENV)/.console: $(RUNTIME)
 
 console: $(VENV)/.console
 	$(BIN)/tracker-homing console $(CONSOLE_ARGS)
+
+# Runs the README's "A worked homing session" for real (the service, the simulator, every
+# command) and rewrites that section with what the commands printed.
+worked-session: $(STAMP)
+	PYTHONPATH=tests $(BIN)/python -m support.worked_session README.md
 
 test: lint typecheck pytest
 

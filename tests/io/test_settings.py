@@ -318,6 +318,14 @@ def test_service_config_file_then_options(tmp_path: Path) -> None:
     assert json.loads(embedded.get_json("scouting/multicast/enabled")) is False
 
 
+def test_the_service_never_connects_to_where_it_listens() -> None:
+    own, router = "tcp/127.0.0.1:7500", "tcp/10.9.9.9:7447"
+    config = service_config(None, [own], [own, router])
+    assert json.loads(config.get_json("connect/endpoints")) == [router]
+    default = service_config(None, [], ["tcp/127.0.0.1:7447"])  # the default listen endpoint
+    assert json.loads(default.get_json("connect/endpoints")) == []
+
+
 def test_client_config_fails_fast_without_a_peer() -> None:
     config = client_config(["tcp/127.0.0.1:1"], 0.2)
     assert json.loads(config.get_json("mode")) == "client"

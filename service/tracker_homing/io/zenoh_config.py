@@ -175,11 +175,14 @@ def service_config(
 
     Embedded default: peer mode listening on tcp/127.0.0.1:7447, multicast scouting off.
     The session waits for its connect endpoints as long as it takes and reconnects to them
-    (a client-mode service needs its router; peers open at once either way).
+    (a client-mode service needs its router; peers open at once either way). It never
+    connects to an endpoint it listens on itself (``TRACKER_HOMING_CONNECT`` exported for the
+    client commands in the shell that starts the service, say).
     """
     if config_file is None:
         mode = mode or "peer"
         listen = listen or ([DEFAULT_ENDPOINT] if mode != "client" else [])
+    connect = [endpoint for endpoint in connect if endpoint not in listen]
     return build_config(
         mode,
         listen,
