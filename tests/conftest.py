@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import socket
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -11,6 +12,11 @@ import pytest
 import zenoh
 
 from support.sessions import Mode, RouterProcess, SessionFactory, open_session
+
+# The service and the client commands read TRACKER_HOMING_* (an endpoint, a Zenoh config, any
+# setting): one exported in the shell that runs the tests must not reach their processes.
+for _name in [name for name in os.environ if name.upper().startswith("TRACKER_HOMING_")]:
+    del os.environ[_name]
 
 
 @pytest.fixture

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
@@ -20,8 +21,15 @@ OLD_DEFAULT_PORT = 7447
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _run_demo(*args: str) -> tuple[int, str, str]:
-    done = subprocess.run([*DEMO, *args], capture_output=True, text=True, timeout=180, check=False)
+def _run_demo(*args: str, env: dict[str, str] | None = None) -> tuple[int, str, str]:
+    done = subprocess.run(
+        [*DEMO, *args],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+        env={**os.environ, **(env or {})},
+    )
     return done.returncode, done.stdout, done.stderr
 
 
@@ -66,6 +74,17 @@ def test_demo_never_commands_another_service_on_7447(tmp_path: Path) -> None:
     assert ok and status["teach_point_order"] == 0 and status["home_done"] is False
     assert status["last_result"] is None and status["last_error"] is None
     assert status["samples"]["accepted"] == 0
+    assert not [line for line in other.lines if "teach" in line or "reset" in line]
+
+
+def test_the_demo_ignores_an_endpoint_exported_for_the_client_commands(tmp_path: Path) -> None:
+    """TRACKER_HOMING_CONNECT names another service: the demo's service must not join it."""
+    with ServiceProcess(tmp_path) as other:
+        code, stdout, stderr = _run_demo(env={"TRACKER_HOMING_CONNECT": other.endpoint})
+        _assert_demo_passed(code, stdout, stderr)
+        with open_session("client", connect=[other.endpoint]) as session:
+            [(ok, status)] = get_json_when_ready(session, "tracker/vive1/status")
+    assert ok and status["teach_point_order"] == 0 and status["last_result"] is None
     assert not [line for line in other.lines if "teach" in line or "reset" in line]
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import queue
 import socket
 import subprocess
@@ -33,6 +34,7 @@ from ..contract.exit_codes import CommandFailed
 from ..contract.keys import DEFAULT_TRACKER
 from ..core.rotations import Quat, Vec3, quat_angle_deg, zyx_deg_to_quat
 from ..io.client import Reply, TrackerClient, client_config, open_session
+from ..io.settings import ENV_PREFIX
 from .simulator import SimulatedTracker
 
 TRACKER = DEFAULT_TRACKER
@@ -60,8 +62,16 @@ def demo_service(folder: Path, endpoint: str) -> Iterator[subprocess.Popen[str]]
         *("--tracker", TRACKER, "--listen", endpoint),
         *("--calibration-path", str(folder / "{id}.json")),
     ]
+    # Its settings are these options alone: a TRACKER_HOMING_CONNECT exported for the client
+    # commands would connect the demo's service to another one, and the demo would command both.
+    env = {name: value for name, value in os.environ.items() if not name.startswith(ENV_PREFIX)}
     proc = subprocess.Popen(
-        cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        cmd,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
     )
     state = threading.Condition()
     seen: dict[str, Any] = {"ready": False, "ended": False, "last": ""}
