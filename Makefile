@@ -49,7 +49,10 @@ console: $(VENV)/.console
 worked-session: $(STAMP)
 	PYTHONPATH=tests $(BIN)/python -m support.worked_session README.md
 
-test: lint typecheck pytest
+# Two stages, each with a line saying how long it took (.ci/stage).
+test: $(STAMP)
+	@.ci/stage lint $(MAKE) --no-print-directory lint typecheck
+	@.ci/stage tests $(MAKE) --no-print-directory pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check service tests bench deploy

@@ -72,6 +72,7 @@ def test_every_client_command_reaches_the_service_through_the_variable(cell: Cel
     replies: dict[str, tuple[int, str, str]] = {}
     for argv in (
         ["calibration"],
+        ["export", "--format", "json", "--json"],
         ["cancel"],
         ["sim", "goto", "0", "0", "0"],
         ["teach", "--samples", "20"],
