@@ -24,6 +24,7 @@ import pty
 import re
 import select
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -315,7 +316,8 @@ def replace_section(readme: str, section: str) -> str:
 
 # ---------------------------------------------------------------------- running
 _ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
-_KILL = re.compile(r"kill((?: %\d+)+)(?:; wait((?: %\d+)+))?")
+_KILL = re.compile(r"kill((?: %\d+)+)(?:; wait(?: %\d+)+)?")
+"""``kill %N …`` and ``kill %N; wait %N``: the jobs are stopped and waited for either way."""
 
 
 def as_shown(raw: str) -> str:
@@ -464,8 +466,6 @@ def _group_alive(pgid: int) -> bool:
 
 
 def _free_port() -> int:
-    import socket
-
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port: int = probe.getsockname()[1]
