@@ -13,8 +13,8 @@ RUNTIME := $(VENV)/.runtime
 STAMP   := $(VENV)/.installed
 ZENOH_CLI := $(CACHE)/zenoh-cli-$(ZENOH_CLI_VERSION)
 
-.PHONY: demo console worked-session test lint typecheck pytest test-ui screenshots bench bench-core soak schemas lock \
-	test-docker test-interop clean
+.PHONY: demo console worked-session test lint typecheck pytest test-ui screenshots bench \
+	bench-core soak schemas lock test-docker test-interop clean
 
 # Two stamps: the runtime dependencies (enough for `make demo`), and the test extras on top
 # (everything else). Each is redone when it is missing or older than pyproject.toml, so
