@@ -153,6 +153,11 @@ BAD_VALUES: list[tuple[list[str], dict[str, str], str]] = [
         {CONNECT: '["tcp/127.0.0.1:7447", {}]'},
         "TRACKER_HOMING_CONNECT: must be one endpoint or a JSON list",
     ),
+    (
+        ["feed", "mocap", "--system", "mock", "--body", "a=vive1"],
+        {CONNECT: "7447"},
+        "TRACKER_HOMING_CONNECT: endpoint '7447' names no protocol",
+    ),
     (["verify", "--point", "1"], {ZENOH_CONFIG: "/no/such.json5"}, "/no/such.json5: no such file"),
     (["zero"], {ZENOH_CONFIG: ""}, "TRACKER_HOMING_ZENOH_CONFIG: is empty"),
     (["serve"], {ZENOH_CONFIG: "/no/such.json5"}, "TRACKER_HOMING_ZENOH_CONFIG /no/such.json5"),

@@ -63,6 +63,12 @@ def _bridge(args: argparse.Namespace, stop: threading.Event) -> int:
     return run_bridge(args, stop)
 
 
+def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .feed import run_feed
+
+    return run_feed(args, stop)
+
+
 def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from .serve import run_serve
 
@@ -174,6 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     from ..console.cli import add_console_arguments
     from ..io.client import DEFAULT_AVERAGING_TIMEOUT_S, DEFAULT_TIMEOUT_S
+    from .feed import add_feed_arguments
     from .health import add_health_arguments
     from .serve import add_serve_arguments
 
@@ -218,6 +225,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_tracker_options(watch)
     add_connection_options(watch, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")
     add_duration_option(watch)
+    watch.add_argument(
+        "--jitter",
+        type=number(int, ge=2, le=10_000),
+        nargs="?",
+        const=100,
+        metavar="N",
+        help="also show the noise of the last N poses [mm, deg]: check it before teaching (100)",
+    )
     watch.set_defaults(run=_watch)
     _add_sim(commands)
     bridge = commands.add_parser("mavlink-bridge", help="MAVLink in, raw samples out on Zenoh")
@@ -228,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
     bridge.add_argument("--convention", choices=CONVENTIONS, default=CONVENTIONS[0])
     bridge.add_argument("--mavlink-tracker", action="append", default=[], metavar="SYSID:COMPID=ID")
     bridge.set_defaults(run=_bridge)
+    feed = commands.add_parser(
+        "feed", help="real trackers in: motion capture (mocap) or SteamVR (openvr)"
+    )
+    add_feed_arguments(feed, _feed)
     console = commands.add_parser(
         "console", help="the operator console (a web page)", description="The operator console."
     )
