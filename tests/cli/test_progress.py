@@ -3,6 +3,7 @@ none in a pipe, and ``watch --jitter``'s noise figures against the simulator's k
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import pty
@@ -16,11 +17,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from scipy.spatial.transform import Rotation
 
 from support.cli import CLI, STOP_WITHIN_S, CliProcess
 from support.service import Cell, served
-from tracker_homing.cli.progress import Spread, hold_still, progress_line, spread_of
+from support.sessions import SessionFactory, free_port, tcp_endpoint
+from tracker_homing.cli.progress import (
+    AveragingProgress,
+    Spread,
+    hold_still,
+    progress_line,
+    spread_of,
+)
+from tracker_homing.contract.keys import TrackerKeys
 
 LINE = re.compile(r"(teach|zero|verify)( P\d)?: (\d+)/(\d+) samples, peak spread ([\d.]+) mm")
 
@@ -179,3 +189,25 @@ def test_ctrl_c_on_a_terminal_stops_within_a_second(cell: Cell) -> None:
     assert '"error": "cancelled"' in stdout
     assert took < STOP_WITHIN_S, f"{took:.2f} s"
     assert "Traceback" not in teach.text and "Exception" not in teach.text
+
+
+def test_the_progress_thread_has_left_its_query_when_the_command_ends(
+    zsession: SessionFactory,
+) -> None:
+    """The command closes its session right after: a status query of the progress thread still
+    in flight then made close() fail ("Already borrowed") and the process abort (exit -6)."""
+    endpoint = tcp_endpoint(free_port())
+    service = zsession("peer", listen=[endpoint])
+    held: list[zenoh.Query] = []
+    asked = threading.Event()
+
+    def on_status(query: zenoh.Query) -> None:  # never answered: the query stays in flight
+        held.append(query)
+        asked.set()
+
+    service.declare_queryable("tracker/vive1/status", on_status)
+    session = zsession("client", connect=[endpoint])
+    progress = AveragingProgress(session, TrackerKeys("tracker", "vive1"), io.StringIO())
+    with progress:
+        assert asked.wait(10.0), "the progress thread never asked for the status"
+    assert not progress._thread.is_alive()  # out of its query: the session may close now

@@ -37,6 +37,10 @@ RISE_SHARE = 0.1
 
 CLEAR = "\r\033[K"
 
+LEAVE_S = 0.5
+"""The end of a command waits at most this long for the thread to leave its query [s]; it
+leaves within a poll of the client (50 ms) once told."""
+
 
 @dataclass(frozen=True)
 class Spread:
@@ -159,7 +163,7 @@ class AveragingProgress:
         return progress_line(what, collected, target, spread, still), spread
 
     def _run(self) -> None:
-        client = TrackerClient(self.session, self.keys.tracker, self.keys.prefix)
+        client = TrackerClient(self.session, self.keys.tracker, self.keys.prefix, stop=self._done)
         before: Spread | None = None
         while not self._done.wait(REFRESH_S):
             try:
@@ -180,11 +184,13 @@ class AveragingProgress:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        # No wait for the thread (it may be inside a status query): once done is set under
-        # the lock, it writes nothing more.
+        # Once done is set under the lock, the thread writes nothing more; its status query
+        # ends at once (done is its client's stop), and the command closes the session only
+        # after the thread has left it: a close under a query in flight aborts the process.
         with self._writing:
             self._done.set()
             self.stream.write(CLEAR)
             self.stream.flush()
+        self._thread.join(LEAVE_S)
         if self._subscriber is not None:
             self._subscriber.undeclare()
