@@ -14,6 +14,7 @@ import json
 import shutil
 import subprocess
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +32,8 @@ from support.deploy import (
     router,
     secure_router_overrides,
 )
+from support.processes import LoggedProcess
+from support.service import READY_LINE, ServiceProcess
 from support.sessions import wait_until
 
 SECURE_ROUTER = SECURE_DIR / "router.json5"
@@ -337,3 +340,65 @@ def test_tls_listener_with_generated_certs(tmp_path: Path) -> None:
             finally:
                 pub.undeclare()
                 sub.undeclare()
+
+
+# --- one service per tracker under the secure ACL ------------------------------------------
+
+CHECK_RULES = {  # the service role's rules for its start-up checks, by what they let it see
+    "alive token": ("service_check_alive", "service_check_alive_answers"),
+    "status reply": ("service_check_status", "service_check_status_answers"),
+}
+
+
+def _secure_service(folder: Path, endpoint: str) -> ServiceProcess:
+    """`serve` for vive1 with the committed secure service config, on ``endpoint``."""
+    folder.mkdir(exist_ok=True)
+    config = ["--zenoh-config", str(SECURE_DIR / "service.json5"), "--connect", endpoint]
+    return ServiceProcess(folder, config, listen=False)
+
+
+def test_a_second_service_under_the_secure_acl_exits_2(secure_ep: str, tmp_path: Path) -> None:
+    # Another folder for the second one: what stops it must be the Zenoh check, as on a
+    # second host, not the calibration file's lock.
+    with _secure_service(tmp_path / "first", secure_ep) as first:
+        second = _secure_service(tmp_path / "second", secure_ep)
+        with _stopped_after(second.launch()) as process:
+            code = process.wait_exit(20.0)
+            assert code == 2, process.log()
+        line = second.wait_for_log("cannot serve")
+        assert f"is already served by Zenoh id {_zid_of(first)}" in line, line
+        assert first.proc is not None and first.proc.poll() is None  # the first one serves on
+
+
+@contextmanager
+def _stopped_after(process: LoggedProcess) -> Iterator[LoggedProcess]:
+    """``process``, stopped when the block ends while it still runs (a failed test)."""
+    try:
+        yield process
+    finally:
+        if process.proc.poll() is None:
+            process.stop()
+
+
+def _zid_of(service: ServiceProcess) -> str:
+    line = service.wait_for_log(READY_LINE)
+    return line.rsplit("(Zenoh id ", 1)[1].rstrip(")")
+
+
+@pytest.mark.parametrize("denied", sorted(CHECK_RULES))
+def test_a_denied_uniqueness_check_stops_the_service(denied: str, tmp_path: Path) -> None:
+    """A denied query comes back empty, like an unanswered one: the service must notice."""
+    policies = json.loads(
+        zenoh.Config.from_file(str(SECURE_ROUTER)).get_json("access_control/policies")
+    )
+    for policy in policies:
+        policy["rules"] = [r for r in policy["rules"] if r not in CHECK_RULES[denied]]
+    overrides = {**secure_router_overrides(), "access_control/policies": policies}
+    with router(SECURE_ROUTER, overrides) as proc:
+        service = _secure_service(tmp_path, proc.endpoint)
+        with _stopped_after(service.launch()) as process:
+            code = process.wait_exit(20.0)
+            assert code == 2, process.log()
+        line = service.wait_for_log("cannot serve")
+        assert "the check that no other service serves it is denied" in line, line
+        assert f"does not see its own {denied}" in line, line

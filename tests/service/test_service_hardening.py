@@ -181,6 +181,7 @@ def test_only_trigger_values_run_a_put_command(tmp_path: Path) -> None:
             "executed": 0,
             "falling_edge": len(FALLING),
             "invalid": len(INVALID),
+            "not_put": 0,
         }
         assert status["last_result"] is None  # nothing ran
         for payload in TRIGGERS:
@@ -193,6 +194,33 @@ def test_only_trigger_values_run_a_put_command(tmp_path: Path) -> None:
         )
         assert cell.status()["last_result"]["command"] == "reset"
         publisher.undeclare()
+
+
+def test_a_delete_on_a_command_key_runs_nothing(tmp_path: Path) -> None:
+    """Only puts and gets are commands (contract §11): a DELETE is ignored and counted."""
+    with served(tmp_path, ARGS) as cell:
+        cell.home()
+        key = cell.keys().cmd("reset")
+        deletes = 3
+        for _ in range(deletes):
+            cell.session.delete(key)
+        # barrier: a falling edge on the same key from the same session arrives after them
+        cell.session.put(key, b"false")
+        wait_until(
+            lambda: cell.status()["puts"]["falling_edge"] == 1 or None,
+            10.0,
+            0.05,
+            "the falling edge after the deletes to be counted",
+        )
+        status = cell.status()
+        assert status["puts"] == {
+            "executed": 0,
+            "falling_edge": 1,
+            "invalid": 0,
+            "not_put": deletes,
+        }
+        assert status["home_done"] is True  # the reset did not run
+        assert status["last_result"]["command"] == "teach", status["last_result"]
 
 
 def test_cancel_ends_a_held_teach_and_the_point_is_not_stored(tmp_path: Path) -> None:

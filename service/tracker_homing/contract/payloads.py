@@ -566,13 +566,17 @@ class ServiceInfo(BaseModel):
 
 
 class PutCounters(BaseModel):
-    """Commands sent as a put (no reply): executed, ignored falling edges, refused payloads."""
+    """Samples on ``cmd/*`` (no reply): executed puts, ignored falling edges, refused payloads,
+    and samples of another kind than put, which are never commands."""
 
     model_config = _CLOSED
 
     executed: int = Field(ge=0, description="puts with an empty payload, JSON true or 1")
     falling_edge: int = Field(ge=0, description="puts with JSON false, 0 or null: ignored")
     invalid: int = Field(ge=0, description="puts with any other payload: not executed")
+    not_put: int = Field(
+        ge=0, description="samples of another kind than put (a DELETE): not commands, ignored"
+    )
 
 
 _STATUS_OPTIONAL = ("mavlink_unrouted", "mavlink_out")

@@ -6,7 +6,8 @@ A ``get`` on ``{prefix}/{id}/cmd/<name>`` carries selector parameters (``samples
 command without a reply when its payload is a trigger: empty, JSON ``true`` or ``1``; JSON
 ``false``, ``0`` or ``null`` is the falling edge of a PLC-style boolean and is ignored;
 anything else is invalid and never executed. A verify put may carry the point or expected
-payload itself.
+payload itself. Only puts and gets are commands: any other sample kind (a Zenoh DELETE, a REST
+``DELETE``) is ignored and counted as ``not_put``.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ from ..contract.payloads import CommandFailure
 from .homing import VerifyTarget, failure
 
 CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify"]
-PutKind = Literal["executed", "falling_edge", "invalid"]
+PutKind = Literal["executed", "falling_edge", "invalid", "not_put"]
+"""What a sample on ``cmd/<name>`` did: ``not_put`` is any other sample kind (a DELETE)."""
 
 _PARAMETERS: dict[str, frozenset[str]] = {
     "teach": frozenset({"samples", "timeout"}),

@@ -281,7 +281,8 @@ class TrackerCore:
         return effects
 
     def count_put(self, kind: PutKind) -> None:
-        """Counts a put on a command key by what it did (executed, falling edge, invalid)."""
+        """Counts a sample on a command key by what it did (executed, falling edge, invalid,
+        not a put)."""
         self._puts[kind] += 1
 
     def tick(self, now: float, wall: float) -> Effects | None:
@@ -421,6 +422,7 @@ class TrackerCore:
                 executed=self._puts["executed"],
                 falling_edge=self._puts["falling_edge"],
                 invalid=self._puts["invalid"],
+                not_put=self._puts["not_put"],
             ),
             last_error=self._last_error,
             last_result=self._last_result,

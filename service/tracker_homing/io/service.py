@@ -6,7 +6,9 @@ gets an ``unknown_tracker`` error reply instead of silence. Queries with
 wildcards are answered for every matching tracker (status, calibration) and
 never run a command. One service serves a given ``{prefix}/{id}``: at start it
 refuses to serve a tracker whose ``alive`` token another service holds, and when
-two start at once the later one (by start time, then Zenoh id) gives way.
+two start at once the later one (by start time, then Zenoh id) gives way. Behind a router a
+second session with the service's identity must see the service's own token and status, so
+that an access control denying these checks stops the service instead of blinding it.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("tracker_homing")
 _PEER_QUERY_S = 1.0  # how long start-up waits for another service's token or status
+_SELF_CHECK_S = 3.0  # how long the uniqueness check waits to see the service's own entities
+_SELF_CHECK_POLL_S = 0.05
 _DROP_WAIT_US = 50  # a DROP put waits at most this long for a congested link
 _OVERSIZE_COUNTED = 64  # payloads up to this many times max_payload_bytes are counted
 
@@ -272,6 +276,9 @@ class HomingService:
             name = command_name(rest[-1]) if rest else None
             if server is None or name is None:
                 return
+            if sample.kind != zenoh.SampleKind.PUT:  # only puts and gets are commands
+                server.count_put("not_put")
+                return
             payload = sample.payload
             if len(payload) > self.settings.max_payload_bytes:
                 server.count_put("invalid")
@@ -415,21 +422,109 @@ def refuse_if_served(session: zenoh.Session, prefix: str, trackers: list[str]) -
             )
 
 
-def give_way_if_second(session: zenoh.Session, service: HomingService) -> None:
+def give_way_if_second(
+    session: zenoh.Session, service: HomingService, probe: zenoh.Config | None = None
+) -> None:
     """After declaring: when another service started at the same moment for one of our
-    trackers, the later one (by start time, then Zenoh id) raises :class:`ServiceError`."""
-    me = service.info
-    for tracker in service.trackers:
-        keys = TrackerKeys(service.prefix, tracker)
-        for other in _other_services(session, keys, me.zid):
-            if not isinstance(other, dict):
-                continue
-            try:
-                theirs = (datetime.fromisoformat(str(other["started_at"])), str(other["zid"]))
-            except (KeyError, ValueError):
-                continue
-            if theirs < (me.started_at, me.zid):
-                raise ServiceError(f"{keys.base} is already served by {_describe(other)}")
+    trackers, the later one (by start time, then Zenoh id) raises :class:`ServiceError`.
+
+    With ``probe`` (the config of a second session with the service's own identity, see
+    :func:`probe_config`) the other services are looked for from that session, and each
+    tracker's own ``alive`` token and ``status`` reply must be seen from it too: a router's
+    access control that denies the service these queries makes them come back empty, exactly
+    like a cell with no other service (Zenoh does not tell a denied query from an unanswered
+    one), so without this positive control a second service would start unseen.
+    """
+    if probe is None:
+        for tracker in service.trackers:
+            keys = TrackerKeys(service.prefix, tracker)
+            _give_way(keys, service.info, _other_services(session, keys, service.info.zid))
+        return
+    try:
+        checker = zenoh.open(probe)
+    except zenoh.ZError as exc:
+        raise ServiceError(
+            "cannot open a second Zenoh session to check that no other service serves these "
+            f"trackers: {zenoh_error_text(exc)}"
+        ) from None
+    with checker:
+        for tracker in service.trackers:
+            keys = TrackerKeys(service.prefix, tracker)
+            _see_own_token(checker, keys)
+            _give_way(keys, service.info, _see_own_status(checker, keys, service.info.zid))
+
+
+def _give_way(keys: TrackerKeys, me: ServiceInfo, others: list[dict[str, Any] | None]) -> None:
+    for other in others:
+        if not isinstance(other, dict):
+            continue
+        try:
+            theirs = (datetime.fromisoformat(str(other["started_at"])), str(other["zid"]))
+        except (KeyError, ValueError):
+            continue
+        if theirs < (me.started_at, me.zid):
+            raise ServiceError(f"{keys.base} is already served by {_describe(other)}")
+
+
+def _denied(keys: TrackerKeys, what: str, grant: str) -> ServiceError:
+    return ServiceError(
+        f"{keys.base}: the check that no other service serves it is denied: a session with "
+        f"this service's credentials does not see {what} (a router's access control must "
+        f"allow the service role {grant}; see the secure router config)"
+    )
+
+
+def _see_own_token(checker: zenoh.Session, keys: TrackerKeys) -> None:
+    """Waits until ``checker`` sees an ``alive`` token of ``keys`` (ours is declared)."""
+    deadline = time.monotonic() + _SELF_CHECK_S
+    while not any(
+        r.ok is not None for r in checker.liveliness().get(keys.alive, timeout=_PEER_QUERY_S)
+    ):
+        if time.monotonic() >= deadline:
+            raise _denied(
+                keys,
+                "its own alive token",
+                f"liveliness_query on {keys.alive} and the liveliness_token back",
+            )
+        time.sleep(_SELF_CHECK_POLL_S)
+
+
+def _see_own_status(
+    checker: zenoh.Session, keys: TrackerKeys, mine: str
+) -> list[dict[str, Any] | None]:
+    """The other services answering ``status`` of ``keys``, once ``checker`` got our own."""
+    deadline = time.monotonic() + _SELF_CHECK_S
+    while True:
+        answers = _other_services(checker, keys, None)
+        others = [a for a in answers if not (isinstance(a, dict) and a.get("zid") == mine)]
+        if len(others) < len(answers):
+            return others
+        if time.monotonic() >= deadline:
+            raise _denied(keys, "its own status reply", f"query on {keys.status} and the reply")
+        time.sleep(_SELF_CHECK_POLL_S)
+
+
+def probe_config(settings: ServiceSettings) -> zenoh.Config | None:
+    """The config of the uniqueness check's second session, for a service behind a router
+    (where access control lives): a client of the service's own connect endpoints with its
+    identity (credentials, TLS), listening nowhere; None when it connects to nothing."""
+    config = _session_config(settings)
+    connect = orjson.loads(config.get_json("connect/endpoints") or "[]")
+    if isinstance(connect, dict):  # per-mode endpoints
+        connect = connect.get(orjson.loads(config.get_json("mode") or '"peer"'), [])
+    if not connect:
+        return None
+    probe = {
+        "mode": "client",
+        "connect/endpoints": connect,
+        "listen/endpoints": [],
+        "connect/timeout_ms": round(_SELF_CHECK_S * 1000),
+        "connect/exit_on_failure": True,
+        "scouting/multicast/enabled": False,
+    }
+    for key, value in probe.items():
+        config.insert_json5(key, orjson.dumps(value).decode())
+    return config
 
 
 # --- process --------------------------------------------------------------------------
@@ -544,7 +639,8 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
         try:
             refuse_if_served(session, settings.prefix, settings.trackers)
             service.start(session)
-            give_way_if_second(session, service)
+            behind_router = bool(list(session.info.routers_zid()))
+            give_way_if_second(session, service, probe_config(settings) if behind_router else None)
         except (ServiceError, ValueError, OSError) as exc:
             log.error("cannot serve: %s", exc, extra={"tracker": "-"})
             service.close()
