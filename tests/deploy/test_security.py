@@ -35,6 +35,7 @@ from support.deploy import (
 from support.processes import LoggedProcess
 from support.service import READY_LINE, ServiceProcess
 from support.sessions import wait_until
+from tracker_homing.core import ros2_messages as ros
 
 SECURE_ROUTER = SECURE_DIR / "router.json5"
 
@@ -350,11 +351,11 @@ CHECK_RULES = {  # the service role's rules for its start-up checks, by what the
 }
 
 
-def _secure_service(folder: Path, endpoint: str) -> ServiceProcess:
+def _secure_service(folder: Path, endpoint: str, *args: str) -> ServiceProcess:
     """`serve` for vive1 with the committed secure service config, on ``endpoint``."""
     folder.mkdir(exist_ok=True)
     config = ["--zenoh-config", str(SECURE_DIR / "service.json5"), "--connect", endpoint]
-    return ServiceProcess(folder, config, listen=False)
+    return ServiceProcess(folder, [*config, *args], listen=False)
 
 
 def test_a_second_service_under_the_secure_acl_exits_2(secure_ep: str, tmp_path: Path) -> None:
@@ -402,3 +403,80 @@ def test_a_denied_uniqueness_check_stops_the_service(denied: str, tmp_path: Path
         line = service.wait_for_log("cannot serve")
         assert "the check that no other service serves it is denied" in line, line
         assert f"does not see its own {denied}" in line, line
+
+
+# --- ROS 2 under the same roles ------------------------------------------------------------
+
+TRIGGER_REQUEST = b"\x00\x01\x00\x00\x00"  # std_srvs/srv/Trigger_Request: one placeholder byte
+RAW = json.dumps(
+    {
+        "position": {"x": 0.1, "y": 0.2, "z": 0.3},
+        "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0},
+    }
+)
+
+
+def _trigger(session: zenoh.Session, service: str) -> list[tuple[bool, bytes]]:
+    """A Trigger call as rmw_zenoh_cpp's client makes it: (ok, payload) per reply."""
+    key = ros.data_key(
+        0, ros.Endpoint("SS", f"/tracker_homing/vive1/{service}", ros.TRIGGER, ros.Qos())
+    )
+    replies = session.get(
+        key,
+        payload=TRIGGER_REQUEST,
+        attachment=ros.encode_attachment(1, 0, bytes(16)),
+        target=zenoh.QueryTarget.ALL_COMPLETE,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=WAIT_S,
+    )
+    out = []
+    for reply in replies:
+        sample = reply.ok if reply.ok is not None else reply.err
+        assert sample is not None
+        out.append((reply.ok is not None, sample.payload.to_bytes()))
+    return out
+
+
+def _status(session: zenoh.Session) -> dict[str, object]:
+    [(ok, payload)] = get_until_replied(session, "tracker/vive1/status")
+    assert ok, payload
+    doc = json.loads(payload)
+    assert isinstance(doc, dict)
+    return doc
+
+
+def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_path: Path) -> None:
+    service = _secure_service(tmp_path, secure_ep, "--ros2", "--ros2-domain", "0")
+    pose_key = ros.data_key(
+        0, ros.Endpoint("MP", "/tracker_homing/vive1/pose", ros.POSE_STAMPED, ros.Qos())
+    )
+    poses = Inbox()
+    with (
+        service,
+        open_role("operator", secure_ep) as operator,
+        open_role("viewer", secure_ep) as viewer,
+        open_role("feed", secure_ep) as feed,
+    ):
+        line = service.wait_for_log("ROS 2 node /tracker_homing")
+        assert "8 Trigger services" in line, line
+        assert not any("ROS 2 without access control" in x for x in service.lines)
+        sub = viewer.declare_subscriber(pose_key, lambda s: poses.add("pose"))
+        try:
+            # a viewer receives the ROS 2 poses of the raw samples a feed sends
+            assert wait_until(
+                lambda: feed.put("tracker/vive1/raw", RAW) or poses.wait_for("pose", 0.05)
+            ), "the viewer got no ROS 2 pose"
+            # an operator's call runs (retried: the service's declarations take a moment)
+            assert wait_until(lambda: _trigger(operator, "reset") != []), "no reply to reset"
+            assert _status(viewer)["last_result"]["command"] == "reset"  # type: ignore[index]
+            # a viewer's call is dropped by the router: no reply, nothing runs
+            assert _trigger(viewer, "load") == []
+            status = _status(viewer)
+            assert status["last_error"] is None and status["pending"] is None, status
+            # positive control: the same call from an operator runs (and fails: no file yet)
+            [(ok, payload)] = _trigger(operator, "load")
+            response = ros.TYPESTORE.deserialize_cdr(payload, "std_srvs/srv/Trigger_Response")
+            assert ok and response.success is False
+            assert _status(viewer)["last_error"]["command"] == "load"  # type: ignore[index]
+        finally:
+            sub.undeclare()

@@ -3,7 +3,8 @@
 Per tracker ID: ``/tracker_homing/ID/pose`` (PoseStamped) and one transform on ``/tf`` for every
 output pose, the taught frame on ``/tf_static`` (transient local, depth 1) and Trigger services
 ``/tracker_homing/ID/{teach,zero,reset,load,cancel,verify_p1,verify_p2,verify_p3}`` that run
-the same code path as the Zenoh commands; ``/diagnostics`` at 1 Hz. Each entity has its
+the same code path as the Zenoh commands (none with ``ros2_read_only``); ``/diagnostics`` at
+1 Hz. Each entity has its
 liveliness token under ``@ros2_lv`` so that ROS 2 tools see it.
 
 Poses are published on the thread that publishes the tracker's ``homed`` pose (outside its
@@ -194,6 +195,7 @@ class Ros2Node:
 
     def __init__(self, session: zenoh.Session, settings: ServiceSettings) -> None:
         entities = self._entities = _Entities(session, settings.ros_domain())
+        self._read_only = settings.ros2_read_only
         self._node = entities.token(ros.node_token(entities.domain, entities.zid, NODE))
         self._tf = _Publisher(entities, "/tf", ros.TF_MESSAGE, POSE_QOS)
         self._tf_static = _Publisher(entities, "/tf_static", ros.TF_MESSAGE, STATIC_QOS)
@@ -229,16 +231,18 @@ class Ros2Node:
         """Declares the Trigger services of ``servers`` and starts /tf_static and diagnostics."""
         self._servers = servers
         for tracker, server in servers.items():
-            for name, request in _REQUESTS.items():
+            for name, request in _REQUESTS.items() if not self._read_only else ():
                 service = f"/{NODE.name}/{tracker}/{name}"
                 self._services.append(_Service(self._entities, service, server, request))
         self._thread.start()
         log.info(
-            "ROS 2 node /%s in domain %d: %d publishers, %d Trigger services",
+            "ROS 2 node /%s in domain %d: %d publishers, %s",
             NODE.name,
             self._entities.domain,
             3 + len(self._trackers),
-            len(self._services),
+            "no Trigger services (read-only)"
+            if self._read_only
+            else f"{len(self._services)} Trigger services",
         )
 
     def close(self) -> None:

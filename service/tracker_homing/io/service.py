@@ -574,6 +574,30 @@ def check_ros2_packages(settings: ServiceSettings) -> None:
         )
 
 
+_IDENTITIES = (  # what lets a router's access control tell this session from another
+    "transport/auth/usrpwd/user",
+    "transport/link/tls/connect_certificate",
+    "transport/auth/pubkey/private_key_file",
+    "transport/auth/pubkey/private_key_pem",
+)
+
+
+def warn_if_ros2_open(settings: ServiceSettings, config: zenoh.Config) -> None:
+    """Warns when ROS 2 Trigger services are offered by a session without an identity: then
+    no access control can keep any ROS 2 node of the domain from commanding the trackers."""
+    if not settings.ros2 or settings.ros2_read_only:
+        return
+    if any(orjson.loads(config.get_json(path) or "null") for path in _IDENTITIES):
+        return
+    log.warning(
+        "ROS 2 without access control: any ROS 2 node in domain %d that reaches this service "
+        "can teach, zero, reset or load its trackers through the Trigger services; use the "
+        "secure deployment (credentials and the router's roles) or --ros2-read-only",
+        settings.ros_domain(),
+        extra={"tracker": "-"},
+    )
+
+
 def _session_config(settings: ServiceSettings) -> zenoh.Config:
     config = service_config(settings.mode, settings.listen, settings.connect, settings.zenoh_config)
     # A payload of up to 64 times the limit reaches the service and is counted as too_large
@@ -601,6 +625,7 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
         log.error("cannot serve: %s", exc, extra={"tracker": "-"})
         return ExitCode.USAGE
     config = _session_config(settings)
+    warn_if_ros2_open(settings, config)
     opened: list[zenoh.Session] = []
     failures: list[Exception] = []
 

@@ -115,6 +115,9 @@ class ServiceSettings(HomingParams, BaseSettings):
     ros2: bool = Field(
         False, description="also serve the trackers as the ROS 2 node /tracker_homing"
     )
+    ros2_read_only: bool = Field(
+        False, description="with ros2: publish the topics but offer no Trigger services"
+    )
     ros2_domain: Annotated[int | None, CliOption("ID")] = Field(
         None, ge=0, le=232, description="ROS domain id; default ROS_DOMAIN_ID, else 0"
     )
@@ -175,6 +178,8 @@ class ServiceSettings(HomingParams, BaseSettings):
     @model_validator(mode="after")
     def _ros2_names(self) -> ServiceSettings:
         if not self.ros2:
+            if self.ros2_read_only:
+                raise ValueError("ros2_read_only is a setting of the ROS 2 node: add ros2")
             return self
         self.ros_domain()  # a bad ROS_DOMAIN_ID is refused with the settings
         for tracker in self.trackers:
