@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -475,7 +476,7 @@ def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_pa
             assert status["last_error"] is None and status["pending"] is None, status
             # positive control: the same call from an operator runs (and fails: no file yet)
             [(ok, payload)] = _trigger(operator, "load")
-            response = ros.TYPESTORE.deserialize_cdr(payload, "std_srvs/srv/Trigger_Response")
+            response: Any = ros.TYPESTORE.deserialize_cdr(payload, "std_srvs/srv/Trigger_Response")
             assert ok and response.success is False
             assert _status(viewer)["last_error"]["command"] == "load"  # type: ignore[index]
         finally:

@@ -294,6 +294,44 @@ def test_tokens_go_when_the_service_stops(tmp_path: Path) -> None:
         assert tokens(cell.session) == []
 
 
+OPEN_WARNING = "ROS 2 without access control: any ROS 2 node in domain 0"
+
+
+def test_ros2_without_access_control_warns_at_start(cell: Cell) -> None:
+    # the test's cell has no credentials: no router could tell an operator from anyone
+    [warning] = [line for line in cell.service.lines if OPEN_WARNING in line]
+    assert " WARNING " in warning and "--ros2-read-only" in warning, warning
+
+
+def test_ros2_read_only_publishes_and_offers_no_services(tmp_path: Path) -> None:
+    with served(tmp_path, [*SERVE, "--ros2-read-only"]) as cell:
+        line = cell.service.wait_for_log("ROS 2 node /tracker_homing")
+        assert "no Trigger services (read-only)" in line, line
+        assert not any(OPEN_WARNING in x for x in cell.service.lines)
+        poses = RosSamples(cell.session, POSE_KEY)
+        try:
+            poses.wait_for(3)  # the topics are there
+        finally:
+            poses.close()
+        kinds = collections.Counter(token.split("/")[5] for token in tokens(cell.session))
+        assert kinds == {"NN": 1, "MP": 4}, kinds  # no service server token
+        attachment = ros.encode_attachment(1, 0, bytes(16))
+        for service in ("teach", "reset", "load"):
+            assert call(cell.session, f"/tracker_homing/vive1/{service}", REQUEST, attachment) == []
+        status = cell.status()
+        assert status["pending"] is None and status["last_result"] is None, status
+        assert status["last_error"] is None, status
+
+
+def test_ros2_read_only_needs_ros2() -> None:
+    done = subprocess.run(
+        [*CLI, "serve", "--ros2-read-only"], capture_output=True, text=True, timeout=60,
+        check=False,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert "ros2_read_only is a setting of the ROS 2 node: add ros2" in done.stderr
+
+
 @pytest.mark.parametrize(
     ("args", "env", "error"),
     [
