@@ -372,6 +372,26 @@ def test_a_second_service_under_the_secure_acl_exits_2(secure_ep: str, tmp_path:
         assert first.proc is not None and first.proc.poll() is None  # the first one serves on
 
 
+def test_the_service_role_runs_no_command(secure_ep: str, tmp_path: Path) -> None:
+    """The service's credentials serve commands; they cannot send one (get or put)."""
+    with (
+        _secure_service(tmp_path, secure_ep),
+        open_role("service", secure_ep) as intruder,
+        open_role("operator", secure_ep) as operator,
+    ):
+        _status(operator)  # the service answers
+        assert get_replies(intruder, "tracker/vive1/cmd/reset") == []
+        intruder.put("tracker/vive1/cmd/reset", b"")
+        # barrier on the intruder's own link: the service answers its status query after
+        # it would have run the put
+        status = _status(intruder)
+        assert status["puts"]["executed"] == 0 and status["last_result"] is None, status
+        # positive control: the operator's put runs
+        operator.put("tracker/vive1/cmd/reset", b"")
+        assert wait_until(lambda: _status(operator)["puts"]["executed"] == 1), "operator's put"
+        assert _status(operator)["last_result"]["command"] == "reset"
+
+
 @contextmanager
 def _stopped_after(process: LoggedProcess) -> Iterator[LoggedProcess]:
     """``process``, stopped when the block ends while it still runs (a failed test)."""
@@ -438,7 +458,7 @@ def _trigger(session: zenoh.Session, service: str) -> list[tuple[bool, bytes]]:
     return out
 
 
-def _status(session: zenoh.Session) -> dict[str, object]:
+def _status(session: zenoh.Session) -> dict[str, Any]:
     [(ok, payload)] = get_until_replied(session, "tracker/vive1/status")
     assert ok, payload
     doc = json.loads(payload)
@@ -469,7 +489,7 @@ def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_pa
             ), "the viewer got no ROS 2 pose"
             # an operator's call runs (retried: the service's declarations take a moment)
             assert wait_until(lambda: _trigger(operator, "reset") != []), "no reply to reset"
-            assert _status(viewer)["last_result"]["command"] == "reset"  # type: ignore[index]
+            assert _status(viewer)["last_result"]["command"] == "reset"
             # a viewer's call is dropped by the router: no reply, nothing runs
             assert _trigger(viewer, "load") == []
             status = _status(viewer)
@@ -478,6 +498,6 @@ def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_pa
             [(ok, payload)] = _trigger(operator, "load")
             response: Any = ros.TYPESTORE.deserialize_cdr(payload, "std_srvs/srv/Trigger_Response")
             assert ok and response.success is False
-            assert _status(viewer)["last_error"]["command"] == "load"  # type: ignore[index]
+            assert _status(viewer)["last_error"]["command"] == "load"
         finally:
             sub.undeclare()
