@@ -28,6 +28,7 @@ import yaml
 from support.interop import CARGO_BIN, FloatArray, RoutedCell, find_cargo, json_lines
 from support.recipes import COMMAND_TIMEOUT_S, Block, Shell, ShellRecipe, section_blocks
 from support.service import TEACH_POINTS
+from support.sessions import wait_until
 from support.zenohd import DIRECT, REPO, cache_dir
 
 README = REPO / "README.md"
@@ -373,3 +374,26 @@ def test_rust_recipe(cell: RoutedCell, cargo_env: dict[str, str]) -> None:
     refusal = single(json_lines(shell.run(" teach ", expect_rc=1).stdout), "error reply")
     assert refusal["ok"] is False and refusal["error"] == "too_close", refusal
     shell.assert_all_ran()
+
+
+def test_a_rest_delete_on_a_command_runs_nothing(cell: RoutedCell, curl: str) -> None:
+    """``curl -X DELETE`` on ``cmd/reset``: the REST plugin sends a Zenoh DELETE, which is no
+    command (contract §11): counted as ``not_put``, nothing runs."""
+    cell.command("teach")  # P1 taught: a reset would undo it
+    before = cell.status_now()
+    url = f"{cell.router.rest_url}/tracker/vive1/cmd/reset"
+    done = subprocess.run(
+        [curl, "-sS", "--noproxy", "*", "-X", "DELETE", url],
+        capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    wanted = before["puts"]["not_put"] + 1
+
+    def counted() -> dict[str, Any] | None:
+        doc = cell.status_now()
+        return doc if doc["puts"]["not_put"] == wanted else None
+
+    after = wait_until(counted, 10.0, 0.05, "the DELETE to be counted")
+    assert after is not None
+    assert after["puts"]["executed"] == before["puts"]["executed"], after["puts"]
+    assert after["teach_point_order"] == 1 and after["last_result"] == before["last_result"]
