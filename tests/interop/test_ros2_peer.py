@@ -32,6 +32,7 @@ import pytest
 import zenoh
 from scipy.spatial.transform import Rotation
 
+from support.deploy import CREDENTIALS, SECURE_DIR, open_role
 from support.processes import LoggedProcess
 from support.service import CLI, ServiceProcess
 from support.sessions import Collector, get_json, open_session
@@ -88,7 +89,9 @@ def router(zenohd_dir: Path) -> Iterator[str]:
 class Peer:
     """A running ``ros2-peer``: its JSON events (stdout, read by a thread), its commands."""
 
-    def __init__(self, binary: Path, router: str, *args: str) -> None:
+    def __init__(
+        self, binary: Path, router: str, *args: str, env: dict[str, str] | None = None
+    ) -> None:
         self.events: list[dict[str, Any]] = []
         self._cond = threading.Condition()
         self.proc = subprocess.Popen(
@@ -97,7 +100,7 @@ class Peer:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            env={**os.environ, "RUST_LOG": "warn"},
+            env={**os.environ, "RUST_LOG": "warn", **(env or {})},
         )
         threading.Thread(target=self._read, daemon=True).start()
         self.ready = self.wait(lambda e: e["event"] == "ready", 30.0, "ready")
@@ -422,3 +425,66 @@ def test_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cancel(
             assert ended["success"] is False
         finally:
             cell.sim.proc.send_signal(signal.SIGCONT)
+
+
+# --- ROS 2 behind the secure router: the roles apply -----------------------------------------
+
+
+@pytest.fixture
+def secure_router(zenohd_dir: Path) -> Iterator[str]:
+    """zenohd with the committed secure config (deploy/zenoh/secure/router.json5). Only the
+    dictionary's path moves, and the admin space is readable: the fixture's readiness check
+    asks it through the REST plugin on loopback."""
+    extra = ["--cfg", f"transport/auth/usrpwd/dictionary_file:{json.dumps(str(CREDENTIALS))}"]
+    extra += ["--cfg", "adminspace/permissions/read:true"]
+    with Zenohd(zenohd_dir, config=SECURE_DIR / "router.json5", extra_args=extra) as zenohd:
+        yield zenohd.endpoint
+
+
+def credentials(role: str) -> dict[str, str]:
+    """``ZENOH_CONFIG_OVERRIDE`` with the user and password of ``role``, as a ROS 2 node under
+    rmw_zenoh_cpp takes them."""
+    user = f"transport/auth/usrpwd/user={json.dumps(role)}"
+    password = f'transport/auth/usrpwd/password="EXAMPLE-ONLY-{role}-pw"'
+    return {"ZENOH_CONFIG_OVERRIDE": f"{user};{password}"}
+
+
+def test_through_the_secure_acl_an_operator_calls_a_trigger_and_a_viewer_cannot(
+    tmp_path: Path, secure_router: str, ros2_peer: Path
+) -> None:
+    router = secure_router
+    secure = ["--connect", router, "--zenoh-config"]
+    serve = [*secure, str(SECURE_DIR / "service.json5"), "--ros2", "--avg-samples", str(N)]
+    sim_cmd = [*CLI, "sim", *secure, str(SECURE_DIR / "feed.json5"), "--rate", "200"]
+    pose = ("--pose-topic", "/tracker_homing/vive1/pose")
+    reset = "/tracker_homing/vive1/reset"
+    with (
+        ServiceProcess(tmp_path, serve, listen=False) as service,
+        open_role("viewer", router) as viewer_session,
+    ):
+        line = service.wait_for_log("ROS 2 node /tracker_homing")
+        assert "8 Trigger services" in line, line
+        sim = LoggedProcess(sim_cmd)
+        peers: list[Peer] = []
+        try:
+            sim.wait_for_log("sim: tracker vive1 publishing")
+            operator = Peer(ros2_peer, router, *pose, env=credentials("operator"))
+            peers.append(operator)
+            viewer = Peer(ros2_peer, router, *pose, env=credentials("viewer"))
+            peers.append(viewer)
+            for peer in peers:  # both read the topics
+                peer.wait(lambda e: e["event"] == "pose", 15.0, "a pose through the ACL")
+            # the viewer's call is dropped by the router: it never reaches the service
+            refused = viewer.call(reset, 5.0)
+            assert refused["event"] == "call_error", refused
+            [(ok, status)] = get_json(viewer_session, "tracker/vive1/status")
+            assert ok and status["last_result"] is None, status
+            # the operator's call runs
+            answer = operator.call(reset)
+            assert answer["event"] == "response" and answer["success"] is True, answer
+            [(ok, status)] = get_json(viewer_session, "tracker/vive1/status")
+            assert ok and status["last_result"]["command"] == "reset", status
+        finally:
+            for peer in peers:
+                peer.close()
+            sim.stop()

@@ -22,6 +22,7 @@ use natnet_zenoh::ros::msgs::tf2_msgs::TFMessage;
 use natnet_zenoh::ros::names::{
     NameError, expand_topic_name, normalize_namespace, validate_namespace, validate_node_name,
 };
+use natnet_zenoh::ros::context::parse_overrides;
 use natnet_zenoh::ros::{
     Client, Context, ContextOptions, Message, Node, QosProfile, RosError, Service,
 };
@@ -88,14 +89,26 @@ fn main() -> ExitCode {
         )
         .init();
 
+    let mut overrides = vec![
+        ("mode".into(), r#""client""#.into()),
+        ("connect/endpoints".into(), json!([args.connect]).to_string()),
+        ("listen/endpoints".into(), "[]".into()),
+        ("scouting/multicast/enabled".into(), "false".into()),
+    ];
+    // Like rmw_zenoh_cpp, ZENOH_CONFIG_OVERRIDE (`key=value;...`, e.g. the credentials of a
+    // user of a router with access control) applies last.
+    if let Ok(text) = std::env::var("ZENOH_CONFIG_OVERRIDE") {
+        match parse_overrides(&text) {
+            Ok(extra) => overrides.extend(extra),
+            Err(e) => {
+                eprintln!("ros2-peer: ZENOH_CONFIG_OVERRIDE: {e}");
+                return ExitCode::from(2);
+            }
+        }
+    }
     let options = ContextOptions {
         domain_id: args.domain,
-        overrides: vec![
-            ("mode".into(), r#""client""#.into()),
-            ("connect/endpoints".into(), json!([args.connect]).to_string()),
-            ("listen/endpoints".into(), "[]".into()),
-            ("scouting/multicast/enabled".into(), "false".into()),
-        ],
+        overrides,
         // A client session only opens once it reaches the router.
         router_check_attempts: None,
         ..ContextOptions::default()
