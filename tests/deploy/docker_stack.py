@@ -15,7 +15,7 @@ order on one stack (compose project ``tracker-homing-test``, host ports chosen f
 3. health: healthy while the router is down (the health line says the link is down),
    unhealthy while the service process is frozen, restarted and healthy after it is killed;
 4. the secure overlay: healthy without credentials, a viewer cannot teach, an operator can,
-   a wrong password cannot connect;
+   a wrong password cannot connect, a second service for vive1 exits 2;
 5. ``down -v`` leaves no container, volume or network of the project.
 
 The figures (image size, cold build, rebuild) are printed at the end.
@@ -454,6 +454,21 @@ def test_secure_overlay_roles(tmp_path: Path) -> None:
     code, reply, err = host_cli("teach", "--timeout", "30", config=operator)
     assert code == 0, err
     assert reply["point"] == 1
+
+
+def test_secure_overlay_second_service_exits_2() -> None:
+    """One service per tracker under the secure ACL: a second `serve` for vive1 (a one-off
+    container of the same service, its secure config, the same router) stops at start."""
+    second = run(
+        ["docker", "compose", "-p", PROJECT, *SECURE, "run", "--rm", "--no-deps", "-T",
+         "service"],
+        180,
+    )  # fmt: skip
+    assert second.returncode == 2, second.stdout + second.stderr
+    assert "tracker/vive1 is already served by Zenoh id" in second.stderr, second.stderr
+    code, status, err = host_cli("status", "--timeout", "5", config=SECURE_DIR / "viewer.json5")
+    assert code == 0, err  # one service answers: the first one, still serving
+    assert status["tracker"] == "vive1"
 
 
 # --- 5. nothing left ---------------------------------------------------------------------
