@@ -32,7 +32,8 @@ import pytest
 import zenoh
 from scipy.spatial.transform import Rotation
 
-from support.deploy import CREDENTIALS, SECURE_DIR, open_role
+from support.deploy import SECURE_DIR, open_role, secure_router_overrides
+from support.deploy import router as router_process
 from support.processes import LoggedProcess
 from support.service import CLI, ServiceProcess
 from support.sessions import Collector, get_json, open_session
@@ -431,14 +432,12 @@ def test_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cancel(
 
 
 @pytest.fixture
-def secure_router(zenohd_dir: Path) -> Iterator[str]:
-    """zenohd with the committed secure config (deploy/zenoh/secure/router.json5). Only the
-    dictionary's path moves, and the admin space is readable: the fixture's readiness check
-    asks it through the REST plugin on loopback."""
-    extra = ["--cfg", f"transport/auth/usrpwd/dictionary_file:{json.dumps(str(CREDENTIALS))}"]
-    extra += ["--cfg", "adminspace/permissions/read:true"]
-    with Zenohd(zenohd_dir, config=SECURE_DIR / "router.json5", extra_args=extra) as zenohd:
-        yield zenohd.endpoint
+def secure_router() -> Iterator[str]:
+    """A router running the committed secure config (deploy/zenoh/secure/router.json5, only
+    the listener and the dictionary's path moved): zenoh 1.10.2's router and access control,
+    as in zenohd, in a zenoh-python session (``tests/support/router_main.py``)."""
+    with router_process(SECURE_DIR / "router.json5", secure_router_overrides()) as proc:
+        yield proc.endpoint
 
 
 def credentials(role: str) -> dict[str, str]:
