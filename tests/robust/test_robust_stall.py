@@ -1,6 +1,6 @@
 """Subscribers that stop reading never stall the service or the other consumers.
 
-Three processes subscribe to ``status``, to ``homed`` and to ``tracker/**`` and are frozen
+Four processes subscribe to ``status``, to ``homed`` (two) and to ``tracker/**`` and are frozen
 with SIGSTOP for 30 s, so their sockets fill up and their links congest, while samples flow
 at 1 kHz (each stamped with its send time) and commands change the status several times a
 second. A healthy subscriber measures the homed latency (its receive time minus the
@@ -8,12 +8,12 @@ sample's stamp) and queries are sent all along. The service runs with its produc
 default, congestion control DROP on ``homed`` and ``status``: a frozen consumer loses its own
 data, nobody else's; nothing the service publishes waits for it.
 
-What Zenoh itself does at the frozen peers' lease expiry (10 s after the freeze) is outside
-the service: it closes their links, and closing a TCP link whose peer does not read blocks
-Zenoh's forwarding for its hard-coded 10 s TCP linger, in zenohd just as in a peer
-(eclipse-zenoh/zenoh#2718 and #1101, zenoh 1.10.2, the latest). So the latency bound is
-checked until the first lease can expire (``LEASE_S``); over the whole 30 s every query is
-answered (its timeout outlasts the linger) and the figures are printed.
+At the frozen peers' lease expiry (10 s after the freeze) Zenoh closes their links, and
+closing a TCP link whose peer does not read blocks the Zenoh receiving thread that does it for
+Zenoh's hard-coded 10 s TCP linger (zenoh 1.10.2). Zenoh has 2 such threads by default, so
+two frozen peers would stop every raw sample for 10 s; the service gives itself
+RX_WORKER_THREADS of them (``ZENOH_RUNTIME``), so the latency bound holds over the whole 30 s,
+teardown included, and every query is answered.
 
 The p99 bound depends on the machine, measured on the same stream just before the freeze
 and again after the frozen subscribers are gone: on a quiet machine (p99 under QUIET_P99_MS
@@ -25,33 +25,38 @@ waits for them stops until the lease (BLOCK) or falls behind by a millisecond pe
 
 from __future__ import annotations
 
+import contextlib
+import os
+import re
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import orjson
+import pytest
 import zenoh
 
 from support.processes import LoggedProcess
 from support.service import ServiceProcess
-from support.sessions import get_json, open_session, wait_until
+from support.sessions import get_json, is_matching, open_session, wait_until
+from tracker_homing.io.zenoh_config import RX_WORKER_THREADS, ZENOH_RUNTIME
 
 FloatArray = npt.NDArray[np.float64]
 STALL_S = 30.0
-LEASE_S = 9.0  # Zenoh's default lease is 10 s: a frozen peer's link is closed after it
+LEASE_S = 10.0  # Zenoh's default lease: a frozen peer's link is closed after it
 RATE_HZ = 1000.0
 P99_LIMIT_MS = 10.0
 QUIET_P99_MS = 3.0
 LOADED_P99_LIMIT_MS = 500.0
 BASELINE_S = 3.0  # the stream's own latency before the freeze and after the frozen are gone
-QUERY_TIMEOUT_S = 15.0  # outlasts Zenoh's 10 s linger stall
+QUERY_TIMEOUT_S = 5.0
 COMMAND_PERIOD_S = 0.1
-KEYS = ("tracker/vive1/status", "tracker/vive1/homed", "tracker/**")
+KEYS = ("tracker/vive1/status", "tracker/vive1/homed", "tracker/vive1/homed", "tracker/**")
 SUBSCRIBER = (
     "import sys, time, zenoh\n"
     "c = zenoh.Config()\n"
@@ -181,17 +186,74 @@ def test_frozen_subscribers_stall_nobody_else(tmp_path: Path) -> None:
     baseline_p99 = float(max(np.percentile(before[:, 1], 99), np.percentile(after[:, 1], 99)))
     limit = P99_LIMIT_MS if baseline_p99 < QUIET_P99_MS else LOADED_P99_LIMIT_MS
     before_lease = latencies[times < LEASE_S]
-    p50, p99, worst = np.percentile(before_lease, [50, 99, 100])
-    all_p50, all_p99, all_worst = np.percentile(latencies, [50, 99, 100])
+    after_lease = latencies[times >= LEASE_S]
+    p50, p99, worst = np.percentile(latencies, [50, 99, 100])
+    lease_p99, lease_worst = np.percentile(after_lease, [99, 100])
     print(
-        f"\n{len(latencies)} homed poses in {STALL_S:g} s with 3 frozen subscribers; until the"
-        f" first lease expiry ({LEASE_S:g} s): latency p50 {p50:.2f} ms, p99 {p99:.2f} ms, max"
-        f" {worst:.1f} ms; over the whole {STALL_S:g} s (Zenoh's link teardown included): p50"
-        f" {all_p50:.2f} ms, p99 {all_p99:.2f} ms, max {all_worst:.0f} ms; {answered} queries"
-        f" answered, {len(load.unanswered)} unanswered; without frozen subscribers (before"
-        f" and after): p99 {baseline_p99:.2f} ms (limit {limit:.1f} ms)"
+        f"\n{len(latencies)} homed poses in {STALL_S:g} s with {len(KEYS)} frozen subscribers:"
+        f" latency p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {worst:.1f} ms; after their lease expiry"
+        f" ({LEASE_S:g} s, Zenoh's link teardown): p99 {lease_p99:.2f} ms, max"
+        f" {lease_worst:.1f} ms; {answered} queries answered, {len(load.unanswered)}"
+        f" unanswered; without frozen subscribers (before and after): p99"
+        f" {baseline_p99:.2f} ms (limit {limit:.1f} ms)"
     )
     assert not load.unanswered, load.unanswered
     assert answered > STALL_S, answered  # commands kept changing the status
     assert len(before_lease) > 0.8 * RATE_HZ * LEASE_S, len(before_lease)
+    assert len(after_lease) > 0.8 * RATE_HZ * (STALL_S - LEASE_S), len(after_lease)
     assert p99 < limit, (p50, p99, worst, baseline_p99)
+
+
+def _rx_threads(pid: int) -> int:
+    """Zenoh's receiving threads (``rx-0``, ``rx-1``, …) of process ``pid``."""
+    names = [(task / "comm").read_text().strip() for task in Path(f"/proc/{pid}/task").iterdir()]
+    return sum(1 for name in names if re.fullmatch(r"rx-\d+", name))
+
+
+@pytest.mark.parametrize(
+    ("environment", "expected"),
+    [({}, RX_WORKER_THREADS), ({ZENOH_RUNTIME: "(rx: (worker_threads: 3))"}, 3)],
+    ids=["service default", "the user's ZENOH_RUNTIME"],
+)
+def test_the_service_has_enough_receiving_threads_unless_the_user_says(
+    tmp_path: Path, environment: dict[str, str], expected: int
+) -> None:
+    """Zenoh starts its receiving threads with the first link: count them once a client
+    is connected. A ZENOH_RUNTIME of the user is never replaced."""
+    service = ServiceProcess(tmp_path, env=environment)
+    with _without_runtime_variable(), service, open_session("client", connect=[service.endpoint]):
+        assert service.proc is not None
+        pid = service.proc.pid
+        wait_until(lambda: _rx_threads(pid) == expected or None, 10.0, 0.05, "rx threads")
+        line = service.wait_for_log("ZENOH_RUNTIME")
+    assert f"worker_threads: {expected}" in line, line
+
+
+@contextlib.contextmanager
+def _without_runtime_variable() -> Iterator[None]:
+    saved = os.environ.pop(ZENOH_RUNTIME, None)
+    try:
+        yield
+    finally:
+        if saved is not None:
+            os.environ[ZENOH_RUNTIME] = saved
+
+
+def test_a_subscriber_on_the_same_host_over_a_unix_socket(tmp_path: Path) -> None:
+    """``unixsock-stream`` links have no TCP linger: the same-host listener of the README."""
+    socket_path = tmp_path / "zenoh.sock"
+    endpoint = f"unixsock-stream/{socket_path}"
+    service = ServiceProcess(tmp_path, ["--listen", endpoint], listen=False)
+    with service, open_session("client", connect=[endpoint]) as session:
+        homed: list[dict[str, object]] = []
+        session.declare_subscriber(
+            "tracker/vive1/homed", lambda s: homed.append(orjson.loads(s.payload.to_bytes()))
+        )
+        raw = session.declare_publisher("tracker/vive1/raw")
+        wait_until(lambda: is_matching(raw) or None, 10.0, 0.05, "the service's subscriber")
+        for seq in range(5):
+            raw.put(_stamped(seq))
+        wait_until(lambda: len(homed) >= 5 or None, 10.0, 0.05, "five homed poses")
+        assert service.stop() == 0
+    assert [pose["seq"] for pose in homed] == [0, 1, 2, 3, 4]
+    assert "listening on " + endpoint in "\n".join(service.lines)

@@ -12,6 +12,7 @@ two start at once the later one (by start time, then Zenoh id) gives way.
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
 import os
 import socket
@@ -42,7 +43,7 @@ from .reference_feed import ReferenceFeed
 from .settings import ServiceSettings
 from .signals import stop_on_signals
 from .tracker_server import JSON, TrackerServer, ZenohReply, answering, reply
-from .zenoh_config import service_config, zenoh_error_text
+from .zenoh_config import service_config, set_service_runtime, zenoh_error_text
 
 if TYPE_CHECKING:
     from .ros2_node import Ros2Node
@@ -50,6 +51,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("tracker_homing")
 _PEER_QUERY_S = 1.0  # how long start-up waits for another service's token or status
 _DROP_WAIT_US = 50  # a DROP put waits at most this long for a congested link
+_BLOCK_CLOSE_US = 1_000_000  # a BLOCK put gives a link that takes nothing this long, then closes it
 _OVERSIZE_COUNTED = 64  # payloads up to this many times max_payload_bytes are counted
 
 
@@ -484,14 +486,40 @@ def _session_config(settings: ServiceSettings) -> zenoh.Config:
     # A payload of up to 64 times the limit reaches the service and is counted as too_large
     # without being copied; a larger one (a hostile 256 MB put) is dropped by Zenoh before it
     # is reassembled in memory. A DROP put gives up on a congested link (a subscriber that
-    # stopped reading) within 50 µs.
+    # stopped reading) within 50 µs; a BLOCK put (--homed-congestion block) waits 1 s for it,
+    # not Zenoh's 5 s, before Zenoh closes that link.
     config.insert_json5(
         "transport/link/rx/max_message_size", str(_OVERSIZE_COUNTED * settings.max_payload_bytes)
     )
-    config.insert_json5(
-        "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(_DROP_WAIT_US)
-    )
+    congestion = "transport/link/tx/queue/congestion_control"
+    config.insert_json5(f"{congestion}/drop/wait_before_drop", str(_DROP_WAIT_US))
+    config.insert_json5(f"{congestion}/block/wait_before_close", str(_BLOCK_CLOSE_US))
     return config
+
+
+def _mode(config: zenoh.Config) -> str:
+    return str(json.loads(config.get_json("mode") or "null") or "peer")
+
+
+def _endpoints(config: zenoh.Config, key: str) -> str:
+    """The endpoints of ``config`` under ``key``, for a log line (``none`` when empty)."""
+    endpoints = json.loads(config.get_json(key) or "[]")
+    if isinstance(endpoints, dict):  # the per-mode form: {"peer": [...], "router": [...]}
+        endpoints = endpoints.get(_mode(config), [])
+    if not isinstance(endpoints, list) or not endpoints:
+        return "none"
+    return ", ".join(str(e) for e in endpoints)
+
+
+def _log_session(config: zenoh.Config, runtime: str | None) -> None:
+    log.info(
+        "Zenoh %s session: listening on %s, connecting to %s; ZENOH_RUNTIME %s",
+        _mode(config),
+        _endpoints(config, "listen/endpoints"),
+        _endpoints(config, "connect/endpoints"),
+        runtime or "not set (Zenoh's default threads)",
+        extra={"tracker": "-"},
+    )
 
 
 def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
@@ -505,7 +533,9 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
     except ServiceError as exc:
         log.error("cannot serve: %s", exc, extra={"tracker": "-"})
         return ExitCode.USAGE
+    runtime = set_service_runtime(os.environ)  # before the first session of the process
     config = _session_config(settings)
+    _log_session(config, runtime)
     opened: list[zenoh.Session] = []
     failures: list[Exception] = []
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, get_args
 
@@ -39,6 +39,15 @@ _SERDE_MESSAGE = re.compile(
     r'Message \{ msg: "(?P<msg>.*?)", location: Some\(Location \{ line: (?P<line>\d+), '
     r"column: (?P<column>\d+) \}\) \}"
 )
+
+
+ZENOH_RUNTIME = "ZENOH_RUNTIME"
+"""The environment variable Zenoh reads its thread pools' sizes from, once, when its first
+session opens (a RON map such as ``(rx: (worker_threads: 8))``)."""
+RX_WORKER_THREADS = 8
+"""Zenoh receiving threads of the service (Zenoh's default: 2). When a peer that stopped
+reading reaches the end of its lease, closing its TCP link blocks one of them for Zenoh's
+hard-coded 10 s TCP linger; with 2, two frozen peers stop every raw sample for 10 s."""
 
 
 class ZenohConfigError(ValueError):
@@ -161,6 +170,16 @@ def build_config(
     for key, value in settings.items():
         _insert(config, key, value, source)
     return config
+
+
+def set_service_runtime(environ: MutableMapping[str, str]) -> str | None:
+    """Gives the Zenoh sessions of this process RX_WORKER_THREADS receiving threads, by
+    setting ``ZENOH_RUNTIME`` in ``environ`` (the process's environment) before the first
+    session opens. A ``ZENOH_RUNTIME`` already there is the user's and is kept as it is.
+    Returns the value in force when one was set (None: Zenoh's defaults)."""
+    if ZENOH_RUNTIME not in environ:
+        environ[ZENOH_RUNTIME] = f"(rx: (worker_threads: {RX_WORKER_THREADS}))"
+    return environ[ZENOH_RUNTIME] or None
 
 
 def service_config(
