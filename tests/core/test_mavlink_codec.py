@@ -234,6 +234,23 @@ def test_position_beyond_the_raw_bound(convention: Convention, scale: float) -> 
     assert only_pose(decoder, vpe_frame(1, (0.0, inside, 0.0), covariance=cov))
 
 
+@pytest.mark.parametrize("convention", ["rexygen", "standard"])
+def test_a_usec_that_is_not_microseconds_is_stamp_not_seconds(convention: Convention) -> None:
+    """``usec`` is microseconds since the epoch (1.7e15 in 2026); a sender that puts
+    nanoseconds there (1.7e18: 1.7e12 s) is refused as on Zenoh, not passed on."""
+    cov = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] + [0.0] * 12
+    decoder = MavlinkDecoder(convention)
+    now_ns = 1_765_700_000_125_000_000
+    assert only_reason(decoder, vpe_frame(now_ns, (1.0, 2.0, 3.0), covariance=cov)) == (
+        "stamp_not_seconds"
+    )
+    assert only_reason(decoder, vpe_frame(2**64 - 1, (1.0, 2.0, 3.0), covariance=cov)) == (
+        "stamp_not_seconds"
+    )
+    now_us = now_ns // 1000
+    assert only_pose(decoder, vpe_frame(now_us, (1.0, 2.0, 3.0), covariance=cov)).usec == now_us
+
+
 @st.composite
 def wire_poses(draw: st.DrawFn) -> tuple[tuple[float, float, float], list[float]]:
     """REXYGEN fields as float32: x, y, z [mm] (up to 3x the bound) and a 3x3 matrix

@@ -328,6 +328,7 @@ def test_diagnostics_follow_tracking_and_commands() -> None:
         "frame_valid": "True",
         "tracking": "ok",
         "rate_hz": "250.0",
+        "poses_not_sent": "0",
     }
     core.command(Request("teach"), None, 1.0, 10.0)
     averaging = _decoded(core.status(1.0), 0.0)

@@ -19,13 +19,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 import pytest
 import zenoh
 import zenoh.ext
 from scipy.spatial.transform import Rotation
 
-from support.service import CLI, Cell, served
-from support.sessions import free_port
+from support.service import CLI, Cell, loads, served
+from support.sessions import free_port, wait_until
 from tracker_homing.core import ros2_messages as ros
 
 DOMAIN = 0
@@ -326,3 +327,49 @@ def test_ros2_without_its_packages_is_one_clear_line(tmp_path: Path) -> None:
     assert done.returncode == 2, done.stderr
     assert len(lines) == 1 and "ros2 needs the Python packages rosbags" in lines[0], lines
     assert "pip install 'tracker-homing[ros2]'" in lines[0]
+
+
+DIAGNOSTICS_KEY = key("/diagnostics", ros.DIAGNOSTIC_ARRAY)
+
+
+def _diagnostics_of(samples: RosSamples, start: int) -> list[Any]:
+    """vive1's DiagnosticStatus in each /diagnostics message from index ``start`` on."""
+    found = []
+    for cdr, _ in list(samples.items)[start:]:
+        found += [s for s in decode(cdr, ros.DIAGNOSTIC_ARRAY).status if s.hardware_id == "vive1"]
+    return found
+
+
+def test_diagnostics_warn_while_poses_cannot_be_sent_on_ros2(cell: Cell) -> None:
+    """A stamp of 3e9 s (the year 2065) is seconds, so Zenoh serves it, but it does not fit
+    builtin_interfaces/Time (int32 seconds): /diagnostics turns WARN and says why, and OK
+    again once the poses go out."""
+    diagnostics = RosSamples(cell.session, DIAGNOSTICS_KEY)
+    cell.sim.pause()
+    payloads = [loads(p) for p in cell.draw(400)]
+    seen = len(diagnostics.wait_for(1))
+    deadline = time.monotonic() + 15.0
+    warned: list[Any] = []
+    for i, doc in enumerate(payloads):
+        cell.publish_raw([orjson.dumps({**doc, "stamp": 3e9 + i * 0.01, "seq": i})])
+        warned = [s for s in _diagnostics_of(diagnostics, seen) if s.level == ros.WARN]
+        if warned or time.monotonic() > deadline:
+            break
+        time.sleep(0.01)  # pacing the feed at about 100 Hz
+    assert warned, "no WARN on /diagnostics while no pose could be sent"
+    assert "poses not sent on ROS 2" in warned[0].message, warned[0].message
+    assert "does not fit builtin_interfaces/Time" in warned[0].message, warned[0].message
+    values = {kv.key: kv.value for kv in warned[0].values}
+    assert int(values["poses_not_sent"]) >= 1
+    cell.homed["vive1"].wait_for_match(  # Zenoh still serves the pose
+        lambda item: item.json()["stamp"] >= 3e9, what="a homed pose stamped 3e9 s"
+    )
+    cell.sim.resume()
+    seen = len(diagnostics.items)
+    wait_until(
+        lambda: any(s.level == ros.OK for s in _diagnostics_of(diagnostics, seen)) or None,
+        15.0,
+        0.05,
+        "OK on /diagnostics once poses go out again",
+    )
+    diagnostics.close()

@@ -189,14 +189,17 @@ def decode_vision_position_estimate(
     Or the reject reason: ``no_rotation`` (rexygen convention, see the module
     docstring), ``non_finite`` for a NaN or infinite angle, or one of
     :func:`~tracker_homing.core.samples.check_pose` (``non_finite``,
-    ``bad_position``, ``not_rotation``).
+    ``bad_position``, ``stamp_not_seconds`` for a ``usec`` that is not microseconds since
+    the epoch, ``not_rotation``). ``usec`` 0 means no stamp.
     """
     x, y, z = float(msg.x), float(msg.y), float(msg.z)
+    usec = int(msg.usec)
+    stamp = usec * 1e-6 if usec else None
     if convention == "standard":
         roll, pitch, yaw = float(msg.roll), float(msg.pitch), float(msg.yaw)
         if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw)):
             return NON_FINITE
-        result = check_pose((x, y, z), rpy_to_matrix(roll, pitch, yaw))
+        result = check_pose((x, y, z), rpy_to_matrix(roll, pitch, yaw), stamp)
     else:
         if not _covariance_on_wire(msg):
             return NO_ROTATION
@@ -204,10 +207,10 @@ def decode_vision_position_estimate(
         if math.isnan(c[0]) or not any(c):
             return NO_ROTATION
         matrix: Mat3 = ((c[0], c[1], c[2]), (c[3], c[4], c[5]), (c[6], c[7], c[8]))
-        result = check_pose((x / MM_PER_M, y / MM_PER_M, z / MM_PER_M), matrix)
+        result = check_pose((x / MM_PER_M, y / MM_PER_M, z / MM_PER_M), matrix, stamp)
     if isinstance(result, str):
         return result
-    return result.position, result.orientation, int(msg.usec)
+    return result.position, result.orientation, usec
 
 
 @dataclass(frozen=True, slots=True)

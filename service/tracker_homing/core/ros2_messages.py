@@ -475,10 +475,25 @@ def _state(status: Status) -> tuple[int, str]:
     return OK, state
 
 
-def diagnostic_status(status: Status, rate_hz: float) -> DiagnosticStatus:
+@dataclass(frozen=True)
+class UnsentPoses:
+    """Output poses that could not be sent on ROS 2: ``recent`` since the last diagnostics,
+    ``total`` since the start, and why the last one was not (a sentence)."""
+
+    recent: int
+    total: int
+    reason: str
+
+
+def diagnostic_status(
+    status: Status, rate_hz: float, unsent: UnsentPoses | None = None
+) -> DiagnosticStatus:
     """One tracker's ``DiagnosticStatus``: level from tracking, the frame's validity and the
-    last command."""
+    last command; at least WARN while poses cannot be sent on ROS 2 (``unsent.recent``)."""
     level, message = _state(status)
+    if unsent is not None and unsent.recent:
+        level = max(level, WARN)
+        message = f"{message}; {unsent.recent} poses not sent on ROS 2: {unsent.reason}"
     values = {
         "frame": status.frame,
         "home_done": _flag(status.home_done),
@@ -488,6 +503,7 @@ def diagnostic_status(status: Status, rate_hz: float) -> DiagnosticStatus:
         "frame_valid": _flag(status.frame_valid),
         "tracking": status.tracking,
         "rate_hz": f"{rate_hz:.1f}",
+        "poses_not_sent": str(0 if unsent is None else unsent.total),
     }
     return DiagnosticStatus(
         level=level,

@@ -184,6 +184,10 @@ class _Tracker:
     base_frame: str
     accepted: int = 0
     counted_at: float = 0.0
+    unsent: int = 0
+    """Output poses not sent on ROS 2 (a stamp outside builtin_interfaces/Time, a failed put)."""
+    unsent_reported: int = 0
+    unsent_reason: str = ""
 
 
 _STOP = object()
@@ -264,13 +268,15 @@ class Ros2Node:
         """
         if homed and not pose.frame_valid:
             return
+        out = self._trackers[tracker]
         try:
-            out = self._trackers[tracker]
             pose_cdr, tf_cdr = out.cdr.encode(pose, homed)
             now_ns = time.time_ns()
             out.pose.put(pose_cdr, now_ns)
             self._tf.put(tf_cdr, now_ns)
-        except Exception:
+        except Exception as exc:
+            out.unsent += 1
+            out.unsent_reason = str(exc) or type(exc).__name__
             self._failures += 1
             now = time.monotonic()
             if now - self._failure_logged_at >= _LOG_EVERY_S:
@@ -323,5 +329,8 @@ class Ros2Node:
             accepted, elapsed = status.samples.accepted, now - out.counted_at
             rate = (accepted - out.accepted) / elapsed if out.counted_at and elapsed > 0 else 0.0
             out.accepted, out.counted_at = accepted, now
-            statuses.append(ros.diagnostic_status(status, rate))
+            total = out.unsent
+            unsent = ros.UnsentPoses(total - out.unsent_reported, total, out.unsent_reason)
+            out.unsent_reported = total
+            statuses.append(ros.diagnostic_status(status, rate, unsent))
         self._diagnostics.put(ros.diagnostics_cdr(statuses, time.time()), time.time_ns())
