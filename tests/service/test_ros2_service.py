@@ -346,12 +346,12 @@ def test_diagnostics_warn_while_poses_cannot_be_sent_on_ros2(cell: Cell) -> None
     again once the poses go out."""
     diagnostics = RosSamples(cell.session, DIAGNOSTICS_KEY)
     cell.sim.pause()
-    payloads = [loads(p) for p in cell.draw(400)]
+    payloads = [{k: v for k, v in loads(p).items() if k != "seq"} for p in cell.draw(400)]
     seen = len(diagnostics.wait_for(1))
     deadline = time.monotonic() + 15.0
     warned: list[Any] = []
     for i, doc in enumerate(payloads):
-        cell.publish_raw([orjson.dumps({**doc, "stamp": 3e9 + i * 0.01, "seq": i})])
+        cell.publish_raw([orjson.dumps({**doc, "stamp": 3e9 + i * 0.01})])
         warned = [s for s in _diagnostics_of(diagnostics, seen) if s.level == ros.WARN]
         if warned or time.monotonic() > deadline:
             break

@@ -39,6 +39,8 @@ def _tracking(doc: dict[str, Any]) -> str:
     lost = doc.get("lost_count")
     if isinstance(lost, int) and lost:
         parts.append(f"lost {lost} time(s)")
+    if doc.get("duplicate_feed"):
+        parts.append("TWO FEEDS on raw (duplicate_feed): stop one")
     return ", ".join(parts)
 
 

@@ -63,6 +63,7 @@ ErrorCode = Literal[
     "busy",
     "not_homed",
     "frame_drift",
+    "duplicate_feed",
     "too_close",
     "collinear",
     "moved",
@@ -511,6 +512,15 @@ class SampleCounters(BaseModel):
     rejected_by_reason: dict[str, Annotated[int, Field(ge=0)]] = Field(
         description="reason (not_json, non_finite, bad_quaternion_norm, not_rotation, ...) -> count"
     )
+    out_of_order: int = Field(
+        0,
+        ge=0,
+        description="accepted samples whose seq was not above the previous one's, whose stamp "
+        "was below it, or that came from another source (a feeder restart counts one)",
+    )
+    duplicate_feeds: int = Field(
+        0, ge=0, description="times a second feed of this tracker was detected"
+    )
 
 
 class MavlinkOutStats(BaseModel):
@@ -611,6 +621,11 @@ class Status(BaseModel):
         ge=0.0, description="[s] without samples before tracking was last regained"
     )
     samples: SampleCounters
+    duplicate_feed: bool = Field(
+        False,
+        description="two feeds publish this tracker's raw samples now (out-of-order samples "
+        "within 5 s of each other)",
+    )
     puts: PutCounters
     last_error: RecordedFailure | None
     last_result: RecordedResult | None

@@ -39,6 +39,7 @@ from ..contract.payloads import (
     Vector3,
     VerifyResult,
 )
+from .feed import DUPLICATE_WINDOW_S, FeedChange, FeedWatch
 from .homing import OutputPose, Proposal, ProposalPending, TrackerHoming, failure
 from .pose_json import encode_pose
 from .reference import ReferenceMode, ReferenceReading, ReferenceVerdict, ReferenceWatch
@@ -121,6 +122,7 @@ class TrackerCore:
         )
         self.homing = TrackerHoming(params, None if reference is None else self._reference_now)
         self.tracking = TrackingMonitor(loss_timeout_s)
+        self.feed = FeedWatch()
         self._rejected: Counter[str] = Counter()
         self._puts: Counter[PutKind] = Counter()
         self._holder: Holder | None = None
@@ -136,21 +138,26 @@ class TrackerCore:
     # --- samples (the hot path) ------------------------------------------------------
 
     def sample(
-        self, sample: Sample, now: float, wall: float
+        self, sample: Sample, now: float, wall: float, source: str | None = None
     ) -> tuple[OutputPose, bytes, Effects | None]:
         """The output pose of one accepted sample, its ``homed`` JSON, and effects if any.
 
-        A sample without a stamp gets ``wall`` (its receive time).
+        ``source``: what the adapter knows of the sender (a Zenoh source id), or None; it
+        tells two feeds apart. A sample without a stamp gets ``wall`` (its receive time).
         """
+        effects: Effects | None = None
+        change = self.feed.observe(sample.seq, sample.stamp, source, now)
+        if change is not None:
+            effects = Effects()
+            self._feed_changed(change, wall, effects)
         if sample.stamp is None:
             sample.stamp = wall
         tracking = self.tracking
-        effects: Effects | None = None
         if tracking.state == "ok":
             tracking.last_sample_at = now
         else:
             gap = tracking.sample(now)
-            effects = Effects()
+            effects = effects or Effects()
             if gap is not None:
                 effects.logs.append(
                     ("info", f"tracking regained after {gap:.3f} s without samples")
@@ -299,6 +306,10 @@ class TrackerCore:
             effects.logs.append(("warning", f"tracking lost: no sample for {silent:.3f} s"))
         if self.reference is not None:
             effects = self._judge_reference(wall, effects)
+        change = self.feed.tick(now)
+        if change is not None:
+            effects = effects or Effects()
+            self._feed_changed(change, wall, effects)
         return effects
 
     def close(self, wall: float) -> Effects:
@@ -310,6 +321,28 @@ class TrackerCore:
             if ended is not None:
                 self._finish(ended, self._take_holder(), wall, effects)
         return effects
+
+    # --- the feed ---------------------------------------------------------------------
+
+    def _feed_changed(self, change: FeedChange, wall: float, effects: Effects) -> None:
+        """A second feed showed (``duplicate_feed`` in ``last_error``) or is gone (a log)."""
+        if change == "single":
+            effects.logs.append(
+                ("info", f"one feed again: no out-of-order sample for {DUPLICATE_WINDOW_S:g} s")
+            )
+            return
+        self._finish(
+            failure(
+                "raw",
+                "duplicate_feed",
+                f"two feeds publish {self.prefix}/{self.tracker}/raw: samples keep arriving "
+                "out of order (seq not increasing, stamp going back, or another sender); the "
+                "homed pose mixes them: stop one of them",
+            ),
+            None,
+            wall,
+            effects,
+        )
 
     # --- the reference tracker --------------------------------------------------------
 
@@ -416,7 +449,10 @@ class TrackerCore:
                 accepted=homing.accepted,
                 rejected=sum(self._rejected.values()),
                 rejected_by_reason=dict(sorted(self._rejected.items())),
+                out_of_order=self.feed.out_of_order,
+                duplicate_feeds=self.feed.duplicates,
             ),
+            duplicate_feed=self.feed.duplicate,
             puts=PutCounters(
                 executed=self._puts["executed"],
                 falling_edge=self._puts["falling_edge"],
@@ -445,6 +481,7 @@ class TrackerCore:
             homing.teach_point_order,
             None if pending is None else (pending.command, pending.point),
             self.tracking.state,
+            self.feed.duplicate,
             self.homing.frame_valid,
             None if self._watch is None else self._watch.verdict.state,
             id(self._last_error),

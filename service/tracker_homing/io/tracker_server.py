@@ -81,6 +81,17 @@ def keep_thread_state() -> None:
     _RX_THREAD.pinned = True
 
 
+def _source_of(sample: zenoh.Sample) -> str | None:
+    """The sender of a Zenoh sample as far as it says: its publisher's id when it carries
+    source info, else the id of the clock that stamped it (its session's, or a router's
+    that stamped it on the way), else None (Zenoh's default: nothing)."""
+    info = sample.source_info
+    if info is not None:
+        return str(info.source_id)
+    timestamp = sample.timestamp
+    return None if timestamp is None else str(timestamp.get_id())
+
+
 _LOG_EVERY_S = 60.0  # a failure on the sample path is logged once per this period
 _MAVLINK_FIELDS = ("mavlink_unrouted", "mavlink_out")  # in status only where MAVLink is used
 
@@ -175,12 +186,14 @@ class TrackerServer:
             if len(payload) > self.max_payload_bytes:  # refused before it is copied
                 self.ingest(TOO_LARGE)
             else:
-                self.ingest(parse_raw(payload.to_bytes(), self.max_payload_bytes))
+                parsed = parse_raw(payload.to_bytes(), self.max_payload_bytes)
+                self.ingest(parsed, _source_of(sample))
         except Exception:
             self._sample_path_failed()
 
-    def ingest(self, parsed: Sample | str) -> None:
-        """Feeds one parsed raw sample (or counts its reject reason)."""
+    def ingest(self, parsed: Sample | str, source: str | None = None) -> None:
+        """Feeds one parsed raw sample (or counts its reject reason); ``source`` names its
+        sender where the input knows it (two feeds of one tracker, contract §5)."""
         now, wall = time.monotonic(), time.time()
         with self._lock:
             if self._closed:
@@ -190,7 +203,7 @@ class TrackerServer:
                 return
             if self._reference_feed is not None:  # this tracker is the cell's reference
                 self._reference_feed.add(parsed)
-            pose, payload, effects = self.core.sample(parsed, now, wall)
+            pose, payload, effects = self.core.sample(parsed, now, wall, source)
             turn = not self._publishing
             if turn:  # nothing queued: this thread publishes, then drains what others queue
                 self._publishing = True
