@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from support.cli import CliProcess, assert_clean_error, run
+from support.service import ServiceProcess
 from support.sessions import free_port, tcp_endpoint
 from tracker_homing.io.client import OPEN_GRACE_S
 
@@ -72,6 +73,17 @@ USAGE_CASES: list[tuple[list[str], str]] = [
     (["sim", "goto", "0", "0"], "the following arguments are required"),
     (["sim", "base", "--rotate-deg", "0", "0", "x"], "--rotate-deg: must be a number"),
     (["mavlink-bridge", "--mavlink-in", "bogus"], "udpin"),
+    (
+        ["serve", "--mavlink-tracker", "1:197=vive9"],
+        "--mavlink-tracker 1:197=vive9 names tracker 'vive9', which this service does not serve",
+    ),
+    (
+        ["serve", "--mavlink-out-tracker", "vive9"],
+        "--mavlink-out-tracker vive9 names tracker 'vive9', which this service does not serve",
+    ),
+    (["serve", "--mavlink-tracker", "1:x=vive1"], "--mavlink-tracker: invalid MAVLink tracker"),
+    (["serve", "--mavlink-in", "bogus"], "--mavlink-in: invalid MAVLink endpoint 'bogus'"),
+    (["serve", "--mavlink-out", "udpout:127.0.0.1:0"], "--mavlink-out: invalid port"),
     (["dance"], "invalid choice: 'dance'"),
 ]
 
@@ -143,3 +155,65 @@ def test_an_unreachable_endpoint_is_exit_3_within_the_timeout(argv: list[str]) -
     assert "is `tracker-homing serve` running" in line and "client mode" in line
     # zenoh gives up at the timeout; OPEN_GRACE_S later the CLI would give up anyway.
     assert took < timeout_s + OPEN_GRACE_S + 1.0
+
+
+def _serve_failure(*args: str) -> str:
+    """Runs a serve that must fail to start: exit 2, its last stderr line in the one-line
+    form, no traceback; returns that line."""
+    code, stdout, stderr, _ = run("serve", *args)
+    assert code == 2, (code, stdout, stderr)
+    assert "Traceback" not in stderr, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("tracker-homing: "), stderr
+    return last
+
+
+@pytest.fixture
+def udp_port() -> Iterator[int]:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        yield taken.getsockname()[1]
+
+
+def test_a_mavlink_in_port_taken_is_one_line_and_leaves_no_folder(
+    udp_port: int, tmp_path: Path
+) -> None:
+    calibration = tmp_path / "new" / "cell" / "{id}.json"
+    code, _, stderr, _ = run(
+        "serve",
+        "--listen",
+        tcp_endpoint(free_port()),
+        "--calibration-path",
+        str(calibration),
+        "--mavlink-in",
+        f"udpin:127.0.0.1:{udp_port}",
+    )
+    assert code == 2, stderr
+    assert_clean_error(stderr)
+    assert f"tracker-homing: --mavlink-in: cannot listen on 'udpin:127.0.0.1:{udp_port}'" in stderr
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_failed_start_leaves_no_folder_behind(tmp_path: Path) -> None:
+    """The calibration folder is made at start to prove it writable; a start that fails
+    afterwards (here: the tracker is already served) removes what it made."""
+    with ServiceProcess(tmp_path / "first") as first:
+        fresh = tmp_path / "fresh"
+        line = _serve_failure(
+            "--listen",
+            tcp_endpoint(free_port()),
+            "--connect",
+            first.endpoint,
+            "--calibration-path",
+            str(fresh / "deeper" / "{id}.json"),
+        )
+    assert line.startswith("tracker-homing: cannot serve: tracker/vive1 is already served by")
+    assert not fresh.exists()
+    assert (tmp_path / "first").is_dir()  # the running one's folder is left alone
+
+
+def test_serve_says_where_it_listens_and_in_which_mode(tmp_path: Path) -> None:
+    port = free_port()
+    with ServiceProcess(tmp_path, port=port) as service:
+        line = service.wait_for_log("Zenoh peer session")
+    assert f"listening on tcp/127.0.0.1:{port}, connecting to none" in line

@@ -794,7 +794,8 @@ def test_bridge_service_and_sim_refuse_bad_mavlink_options(tmp_path: Path) -> No
     serve = ServiceProcess(tmp_path, ["--mavlink-in", "udpin:127.0.0.1:0"])
     for extra in (["--mavlink-tracker", "1:1=nobody"], ["--mavlink-out-tracker", "nobody"]):
         done = run(*serve.command_line()[len(CLI) :], *extra)
-        assert done.returncode == 1 and "does not serve" in done.stderr, done.stderr
+        assert done.returncode == 2 and "does not serve" in done.stderr, done.stderr
+        assert done.stderr.startswith("tracker-homing: ") and "Traceback" not in done.stderr
     sim = run("sim", "--mavlink-out", "udpout:127.0.0.1:0")
     assert sim.returncode == 2 and "invalid port" in sim.stderr
 

@@ -318,7 +318,7 @@ def test_invalid_ros2_settings_are_refused(
 def test_ros2_without_its_packages_is_one_clear_line(tmp_path: Path) -> None:
     hide = "import sys; sys.modules['rosbags'] = None; from tracker_homing.cli.main import main; "
     serve = ["serve", "--ros2", "--listen", f"tcp/127.0.0.1:{free_port()}"]
-    serve += ["--calibration-path", str(tmp_path / "{id}.json")]
+    serve += ["--calibration-path", str(tmp_path / "cal" / "{id}.json")]
     done = subprocess.run(
         [sys.executable, "-c", hide + "sys.exit(main(sys.argv[1:]))", *serve],
         capture_output=True, text=True, timeout=60, check=False,
@@ -327,6 +327,8 @@ def test_ros2_without_its_packages_is_one_clear_line(tmp_path: Path) -> None:
     assert done.returncode == 2, done.stderr
     assert len(lines) == 1 and "ros2 needs the Python packages rosbags" in lines[0], lines
     assert "pip install 'tracker-homing[ros2]'" in lines[0]
+    assert lines[0].startswith("tracker-homing: ")
+    assert not (tmp_path / "cal").exists()  # a start that fails leaves no folder behind
 
 
 DIAGNOSTICS_KEY = key("/diagnostics", ros.DIAGNOSTIC_ARRAY)

@@ -116,6 +116,18 @@ def _resolve(host: str, port: int, passive: bool) -> tuple[int, tuple[str, int]]
     return family, (str(sockaddr[0]), int(sockaddr[1]))
 
 
+def check_udpin(endpoint: str) -> None:
+    """ValueError (one sentence) unless ``udpin:HOST:PORT`` parses, resolves and can be bound
+    now (the probe socket is closed again at once)."""
+    host, port = parse_endpoint(endpoint, "udpin")
+    family, sockaddr = _resolve(host, port, passive=True)
+    with socket.socket(family, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind(sockaddr)
+        except OSError as exc:
+            raise ValueError(f"cannot listen on {endpoint!r}: {exc.strerror or exc}") from None
+
+
 def open_udpout(endpoint: str) -> tuple[socket.socket, tuple[str, int]]:
     """An unbound UDP socket and the resolved address of ``udpout:HOST:PORT``; ValueError."""
     host, port = parse_endpoint(endpoint, "udpout")

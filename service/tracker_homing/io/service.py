@@ -11,6 +11,7 @@ two start at once the later one (by start time, then Zenoh id) gives way.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import logging
@@ -29,7 +30,7 @@ import orjson
 import zenoh
 
 from .. import __version__
-from ..contract.exit_codes import ExitCode
+from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import TrackerKeys, is_tracker_id, split_key
 from ..contract.payloads import ServiceInfo
 from ..core.homing import failure
@@ -38,7 +39,13 @@ from ..core.samples import Sample
 from ..core.tracker import ReferenceConfig, TrackerCore
 from .calibration_store import CalibrationError, calibration_path, check_writable
 from .health import HealthFile
-from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
+from .mavlink_udp import (
+    MavlinkReceiver,
+    MavlinkSender,
+    check_udpin,
+    open_udpout,
+    parse_tracker_map,
+)
 from .reference_feed import ReferenceFeed
 from .settings import ServiceSettings
 from .signals import stop_on_signals
@@ -72,15 +79,8 @@ class HomingService:
         self.info = info
         self._stop = threading.Event()
         self._unrouted: Counter[str] = Counter()
-        self._tracker_map = parse_tracker_map(settings.mavlink_trackers)
-        out_tracker = settings.mavlink_out_tracker or settings.trackers[0]
-        for tracker in {out_tracker, *self._tracker_map.values()}:
-            if tracker not in settings.trackers:
-                raise ServiceError(
-                    f"MAVLink option names tracker {tracker!r}, which this service does not "
-                    f"serve (it serves {', '.join(settings.trackers)})"
-                )
-        self._out_tracker = out_tracker
+        self._tracker_map = mavlink_tracker_map(settings)
+        self._out_tracker = settings.mavlink_out_tracker or settings.trackers[0]
         self._mavlink_out: MavlinkSender | None = None
         self._mavlink_in: MavlinkReceiver | None = None
         self._queryables: list[zenoh.Queryable[None]] = []
@@ -454,19 +454,83 @@ def configure_logging(level: int = logging.INFO) -> None:
     root.setLevel(level)
 
 
-def check_calibration_folders(settings: ServiceSettings) -> None:
-    """Raises :class:`ServiceError` unless every tracker's calibration folder is writable."""
+def mavlink_tracker_map(settings: ServiceSettings) -> dict[tuple[int, int | None], str]:
+    """The ``--mavlink-tracker`` map; :class:`ServiceError` when a MAVLink option is malformed
+    or names a tracker this service does not serve."""
+    try:
+        tracker_map = parse_tracker_map(settings.mavlink_trackers)
+    except ValueError as exc:
+        raise ServiceError(f"--mavlink-tracker: {exc}") from None
+    named = [
+        (f"--mavlink-tracker {s}", t)
+        for s, t in zip(settings.mavlink_trackers, tracker_map.values(), strict=True)
+    ]
+    if settings.mavlink_out_tracker is not None:
+        named.append(
+            (f"--mavlink-out-tracker {settings.mavlink_out_tracker}", settings.mavlink_out_tracker)
+        )
+    for option, tracker in named:
+        if tracker not in settings.trackers:
+            raise ServiceError(
+                f"{option} names tracker {tracker!r}, which this service does not serve (it "
+                f"serves {', '.join(settings.trackers)}): add --tracker {tracker} or fix the id"
+            )
+    return tracker_map
+
+
+def check_mavlink(settings: ServiceSettings) -> None:
+    """Raises :class:`ServiceError` unless the MAVLink options can work: the map, the trackers
+    they name, ``--mavlink-in`` (parses, resolves, its port is free) and ``--mavlink-out``."""
+    mavlink_tracker_map(settings)
+    for option, endpoint, check in (
+        ("--mavlink-in", settings.mavlink_in, check_udpin),
+        ("--mavlink-out", settings.mavlink_out, lambda e: open_udpout(e)[0].close()),
+    ):
+        if endpoint is None:
+            continue
+        try:
+            check(endpoint)
+        except (ValueError, OSError) as exc:
+            raise ServiceError(f"{option}: {exc}") from None
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and those of its parents that do not exist yet, deepest first."""
+    missing = []
+    for path in (folder, *folder.parents):
+        if path.exists():
+            break
+        missing.append(path)
+    return missing
+
+
+def check_calibration_folders(settings: ServiceSettings) -> list[Path]:
+    """Raises :class:`ServiceError` unless every tracker's calibration folder is writable;
+    returns the folders this created, deepest first (:func:`remove_empty_folders`)."""
     folders = {
         calibration_path(settings.calibration_path, t, settings.prefix).parent
         for t in settings.trackers
     }
+    created: list[Path] = []
     for folder in sorted(folders):
+        missing = _missing_folders(Path(folder).absolute())
         try:
             check_writable(Path(folder))
         except CalibrationError as exc:
+            remove_empty_folders(created + missing)
             raise ServiceError(
                 f"{exc.message}; fix the folder's permissions or choose another --calibration-path"
             ) from None
+        created = missing + created
+    return created
+
+
+def remove_empty_folders(folders: list[Path]) -> None:
+    """Removes each of ``folders`` (deepest first) that exists and is empty: what a start that
+    failed made, so that it leaves nothing behind."""
+    for folder in folders:
+        with contextlib.suppress(OSError):
+            folder.rmdir()
 
 
 def check_ros2_packages(settings: ServiceSettings) -> None:
@@ -528,11 +592,20 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
         stop, lambda name: log.info("%s received: stopping", name, extra={"tracker": "-"})
     )
     try:
-        check_calibration_folders(settings)
+        check_mavlink(settings)
         check_ros2_packages(settings)
+        created = check_calibration_folders(settings)
     except ServiceError as exc:
-        log.error("cannot serve: %s", exc, extra={"tracker": "-"})
-        return ExitCode.USAGE
+        raise CommandFailed(str(exc), ExitCode.USAGE) from None
+    try:
+        return _serve(settings, stop)
+    except CommandFailed:
+        remove_empty_folders(created)
+        raise
+
+
+def _serve(settings: ServiceSettings, stop: threading.Event) -> int:
+    """Opens the session and serves; :class:`CommandFailed` (exit 2) when it cannot start."""
     runtime = set_service_runtime(os.environ)  # before the first session of the process
     config = _session_config(settings)
     _log_session(config, runtime)
@@ -553,12 +626,9 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
     while not ready.wait(0.1) and not stop.is_set():
         pass
     if failures:
-        log.error(
-            "cannot open the Zenoh session: %s",
-            zenoh_error_text(failures[0]),
-            extra={"tracker": "-"},
+        raise CommandFailed(
+            f"cannot open the Zenoh session: {zenoh_error_text(failures[0])}", ExitCode.USAGE
         )
-        return ExitCode.USAGE
     if not opened:
         log.info("stopped before the Zenoh session opened", extra={"tracker": "-"})
         logging.shutdown()
@@ -576,9 +646,8 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
             service.start(session)
             give_way_if_second(session, service)
         except (ServiceError, ValueError, OSError) as exc:
-            log.error("cannot serve: %s", exc, extra={"tracker": "-"})
             service.close()
-            return ExitCode.USAGE
+            raise CommandFailed(f"cannot serve: {exc}", ExitCode.USAGE) from None
         log.info(
             "serving %s under %s/ (Zenoh id %s)",
             ", ".join(service.trackers),
