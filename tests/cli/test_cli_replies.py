@@ -36,6 +36,7 @@ from support.sessions import (
     tcp_endpoint,
     zenoh_config,
 )
+from tracker_homing.cli.status_text import format_status
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.io.client import (
     DEFAULT_AVERAGING_TIMEOUT_S,
@@ -229,6 +230,13 @@ def test_status_is_json_in_a_pipe_and_a_summary_on_a_terminal(
     assert "last result: P1 stored; teach P2 next (at 2026-12-15T09:59:00+00:00)" in summary
     assert "last error:  P2 is 5.0 mm from P1" in summary
     assert len(lines) <= 8 and "{" not in summary
+
+
+def test_the_summary_shouts_about_two_feeds() -> None:
+    doc = status_document("vive1")
+    assert "TWO FEEDS" not in format_status(doc)
+    tracking = format_status({**doc, "duplicate_feed": True}).splitlines()[2]
+    assert "TWO FEEDS on raw (duplicate_feed): stop one" in tracking
 
 
 def _on_a_terminal(*args: str) -> str:
