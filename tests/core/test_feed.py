@@ -45,10 +45,19 @@ def test_stamps_going_back_or_two_sources_tell_two_feeds_without_seq() -> None:
     assert [by_stamp.observe(None, t, None, i * 0.1) for i, t in enumerate(stamps)] == [
         None, None, None, None, None, "duplicate",
     ]  # fmt: skip
-    sources = ["a", "a", "b", "a"]
+    sources = ["a", "a", "b", "a", "b"]  # b is new: no sign yet; a and b back: two feeds
     assert [by_source.observe(None, None, s, i * 0.1) for i, s in enumerate(sources)] == [
-        None, None, None, "duplicate",
+        None, None, None, None, "duplicate",
     ]  # fmt: skip
+
+
+def test_a_new_sender_each_moment_is_not_out_of_order() -> None:
+    """A router restarted twice within a second stamps samples with a new id each time; the
+    feed itself stays in order."""
+    watch = FeedWatch()
+    for i in range(300):
+        assert watch.observe(i, 100.0 + i * 1e-3, f"router{i // 100}", i * 1e-3) is None
+    assert watch.out_of_order == 0
 
 
 def test_out_of_order_samples_further_apart_than_the_window_are_restarts() -> None:

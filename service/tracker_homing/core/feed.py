@@ -3,21 +3,25 @@
 Two feeds of one tracker interleave their samples, so the homed pose alternates between two
 frames and nothing else looks wrong. A single feed's ``seq`` only grows and its ``stamp``
 never goes back; a sample whose ``seq`` is not above the previous sample's, whose ``stamp``
-is below it, or that comes from another source than the previous one (what the adapter knows
-of the sender, e.g. a Zenoh source id; None when it knows nothing) is *out of order*. One
-out-of-order sample is a feeder that restarted (its ``seq`` starts again, its Zenoh id is
-new); a second one within DUPLICATE_WINDOW_S of the previous one is a second feed, and the
-duplicate ends once DUPLICATE_WINDOW_S pass without one.
+is below it, or that comes from a source other than the previous sample's but seen before it
+(what the adapter knows of the sender, e.g. a Zenoh source id; None when it knows nothing:
+two senders alternate, while a restarted sender or router has a new id for good) is *out of
+order*. One out-of-order sample is a feeder that restarted (its ``seq`` starts again); a
+second one within DUPLICATE_WINDOW_S of the previous one is a second feed, and the duplicate
+ends once DUPLICATE_WINDOW_S pass without one.
 
 Pure: samples and the monotonic time ``now`` [s] in, verdicts out.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Literal
 
 DUPLICATE_WINDOW_S = 5.0
 """Two out-of-order samples within this long [s] are two feeds; this long without one ends it."""
+
+_SOURCES_KEPT = 8  # the last distinct sources remembered (a source back among them: two feeds)
 
 FeedChange = Literal["duplicate", "single"]
 
@@ -29,6 +33,7 @@ class FeedWatch:
         "_last_event",
         "_seq",
         "_source",
+        "_sources",
         "_stamp",
         "duplicate",
         "duplicates",
@@ -39,6 +44,7 @@ class FeedWatch:
         self._seq: int | None = None
         self._stamp: float | None = None
         self._source: str | None = None
+        self._sources: deque[str] = deque(maxlen=_SOURCES_KEPT)
         self._last_event = -float("inf")
         self.out_of_order = 0
         """Samples out of order since the start (a restart counts one)."""
@@ -55,12 +61,16 @@ class FeedWatch:
         else None."""
         last_seq, last_stamp, last_source = self._seq, self._stamp, self._source
         self._seq, self._stamp = seq, stamp
-        if source is not None:
+        returned = False
+        if source is not None and source != last_source:
             self._source = source
+            returned = source in self._sources
+            if not returned:
+                self._sources.append(source)
         if (
-            (seq is not None and last_seq is not None and seq <= last_seq)
+            returned
+            or (seq is not None and last_seq is not None and seq <= last_seq)
             or (stamp is not None and last_stamp is not None and stamp < last_stamp)
-            or (source is not None and last_source is not None and source != last_source)
         ):
             self.out_of_order += 1
             previous, self._last_event = self._last_event, now
