@@ -128,6 +128,12 @@ def check_udpin(endpoint: str) -> None:
             raise ValueError(f"cannot listen on {endpoint!r}: {exc.strerror or exc}") from None
 
 
+def check_udpout(endpoint: str) -> None:
+    """ValueError (one sentence) unless ``udpout:HOST:PORT`` parses and resolves."""
+    host, port = parse_endpoint(endpoint, "udpout")
+    _resolve(host, port, passive=False)
+
+
 def open_udpout(endpoint: str) -> tuple[socket.socket, tuple[str, int]]:
     """An unbound UDP socket and the resolved address of ``udpout:HOST:PORT``; ValueError."""
     host, port = parse_endpoint(endpoint, "udpout")

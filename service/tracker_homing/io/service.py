@@ -44,7 +44,7 @@ from .mavlink_udp import (
     MavlinkReceiver,
     MavlinkSender,
     check_udpin,
-    open_udpout,
+    check_udpout,
     parse_tracker_map,
 )
 from .reference_feed import ReferenceFeed
@@ -494,7 +494,7 @@ def check_mavlink(settings: ServiceSettings) -> None:
     mavlink_tracker_map(settings)
     for option, endpoint, check in (
         ("--mavlink-in", settings.mavlink_in, check_udpin),
-        ("--mavlink-out", settings.mavlink_out, lambda e: open_udpout(e)[0].close()),
+        ("--mavlink-out", settings.mavlink_out, check_udpout),
     ):
         if endpoint is None:
             continue
