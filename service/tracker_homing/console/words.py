@@ -16,7 +16,16 @@ from .poses import Pose
 
 DEFAULT_AVG_TIMEOUT_S = 10.0
 # error codes that mean "the service would not do it" rather than "it did not happen"
-REFUSALS = ("busy", "too_close", "collinear", "moved", "bad_request", "unknown_tracker")
+REFUSALS = (
+    "busy",
+    "too_close",
+    "collinear",
+    "moved",
+    "reference_moved",
+    "reference_lost",
+    "bad_request",
+    "unknown_tracker",
+)
 POINT_HINTS = {
     1: "P1, the origin of the frame",
     2: "P2, a point on the +X axis",
@@ -277,6 +286,16 @@ def _verify(doc: dict[str, Any]) -> str:
     elif within is False:
         text += f": OUTSIDE{limit}"
     return text
+
+
+def outcome_tone(ok: bool, doc: dict[str, Any]) -> str:
+    """How a result reads: ``ok``, ``warning`` (done, but a verify OUTSIDE its tolerance) or
+    ``error`` (refused or failed)."""
+    if not ok:
+        return "error"
+    if doc.get("command") == "verify" and doc.get("within_tolerance") is not True:
+        return "warning"
+    return "ok"
 
 
 def describe_outcome(ok: bool, doc: dict[str, Any]) -> str:

@@ -64,6 +64,8 @@ ErrorCode = Literal[
     "not_homed",
     "frame_drift",
     "duplicate_feed",
+    "reference_moved",
+    "reference_lost",
     "too_close",
     "collinear",
     "moved",
