@@ -21,7 +21,7 @@ import zenoh
 
 from support.service import ServiceProcess
 from support.sessions import Collector, get_json, is_matching, open_session, wait_until
-from tracker_homing.core.feed import DUPLICATE_WINDOW_S
+from tracker_homing.core.feed_watch import DUPLICATE_WINDOW_S
 
 RAW = "tracker/vive1/raw"
 RATE_HZ = 200.0

@@ -39,7 +39,7 @@ from ..contract.payloads import (
     Vector3,
     VerifyResult,
 )
-from .feed import DUPLICATE_WINDOW_S, FeedChange, FeedWatch
+from .feed_watch import DUPLICATE_WINDOW_S, FeedChange, FeedWatch
 from .homing import OutputPose, Proposal, ProposalPending, TrackerHoming, failure
 from .pose_json import encode_pose
 from .reference import ReferenceMode, ReferenceReading, ReferenceVerdict, ReferenceWatch

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from tracker_homing.core.feed import DUPLICATE_WINDOW_S, FeedWatch
+from tracker_homing.core.feed_watch import DUPLICATE_WINDOW_S, FeedWatch
 
 
 def test_one_feed_in_order_is_never_out_of_order() -> None:
