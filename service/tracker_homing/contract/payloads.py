@@ -63,6 +63,9 @@ ErrorCode = Literal[
     "busy",
     "not_homed",
     "frame_drift",
+    "duplicate_feed",
+    "reference_moved",
+    "reference_lost",
     "too_close",
     "collinear",
     "moved",
@@ -345,6 +348,21 @@ class VerifyResult(_Ok, _Window, _Flags):
     within_tolerance: bool
 
 
+ExportFormat = Literal["matrix", "xyz-quat", "kuka", "abb", "fanuc", "urdf", "tf2", "json"]
+"""The conventions ``cmd/export`` writes the taught frame in (contract §10)."""
+
+
+class ExportResult(_Ok):
+    """The taught frame as text for another system (read-only: changes nothing)."""
+
+    command: Literal["export"]
+    format: ExportFormat
+    inverse: bool = Field(description="false: F_c in F_b (parent F_b); true: F_b in F_c")
+    parent: str = Field(description="the frame the exported pose is expressed in")
+    child: str = Field(description="the frame whose pose is exported")
+    text: str = Field(description="the frame in the format's own notation, to paste as is")
+
+
 class CommandFailure(BaseModel):
     """A command that failed (without the ``tracker`` field, as recorded in ``status``)."""
 
@@ -390,6 +408,10 @@ class CancelReply(CancelResult, _Replied):
 
 class VerifyReply(VerifyResult, _Replied):
     """Ok reply: a point verified."""
+
+
+class ExportReply(ExportResult, _Replied):
+    """Ok reply: the taught frame exported."""
 
 
 class CommandError(CommandFailure):
@@ -455,10 +477,11 @@ CommandReply = Annotated[
     | Annotated[ResetReply, Tag("reset")]
     | Annotated[LoadReply, Tag("load")]
     | Annotated[CancelReply, Tag("cancel")]
-    | Annotated[VerifyReply, Tag("verify")],
+    | Annotated[VerifyReply, Tag("verify")]
+    | Annotated[ExportReply, Tag("export")],
     Discriminator(_result_tag),
 ]
-"""The ok reply to ``get`` on ``cmd/<name>``: one of seven shapes (exactly one matches)."""
+"""The ok reply to ``get`` on ``cmd/<name>``: one of eight shapes (exactly one matches)."""
 
 RecordedResult = Annotated[
     Annotated[RecordedTeachPoint, Tag("teach-point")]
@@ -479,6 +502,7 @@ CommandResult = (
     | LoadResult
     | CancelResult
     | VerifyResult
+    | ExportResult
     | CommandFailure
 )
 """What a command produces: one ok result or a failure (the reply without ``tracker``)."""
@@ -510,6 +534,15 @@ class SampleCounters(BaseModel):
     rejected: int = Field(ge=0)
     rejected_by_reason: dict[str, Annotated[int, Field(ge=0)]] = Field(
         description="reason (not_json, non_finite, bad_quaternion_norm, not_rotation, ...) -> count"
+    )
+    out_of_order: int = Field(
+        0,
+        ge=0,
+        description="accepted samples whose seq was not above the previous one's, whose stamp "
+        "was below it, or that came from another source (a feeder restart counts one)",
+    )
+    duplicate_feeds: int = Field(
+        0, ge=0, description="times a second feed of this tracker was detected"
     )
 
 
@@ -620,6 +653,11 @@ class Status(BaseModel):
         ge=0.0, description="[s] without samples before tracking was last regained"
     )
     samples: SampleCounters
+    duplicate_feed: bool = Field(
+        False,
+        description="two feeds publish this tracker's raw samples now (out-of-order samples "
+        "within 5 s of each other)",
+    )
     puts: PutCounters
     last_error: RecordedFailure | None
     last_result: RecordedResult | None

@@ -27,6 +27,7 @@ import zenoh
 from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
 from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
+from ..core.export import ExportRequest, export_homing
 from ..core.homing import OutputPose, failure
 from ..core.requests import PutKind, Request
 from ..core.samples import TOO_LARGE, Sample, parse_raw
@@ -79,6 +80,17 @@ def keep_thread_state() -> None:
     """
     ctypes.pythonapi.PyGILState_Ensure()
     _RX_THREAD.pinned = True
+
+
+def _source_of(sample: zenoh.Sample) -> str | None:
+    """The sender of a Zenoh sample as far as it says: its publisher's id when it carries
+    source info, else the id of the clock that stamped it (its session's, or a router's
+    that stamped it on the way), else None (Zenoh's default: nothing)."""
+    info = sample.source_info
+    if info is not None:
+        return str(info.source_id)
+    timestamp = sample.timestamp
+    return None if timestamp is None else str(timestamp.get_id())
 
 
 _LOG_EVERY_S = 60.0  # a failure on the sample path is logged once per this period
@@ -178,12 +190,14 @@ class TrackerServer:
             if len(payload) > self.max_payload_bytes:  # refused before it is copied
                 self.ingest(TOO_LARGE)
             else:
-                self.ingest(parse_raw(payload.to_bytes(), self.max_payload_bytes))
+                parsed = parse_raw(payload.to_bytes(), self.max_payload_bytes)
+                self.ingest(parsed, _source_of(sample))
         except Exception:
             self._sample_path_failed()
 
-    def ingest(self, parsed: Sample | str) -> None:
-        """Feeds one parsed raw sample (or counts its reject reason)."""
+    def ingest(self, parsed: Sample | str, source: str | None = None) -> None:
+        """Feeds one parsed raw sample (or counts its reject reason); ``source`` names its
+        sender where the input knows it (two feeds of one tracker, contract §5)."""
         now, wall = time.monotonic(), time.time()
         with self._lock:
             if self._closed:
@@ -193,7 +207,7 @@ class TrackerServer:
                 return
             if self._reference_feed is not None:  # this tracker is the cell's reference
                 self._reference_feed.add(parsed)
-            pose, payload, effects = self.core.sample(parsed, now, wall)
+            pose, payload, effects = self.core.sample(parsed, now, wall, source)
             turn = not self._publishing
             if turn:  # nothing queued: this thread publishes, then drains what others queue
                 self._publishing = True
@@ -280,6 +294,12 @@ class TrackerServer:
         with self._lock:
             doc = self.core.status(time.monotonic())
         return self._status_json(doc, mavlink_unrouted)
+
+    def export(self, request: ExportRequest) -> CommandResult:
+        """The taught frame in force as ``request`` asks (read-only)."""
+        with self._lock:
+            homing = self.core.calibration().homing
+        return export_homing(homing, request)
 
     def calibration(self) -> bytes:
         """The calibration in force, in the file's schema (``saved_at`` null if never saved)."""
@@ -412,9 +432,18 @@ def answering(
 
 
 def reply(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:
-    """Replies ``result`` (ok: ``reply``, failure: ``reply_err``) with ``tracker``, then drops."""
-    payload = orjson.dumps({"tracker": tracker, **result.model_dump(mode="json")})
+    """Replies ``result`` (ok: ``reply``, failure: ``reply_err``) with ``tracker``, then drops.
+
+    A result that cannot be encoded is answered ``internal`` instead: the query always ends
+    with a reply, never with silence until the client's timeout.
+    """
     try:
+        try:
+            payload = orjson.dumps({"tracker": tracker, **result.model_dump(mode="json")})
+        except (TypeError, ValueError) as exc:  # orjson.JSONEncodeError is a TypeError
+            _log.exception("the %s reply could not be encoded", result.command)
+            result = failure(result.command, "internal", f"the reply could not be encoded: {exc}")
+            payload = orjson.dumps({"tracker": tracker, **result.model_dump(mode="json")})
         if result.ok:
             query.reply(query.key_expr, payload, encoding=JSON)
         else:
