@@ -392,6 +392,15 @@ def test_the_service_role_runs_no_command(secure_ep: str, tmp_path: Path) -> Non
         assert _status(operator)["last_result"]["command"] == "reset"
 
 
+def test_a_viewer_may_export_but_not_teach(secure_ep: str, tmp_path: Path) -> None:
+    """Export reads the frame (contract §11): a viewer's get on cmd/export reaches the service."""
+    with _secure_service(tmp_path, secure_ep), open_role("viewer", secure_ep) as viewer:
+        _status(viewer)  # the service answers
+        [(ok, payload)] = get_until_replied(viewer, "tracker/vive1/cmd/export?format=json")
+        assert not ok and json.loads(payload)["error"] == "not_homed", payload
+        assert get_replies(viewer, "tracker/vive1/cmd/teach") == []
+
+
 @contextmanager
 def _stopped_after(process: LoggedProcess) -> Iterator[LoggedProcess]:
     """``process``, stopped when the block ends while it still runs (a failed test)."""
