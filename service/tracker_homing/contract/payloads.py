@@ -63,6 +63,7 @@ ErrorCode = Literal[
     "busy",
     "not_homed",
     "frame_drift",
+    "duplicate_feed",
     "reference_moved",
     "reference_lost",
     "too_close",
@@ -534,6 +535,15 @@ class SampleCounters(BaseModel):
     rejected_by_reason: dict[str, Annotated[int, Field(ge=0)]] = Field(
         description="reason (not_json, non_finite, bad_quaternion_norm, not_rotation, ...) -> count"
     )
+    out_of_order: int = Field(
+        0,
+        ge=0,
+        description="accepted samples whose seq was not above the previous one's, whose stamp "
+        "was below it, or that came from another source (a feeder restart counts one)",
+    )
+    duplicate_feeds: int = Field(
+        0, ge=0, description="times a second feed of this tracker was detected"
+    )
 
 
 class MavlinkOutStats(BaseModel):
@@ -589,13 +599,17 @@ class ServiceInfo(BaseModel):
 
 
 class PutCounters(BaseModel):
-    """Commands sent as a put (no reply): executed, ignored falling edges, refused payloads."""
+    """Samples on ``cmd/*`` (no reply): executed puts, ignored falling edges, refused payloads,
+    and samples of another kind than put, which are never commands."""
 
     model_config = _CLOSED
 
     executed: int = Field(ge=0, description="puts with an empty payload, JSON true or 1")
     falling_edge: int = Field(ge=0, description="puts with JSON false, 0 or null: ignored")
     invalid: int = Field(ge=0, description="puts with any other payload: not executed")
+    not_put: int = Field(
+        ge=0, description="samples of another kind than put (a DELETE): not commands, ignored"
+    )
 
 
 _STATUS_OPTIONAL = ("mavlink_unrouted", "mavlink_out")
@@ -639,6 +653,11 @@ class Status(BaseModel):
         ge=0.0, description="[s] without samples before tracking was last regained"
     )
     samples: SampleCounters
+    duplicate_feed: bool = Field(
+        False,
+        description="two feeds publish this tracker's raw samples now (out-of-order samples "
+        "within 5 s of each other)",
+    )
     puts: PutCounters
     last_error: RecordedFailure | None
     last_result: RecordedResult | None
