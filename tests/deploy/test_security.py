@@ -14,8 +14,10 @@ import json
 import shutil
 import subprocess
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -31,7 +33,10 @@ from support.deploy import (
     router,
     secure_router_overrides,
 )
+from support.processes import LoggedProcess
+from support.service import READY_LINE, ServiceProcess
 from support.sessions import wait_until
+from tracker_homing.core import ros2_messages as ros
 
 SECURE_ROUTER = SECURE_DIR / "router.json5"
 
@@ -337,3 +342,171 @@ def test_tls_listener_with_generated_certs(tmp_path: Path) -> None:
             finally:
                 pub.undeclare()
                 sub.undeclare()
+
+
+# --- one service per tracker under the secure ACL ------------------------------------------
+
+CHECK_RULES = {  # the service role's rules for its start-up checks, by what they let it see
+    "alive token": ("service_check_alive", "service_check_alive_answers"),
+    "status reply": ("service_check_status", "service_check_status_answers"),
+}
+
+
+def _secure_service(folder: Path, endpoint: str, *args: str) -> ServiceProcess:
+    """`serve` for vive1 with the committed secure service config, on ``endpoint``."""
+    folder.mkdir(exist_ok=True)
+    config = ["--zenoh-config", str(SECURE_DIR / "service.json5"), "--connect", endpoint]
+    return ServiceProcess(folder, [*config, *args], listen=False)
+
+
+def test_a_second_service_under_the_secure_acl_exits_2(secure_ep: str, tmp_path: Path) -> None:
+    # Another folder for the second one: what stops it must be the Zenoh check, as on a
+    # second host, not the calibration file's lock.
+    with _secure_service(tmp_path / "first", secure_ep) as first:
+        second = _secure_service(tmp_path / "second", secure_ep)
+        with _stopped_after(second.launch()) as process:
+            code = process.wait_exit(20.0)
+            assert code == 2, process.log()
+        line = second.wait_for_log("cannot serve")
+        assert f"is already served by Zenoh id {_zid_of(first)}" in line, line
+        assert first.proc is not None and first.proc.poll() is None  # the first one serves on
+
+
+def test_the_service_role_runs_no_command(secure_ep: str, tmp_path: Path) -> None:
+    """The service's credentials serve commands; they cannot send one (get or put)."""
+    with (
+        _secure_service(tmp_path, secure_ep),
+        open_role("service", secure_ep) as intruder,
+        open_role("operator", secure_ep) as operator,
+    ):
+        _status(operator)  # the service answers
+        assert get_replies(intruder, "tracker/vive1/cmd/reset") == []
+        intruder.put("tracker/vive1/cmd/reset", b"")
+        # barrier on the intruder's own link: the service answers its status query after
+        # it would have run the put
+        status = _status(intruder)
+        assert status["puts"]["executed"] == 0 and status["last_result"] is None, status
+        # positive control: the operator's put runs
+        operator.put("tracker/vive1/cmd/reset", b"")
+        assert wait_until(lambda: _status(operator)["puts"]["executed"] == 1), "operator's put"
+        assert _status(operator)["last_result"]["command"] == "reset"
+
+
+def test_a_viewer_may_export_but_not_teach(secure_ep: str, tmp_path: Path) -> None:
+    """Export reads the frame (contract §11): a viewer's get on cmd/export reaches the service."""
+    with _secure_service(tmp_path, secure_ep), open_role("viewer", secure_ep) as viewer:
+        _status(viewer)  # the service answers
+        [(ok, payload)] = get_until_replied(viewer, "tracker/vive1/cmd/export?format=json")
+        assert not ok and json.loads(payload)["error"] == "not_homed", payload
+        assert get_replies(viewer, "tracker/vive1/cmd/teach") == []
+
+
+@contextmanager
+def _stopped_after(process: LoggedProcess) -> Iterator[LoggedProcess]:
+    """``process``, stopped when the block ends while it still runs (a failed test)."""
+    try:
+        yield process
+    finally:
+        if process.proc.poll() is None:
+            process.stop()
+
+
+def _zid_of(service: ServiceProcess) -> str:
+    line = service.wait_for_log(READY_LINE)
+    return line.rsplit("(Zenoh id ", 1)[1].rstrip(")")
+
+
+@pytest.mark.parametrize("denied", sorted(CHECK_RULES))
+def test_a_denied_uniqueness_check_stops_the_service(denied: str, tmp_path: Path) -> None:
+    """A denied query comes back empty, like an unanswered one: the service must notice."""
+    policies = json.loads(
+        zenoh.Config.from_file(str(SECURE_ROUTER)).get_json("access_control/policies")
+    )
+    for policy in policies:
+        policy["rules"] = [r for r in policy["rules"] if r not in CHECK_RULES[denied]]
+    overrides = {**secure_router_overrides(), "access_control/policies": policies}
+    with router(SECURE_ROUTER, overrides) as proc:
+        service = _secure_service(tmp_path, proc.endpoint)
+        with _stopped_after(service.launch()) as process:
+            code = process.wait_exit(20.0)
+            assert code == 2, process.log()
+        line = service.wait_for_log("cannot serve")
+        assert "the check that no other service serves it is denied" in line, line
+        assert f"does not see its own {denied}" in line, line
+
+
+# --- ROS 2 under the same roles ------------------------------------------------------------
+
+TRIGGER_REQUEST = b"\x00\x01\x00\x00\x00"  # std_srvs/srv/Trigger_Request: one placeholder byte
+RAW = json.dumps(
+    {
+        "position": {"x": 0.1, "y": 0.2, "z": 0.3},
+        "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0},
+    }
+)
+
+
+def _trigger(session: zenoh.Session, service: str) -> list[tuple[bool, bytes]]:
+    """A Trigger call as rmw_zenoh_cpp's client makes it: (ok, payload) per reply."""
+    key = ros.data_key(
+        0, ros.Endpoint("SS", f"/tracker_homing/vive1/{service}", ros.TRIGGER, ros.Qos())
+    )
+    replies = session.get(
+        key,
+        payload=TRIGGER_REQUEST,
+        attachment=ros.encode_attachment(1, 0, bytes(16)),
+        target=zenoh.QueryTarget.ALL_COMPLETE,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=WAIT_S,
+    )
+    out = []
+    for reply in replies:
+        sample = reply.ok if reply.ok is not None else reply.err
+        assert sample is not None
+        out.append((reply.ok is not None, sample.payload.to_bytes()))
+    return out
+
+
+def _status(session: zenoh.Session) -> dict[str, Any]:
+    [(ok, payload)] = get_until_replied(session, "tracker/vive1/status")
+    assert ok, payload
+    doc = json.loads(payload)
+    assert isinstance(doc, dict)
+    return doc
+
+
+def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_path: Path) -> None:
+    service = _secure_service(tmp_path, secure_ep, "--ros2", "--ros2-domain", "0")
+    pose_key = ros.data_key(
+        0, ros.Endpoint("MP", "/tracker_homing/vive1/pose", ros.POSE_STAMPED, ros.Qos())
+    )
+    poses = Inbox()
+    with (
+        service,
+        open_role("operator", secure_ep) as operator,
+        open_role("viewer", secure_ep) as viewer,
+        open_role("feed", secure_ep) as feed,
+    ):
+        line = service.wait_for_log("ROS 2 node /tracker_homing")
+        assert "8 Trigger services" in line, line
+        assert not any("ROS 2 without access control" in x for x in service.lines)
+        sub = viewer.declare_subscriber(pose_key, lambda s: poses.add("pose"))
+        try:
+            # a viewer receives the ROS 2 poses of the raw samples a feed sends
+            assert wait_until(
+                lambda: feed.put("tracker/vive1/raw", RAW) or poses.wait_for("pose", 0.05)
+            ), "the viewer got no ROS 2 pose"
+            # an operator's call runs (retried: the service's declarations take a moment)
+            assert wait_until(lambda: _trigger(operator, "reset") != []), "no reply to reset"
+            assert _status(viewer)["last_result"]["command"] == "reset"
+            # a viewer's call is dropped by the router: no reply, nothing runs
+            assert _trigger(viewer, "load") == []
+            status = _status(viewer)
+            assert status["last_error"] is None and status["pending"] is None, status
+            # positive control: the same call from an operator runs (and fails: no file yet)
+            [(ok, payload)] = _trigger(operator, "load")
+            response: Any = ros.TYPESTORE.deserialize_cdr(payload, "std_srvs/srv/Trigger_Response")
+            assert ok and response.success is False
+            assert _status(viewer)["last_error"]["command"] == "load"
+        finally:
+            sub.undeclare()

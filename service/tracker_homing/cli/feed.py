@@ -144,7 +144,13 @@ def _session(
     except ValueError as exc:
         raise CommandFailed(f"--prefix: {exc}", ExitCode.USAGE) from None
     timeout = _left(ends, args.timeout)
-    config = client_config(args.connect, timeout, args.zenoh_config, reconnect=True)
+    config = client_config(
+        args.connect,
+        timeout,
+        args.zenoh_config,
+        reconnect=True,
+        config_label=args.zenoh_config_source,
+    )
     try:
         return open_session(config, timeout_s=timeout, stop=stop, where=where(args))
     except Interrupted:

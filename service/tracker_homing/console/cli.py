@@ -24,6 +24,7 @@ import zenoh
 from ..contract.exit_codes import ExitCode
 from ..contract.keys import DEFAULT_PREFIX, check_prefix
 from ..io.client import client_config
+from ..io.settings import env_name
 from ..io.zenoh_config import DEFAULT_ENDPOINT, WAIT_FOREVER, ZenohConfigError
 from .access import Access, check_token, new_token
 
@@ -37,7 +38,8 @@ def add_console_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"Zenoh router or service to connect to (repeatable; default {DEFAULT_ENDPOINT})",
+        help="Zenoh router or service to connect to (repeatable; default "
+        f"{env_name('connect')}, else {DEFAULT_ENDPOINT})",
     )
     parser.add_argument(
         "--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})"
@@ -46,8 +48,10 @@ def add_console_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
         "--zenoh-config",
         type=Path,
         metavar="FILE",
-        help="Zenoh JSON5 config (e.g. an operator's credentials); client mode is forced",
+        help="Zenoh JSON5 config (e.g. an operator's credentials; default "
+        f"{env_name('zenoh_config')}); client mode is forced",
     )
+    parser.set_defaults(connect_source="--connect", zenoh_config_source="--zenoh-config")
     parser.add_argument("--host", default="127.0.0.1", help="address of the page (127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="port of the page (8080)")
     parser.add_argument(
@@ -163,7 +167,13 @@ def run_console(args: argparse.Namespace, stop: threading.Event) -> int:
         if not 0 < args.port < 65536:
             raise ValueError(f"invalid port {args.port}")
         token, shown = console_token(args)
-        config = client_config(args.connect, WAIT_FOREVER, args.zenoh_config, reconnect=True)
+        config = client_config(
+            args.connect,
+            WAIT_FOREVER,
+            args.zenoh_config,
+            reconnect=True,
+            config_label=args.zenoh_config_source,
+        )
         check_bindable(args.host, args.port)
         access = Access.build(args.host, args.port, args.allow_origin, token, _machine_names())
     except (ValueError, ZenohConfigError, zenoh.ZError, OSError) as exc:

@@ -6,12 +6,16 @@ gets an ``unknown_tracker`` error reply instead of silence. Queries with
 wildcards are answered for every matching tracker (status, calibration) and
 never run a command. One service serves a given ``{prefix}/{id}``: at start it
 refuses to serve a tracker whose ``alive`` token another service holds, and when
-two start at once the later one (by start time, then Zenoh id) gives way.
+two start at once the later one (by start time, then Zenoh id) gives way. Behind a router a
+second session with the service's identity must see the service's own token and status, so
+that an access control denying these checks stops the service instead of blinding it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import json
 import logging
 import os
 import socket
@@ -28,7 +32,7 @@ import orjson
 import zenoh
 
 from .. import __version__
-from ..contract.exit_codes import ExitCode
+from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import EXPORT, TrackerKeys, is_tracker_id, split_key
 from ..contract.payloads import CommandFailure, ServiceInfo
 from ..core.export import parse_export
@@ -44,19 +48,28 @@ from .calibration_store import (
     load_calibration,
 )
 from .health import HealthFile
-from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
+from .mavlink_udp import (
+    MavlinkReceiver,
+    MavlinkSender,
+    check_udpin,
+    check_udpout,
+    parse_tracker_map,
+)
 from .reference_feed import ReferenceFeed
 from .settings import ServiceSettings
 from .signals import stop_on_signals
 from .tracker_server import JSON, TrackerServer, ZenohReply, answering, reply
-from .zenoh_config import service_config, zenoh_error_text
+from .zenoh_config import service_config, set_service_runtime, zenoh_error_text
 
 if TYPE_CHECKING:
     from .ros2_node import Ros2Node
 
 log = logging.getLogger("tracker_homing")
 _PEER_QUERY_S = 1.0  # how long start-up waits for another service's token or status
+_SELF_CHECK_S = 3.0  # how long the uniqueness check waits to see the service's own entities
+_SELF_CHECK_POLL_S = 0.05
 _DROP_WAIT_US = 50  # a DROP put waits at most this long for a congested link
+_BLOCK_CLOSE_US = 1_000_000  # a BLOCK put gives a link that takes nothing this long, then closes it
 _OVERSIZE_COUNTED = 64  # payloads up to this many times max_payload_bytes are counted
 
 
@@ -77,15 +90,8 @@ class HomingService:
         self.info = info
         self._stop = threading.Event()
         self._unrouted: Counter[str] = Counter()
-        self._tracker_map = parse_tracker_map(settings.mavlink_trackers)
-        out_tracker = settings.mavlink_out_tracker or settings.trackers[0]
-        for tracker in {out_tracker, *self._tracker_map.values()}:
-            if tracker not in settings.trackers:
-                raise ServiceError(
-                    f"MAVLink option names tracker {tracker!r}, which this service does not "
-                    f"serve (it serves {', '.join(settings.trackers)})"
-                )
-        self._out_tracker = out_tracker
+        self._tracker_map = mavlink_tracker_map(settings)
+        self._out_tracker = settings.mavlink_out_tracker or settings.trackers[0]
         self._mavlink_out: MavlinkSender | None = None
         self._mavlink_in: MavlinkReceiver | None = None
         self._queryables: list[zenoh.Queryable[None]] = []
@@ -296,6 +302,9 @@ class HomingService:
             name = command_name(rest[-1]) if rest else None
             if server is None or name is None:
                 return
+            if sample.kind != zenoh.SampleKind.PUT:  # only puts and gets are commands
+                server.count_put("not_put")
+                return
             payload = sample.payload
             if len(payload) > self.settings.max_payload_bytes:
                 server.count_put("invalid")
@@ -439,21 +448,109 @@ def refuse_if_served(session: zenoh.Session, prefix: str, trackers: list[str]) -
             )
 
 
-def give_way_if_second(session: zenoh.Session, service: HomingService) -> None:
+def give_way_if_second(
+    session: zenoh.Session, service: HomingService, probe: zenoh.Config | None = None
+) -> None:
     """After declaring: when another service started at the same moment for one of our
-    trackers, the later one (by start time, then Zenoh id) raises :class:`ServiceError`."""
-    me = service.info
-    for tracker in service.trackers:
-        keys = TrackerKeys(service.prefix, tracker)
-        for other in _other_services(session, keys, me.zid):
-            if not isinstance(other, dict):
-                continue
-            try:
-                theirs = (datetime.fromisoformat(str(other["started_at"])), str(other["zid"]))
-            except (KeyError, ValueError):
-                continue
-            if theirs < (me.started_at, me.zid):
-                raise ServiceError(f"{keys.base} is already served by {_describe(other)}")
+    trackers, the later one (by start time, then Zenoh id) raises :class:`ServiceError`.
+
+    With ``probe`` (the config of a second session with the service's own identity, see
+    :func:`probe_config`) the other services are looked for from that session, and each
+    tracker's own ``alive`` token and ``status`` reply must be seen from it too: a router's
+    access control that denies the service these queries makes them come back empty, exactly
+    like a cell with no other service (Zenoh does not tell a denied query from an unanswered
+    one), so without this positive control a second service would start unseen.
+    """
+    if probe is None:
+        for tracker in service.trackers:
+            keys = TrackerKeys(service.prefix, tracker)
+            _give_way(keys, service.info, _other_services(session, keys, service.info.zid))
+        return
+    try:
+        checker = zenoh.open(probe)
+    except zenoh.ZError as exc:
+        raise ServiceError(
+            "cannot open a second Zenoh session to check that no other service serves these "
+            f"trackers: {zenoh_error_text(exc)}"
+        ) from None
+    with checker:
+        for tracker in service.trackers:
+            keys = TrackerKeys(service.prefix, tracker)
+            _see_own_token(checker, keys)
+            _give_way(keys, service.info, _see_own_status(checker, keys, service.info.zid))
+
+
+def _give_way(keys: TrackerKeys, me: ServiceInfo, others: list[dict[str, Any] | None]) -> None:
+    for other in others:
+        if not isinstance(other, dict):
+            continue
+        try:
+            theirs = (datetime.fromisoformat(str(other["started_at"])), str(other["zid"]))
+        except (KeyError, ValueError):
+            continue
+        if theirs < (me.started_at, me.zid):
+            raise ServiceError(f"{keys.base} is already served by {_describe(other)}")
+
+
+def _denied(keys: TrackerKeys, what: str, grant: str) -> ServiceError:
+    return ServiceError(
+        f"{keys.base}: the check that no other service serves it is denied: a session with "
+        f"this service's credentials does not see {what} (a router's access control must "
+        f"allow the service role {grant}; see the secure router config)"
+    )
+
+
+def _see_own_token(checker: zenoh.Session, keys: TrackerKeys) -> None:
+    """Waits until ``checker`` sees an ``alive`` token of ``keys`` (ours is declared)."""
+    deadline = time.monotonic() + _SELF_CHECK_S
+    while not any(
+        r.ok is not None for r in checker.liveliness().get(keys.alive, timeout=_PEER_QUERY_S)
+    ):
+        if time.monotonic() >= deadline:
+            raise _denied(
+                keys,
+                "its own alive token",
+                f"liveliness_query on {keys.alive} and the liveliness_token back",
+            )
+        time.sleep(_SELF_CHECK_POLL_S)
+
+
+def _see_own_status(
+    checker: zenoh.Session, keys: TrackerKeys, mine: str
+) -> list[dict[str, Any] | None]:
+    """The other services answering ``status`` of ``keys``, once ``checker`` got our own."""
+    deadline = time.monotonic() + _SELF_CHECK_S
+    while True:
+        answers = _other_services(checker, keys, None)
+        others = [a for a in answers if not (isinstance(a, dict) and a.get("zid") == mine)]
+        if len(others) < len(answers):
+            return others
+        if time.monotonic() >= deadline:
+            raise _denied(keys, "its own status reply", f"query on {keys.status} and the reply")
+        time.sleep(_SELF_CHECK_POLL_S)
+
+
+def probe_config(settings: ServiceSettings) -> zenoh.Config | None:
+    """The config of the uniqueness check's second session, for a service behind a router
+    (where access control lives): a client of the service's own connect endpoints with its
+    identity (credentials, TLS), listening nowhere; None when it connects to nothing."""
+    config = _session_config(settings)
+    connect = orjson.loads(config.get_json("connect/endpoints") or "[]")
+    if isinstance(connect, dict):  # per-mode endpoints
+        connect = connect.get(orjson.loads(config.get_json("mode") or '"peer"'), [])
+    if not connect:
+        return None
+    probe = {
+        "mode": "client",
+        "connect/endpoints": connect,
+        "listen/endpoints": [],
+        "connect/timeout_ms": round(_SELF_CHECK_S * 1000),
+        "connect/exit_on_failure": True,
+        "scouting/multicast/enabled": False,
+    }
+    for key, value in probe.items():
+        config.insert_json5(key, orjson.dumps(value).decode())
+    return config
 
 
 # --- process --------------------------------------------------------------------------
@@ -476,10 +573,60 @@ def configure_logging(level: int = logging.INFO) -> None:
     root.setLevel(level)
 
 
+def mavlink_tracker_map(settings: ServiceSettings) -> dict[tuple[int, int | None], str]:
+    """The ``--mavlink-tracker`` map; :class:`ServiceError` when a MAVLink option is malformed
+    or names a tracker this service does not serve."""
+    try:
+        tracker_map = parse_tracker_map(settings.mavlink_trackers)
+    except ValueError as exc:
+        raise ServiceError(f"--mavlink-tracker: {exc}") from None
+    named = [
+        (f"--mavlink-tracker {s}", t)
+        for s, t in zip(settings.mavlink_trackers, tracker_map.values(), strict=True)
+    ]
+    if settings.mavlink_out_tracker is not None:
+        named.append(
+            (f"--mavlink-out-tracker {settings.mavlink_out_tracker}", settings.mavlink_out_tracker)
+        )
+    for option, tracker in named:
+        if tracker not in settings.trackers:
+            raise ServiceError(
+                f"{option} names tracker {tracker!r}, which this service does not serve (it "
+                f"serves {', '.join(settings.trackers)}): add --tracker {tracker} or fix the id"
+            )
+    return tracker_map
+
+
+def check_mavlink(settings: ServiceSettings) -> None:
+    """Raises :class:`ServiceError` unless the MAVLink options can work: the map, the trackers
+    they name, ``--mavlink-in`` (parses, resolves, its port is free) and ``--mavlink-out``."""
+    mavlink_tracker_map(settings)
+    for option, endpoint, check in (
+        ("--mavlink-in", settings.mavlink_in, check_udpin),
+        ("--mavlink-out", settings.mavlink_out, check_udpout),
+    ):
+        if endpoint is None:
+            continue
+        try:
+            check(endpoint)
+        except (ValueError, OSError) as exc:
+            raise ServiceError(f"{option}: {exc}") from None
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and those of its parents that do not exist yet, deepest first."""
+    missing = []
+    for path in (folder, *folder.parents):
+        if path.exists():
+            break
+        missing.append(path)
+    return missing
+
+
 def check_calibration_files(settings: ServiceSettings) -> None:
-    """Raises :class:`ServiceError` unless every tracker's calibration folder is writable
-    and its file is its own: not another prefix's or tracker's, not shared by two trackers
-    (symbolic links followed)."""
+    """Raises :class:`ServiceError` unless every tracker's calibration file is its own: not
+    another prefix's or tracker's, not shared by two trackers (symbolic links followed), not a
+    loop of links. Creates nothing."""
     files: dict[Path, str] = {}
     for tracker in settings.trackers:
         path = calibration_path(settings.calibration_path, tracker, settings.prefix)
@@ -500,13 +647,36 @@ def check_calibration_files(settings: ServiceSettings) -> None:
                 f"{written}; give each its own"
             )
         files[written] = tracker
-    for folder in sorted({file.parent for file in files}):
+
+
+def check_calibration_folders(settings: ServiceSettings) -> list[Path]:
+    """Raises :class:`ServiceError` unless every tracker's calibration folder (that of the file
+    a save writes: a symbolic link is followed) is writable; returns the folders this created,
+    deepest first (:func:`remove_empty_folders`)."""
+    folders = {
+        file_to_write(calibration_path(settings.calibration_path, t, settings.prefix)).parent
+        for t in settings.trackers
+    }
+    created: list[Path] = []
+    for folder in sorted(folders):
+        missing = _missing_folders(Path(folder).absolute())
         try:
-            check_writable(folder)
+            check_writable(Path(folder))
         except CalibrationError as exc:
+            remove_empty_folders(created + missing)
             raise ServiceError(
                 f"{exc.message}; fix the folder's permissions or choose another --calibration-path"
             ) from None
+        created = missing + created
+    return created
+
+
+def remove_empty_folders(folders: list[Path]) -> None:
+    """Removes each of ``folders`` (deepest first) that exists and is empty: what a start that
+    failed made, so that it leaves nothing behind."""
+    for folder in folders:
+        with contextlib.suppress(OSError):
+            folder.rmdir()
 
 
 def check_ros2_packages(settings: ServiceSettings) -> None:
@@ -521,19 +691,69 @@ def check_ros2_packages(settings: ServiceSettings) -> None:
         )
 
 
+_IDENTITIES = (  # what lets a router's access control tell this session from another
+    "transport/auth/usrpwd/user",
+    "transport/link/tls/connect_certificate",
+    "transport/auth/pubkey/private_key_file",
+    "transport/auth/pubkey/private_key_pem",
+)
+
+
+def warn_if_ros2_open(settings: ServiceSettings, config: zenoh.Config) -> None:
+    """Warns when ROS 2 Trigger services are offered by a session without an identity: then
+    no access control can keep any ROS 2 node of the domain from commanding the trackers."""
+    if not settings.ros2 or settings.ros2_read_only:
+        return
+    if any(orjson.loads(config.get_json(path) or "null") for path in _IDENTITIES):
+        return
+    log.warning(
+        "ROS 2 without access control: any ROS 2 node in domain %d that reaches this service "
+        "can teach, zero, reset or load its trackers through the Trigger services; use the "
+        "secure deployment (credentials and the router's roles) or --ros2-read-only",
+        settings.ros_domain(),
+        extra={"tracker": "-"},
+    )
+
+
 def _session_config(settings: ServiceSettings) -> zenoh.Config:
     config = service_config(settings.mode, settings.listen, settings.connect, settings.zenoh_config)
     # A payload of up to 64 times the limit reaches the service and is counted as too_large
     # without being copied; a larger one (a hostile 256 MB put) is dropped by Zenoh before it
     # is reassembled in memory. A DROP put gives up on a congested link (a subscriber that
-    # stopped reading) within 50 µs.
+    # stopped reading) within 50 µs; a BLOCK put (--homed-congestion block) waits 1 s for it,
+    # not Zenoh's 5 s, before Zenoh closes that link.
     config.insert_json5(
         "transport/link/rx/max_message_size", str(_OVERSIZE_COUNTED * settings.max_payload_bytes)
     )
-    config.insert_json5(
-        "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(_DROP_WAIT_US)
-    )
+    congestion = "transport/link/tx/queue/congestion_control"
+    config.insert_json5(f"{congestion}/drop/wait_before_drop", str(_DROP_WAIT_US))
+    config.insert_json5(f"{congestion}/block/wait_before_close", str(_BLOCK_CLOSE_US))
     return config
+
+
+def _mode(config: zenoh.Config) -> str:
+    return str(json.loads(config.get_json("mode") or "null") or "peer")
+
+
+def _endpoints(config: zenoh.Config, key: str) -> str:
+    """The endpoints of ``config`` under ``key``, for a log line (``none`` when empty)."""
+    endpoints = json.loads(config.get_json(key) or "[]")
+    if isinstance(endpoints, dict):  # the per-mode form: {"peer": [...], "router": [...]}
+        endpoints = endpoints.get(_mode(config), [])
+    if not isinstance(endpoints, list) or not endpoints:
+        return "none"
+    return ", ".join(str(e) for e in endpoints)
+
+
+def _log_session(config: zenoh.Config, runtime: str | None) -> None:
+    log.info(
+        "Zenoh %s session: listening on %s, connecting to %s; ZENOH_RUNTIME %s",
+        _mode(config),
+        _endpoints(config, "listen/endpoints"),
+        _endpoints(config, "connect/endpoints"),
+        runtime or "not set (Zenoh's default threads)",
+        extra={"tracker": "-"},
+    )
 
 
 def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
@@ -542,12 +762,25 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
         stop, lambda name: log.info("%s received: stopping", name, extra={"tracker": "-"})
     )
     try:
-        check_calibration_files(settings)
+        check_mavlink(settings)
         check_ros2_packages(settings)
+        check_calibration_files(settings)
+        created = check_calibration_folders(settings)
     except ServiceError as exc:
-        log.error("cannot serve: %s", exc, extra={"tracker": "-"})
-        return ExitCode.USAGE
+        raise CommandFailed(str(exc), ExitCode.USAGE) from None
+    try:
+        return _serve(settings, stop)
+    except CommandFailed:
+        remove_empty_folders(created)
+        raise
+
+
+def _serve(settings: ServiceSettings, stop: threading.Event) -> int:
+    """Opens the session and serves; :class:`CommandFailed` (exit 2) when it cannot start."""
+    runtime = set_service_runtime(os.environ)  # before the first session of the process
     config = _session_config(settings)
+    _log_session(config, runtime)
+    warn_if_ros2_open(settings, config)
     opened: list[zenoh.Session] = []
     failures: list[Exception] = []
 
@@ -565,12 +798,9 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
     while not ready.wait(0.1) and not stop.is_set():
         pass
     if failures:
-        log.error(
-            "cannot open the Zenoh session: %s",
-            zenoh_error_text(failures[0]),
-            extra={"tracker": "-"},
+        raise CommandFailed(
+            f"cannot open the Zenoh session: {zenoh_error_text(failures[0])}", ExitCode.USAGE
         )
-        return ExitCode.USAGE
     if not opened:
         log.info("stopped before the Zenoh session opened", extra={"tracker": "-"})
         logging.shutdown()
@@ -586,11 +816,11 @@ def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
         try:
             refuse_if_served(session, settings.prefix, settings.trackers)
             service.start(session)
-            give_way_if_second(session, service)
+            behind_router = bool(list(session.info.routers_zid()))
+            give_way_if_second(session, service, probe_config(settings) if behind_router else None)
         except (ServiceError, ValueError, OSError) as exc:
-            log.error("cannot serve: %s", exc, extra={"tracker": "-"})
             service.close()
-            return ExitCode.USAGE
+            raise CommandFailed(f"cannot serve: {exc}", ExitCode.USAGE) from None
         log.info(
             "serving %s under %s/ (Zenoh id %s)",
             ", ".join(service.trackers),

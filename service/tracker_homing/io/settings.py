@@ -10,6 +10,7 @@ fields; a bad value from any source becomes one sentence naming that source.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from collections.abc import Mapping
@@ -22,6 +23,7 @@ from pydantic.fields import FieldInfo
 from pydantic_core import ErrorDetails, PydanticUndefined
 from pydantic_settings import (
     BaseSettings,
+    EnvSettingsSource,
     PydanticBaseSettingsSource,
     SettingsConfigDict,
     TomlConfigSettingsSource,
@@ -116,6 +118,9 @@ class ServiceSettings(HomingParams, BaseSettings):
     ros2: bool = Field(
         False, description="also serve the trackers as the ROS 2 node /tracker_homing"
     )
+    ros2_read_only: bool = Field(
+        False, description="with ros2: publish the topics but offer no Trigger services"
+    )
     ros2_domain: Annotated[int | None, CliOption("ID")] = Field(
         None, ge=0, le=232, description="ROS domain id; default ROS_DOMAIN_ID, else 0"
     )
@@ -176,6 +181,8 @@ class ServiceSettings(HomingParams, BaseSettings):
     @model_validator(mode="after")
     def _ros2_names(self) -> ServiceSettings:
         if not self.ros2:
+            if self.ros2_read_only:
+                raise ValueError("ros2_read_only is a setting of the ROS 2 node: add ros2")
             return self
         self.ros_domain()  # a bad ROS_DOMAIN_ID is refused with the settings
         for tracker in self.trackers:
@@ -224,6 +231,27 @@ def option_flag(name: str) -> str:
 def env_name(name: str) -> str:
     """The environment variable of setting ``name`` (``TRACKER_HOMING_AVG_SAMPLES``)."""
     return ENV_PREFIX + name.upper()
+
+
+ENDPOINT_LISTS = ("listen", "connect")
+"""The settings whose environment variable may also be one endpoint rather than a JSON list."""
+
+
+def endpoints_of_variable(text: str) -> Any:
+    """The value of an endpoint-list variable (``TRACKER_HOMING_CONNECT``): a JSON list, or
+    one endpoint (``tcp/127.0.0.1:7447``, which is not JSON). ValueError for bad JSON."""
+    if text.lstrip().startswith("["):
+        return json.loads(text)
+    return [text.strip()]
+
+
+class _EnvironmentSource(EnvSettingsSource):
+    """``TRACKER_HOMING_*`` as pydantic-settings reads it, and one endpoint for a list."""
+
+    def decode_complex_value(self, field_name: str, field: FieldInfo, value: Any) -> Any:
+        if field_name in ENDPOINT_LISTS and isinstance(value, str):
+            return endpoints_of_variable(value)
+        return super().decode_complex_value(field_name, field, value)
 
 
 def _number(value: object) -> str:
@@ -330,6 +358,16 @@ def _env_set(name: str) -> bool:
     return any(key.upper() == wanted for key in os.environ)
 
 
+def source_of(name: str, overrides: Mapping[str, Any], config_file: Path | None) -> str:
+    """Where setting ``name`` came from, as a message names it: its flag (in ``overrides``),
+    its environment variable, or its key in ``config_file``."""
+    if name in overrides:
+        return option_flag(name)
+    if _env_set(name):
+        return env_name(name)
+    return name if config_file is None else f"{name} in {config_file}"
+
+
 def _describe(
     exc: ValidationError,
     overrides: Mapping[str, Any],
@@ -398,7 +436,7 @@ def load_settings(config_file: Path | None = None, **overrides: Any) -> ServiceS
             dotenv_settings: PydanticBaseSettingsSource,
             file_secret_settings: PydanticBaseSettingsSource,
         ) -> tuple[PydanticBaseSettingsSource, ...]:
-            sources = (init_settings, env_settings)
+            sources = (init_settings, _EnvironmentSource(settings_cls))
             return sources if file_source is None else (*sources, file_source)
 
     try:
