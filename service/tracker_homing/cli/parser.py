@@ -69,6 +69,18 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     return run_serve(args, stop)
 
 
+def _record(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .record import run_record
+
+    return run_record(args, stop)
+
+
+def _replay(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .record import run_replay
+
+    return run_replay(args, stop)
+
+
 def _sim(args: argparse.Namespace, stop: threading.Event) -> int:
     from .sim import run_sim
 
@@ -152,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     from ..console.cli import add_console_arguments
     from ..io.client import DEFAULT_AVERAGING_TIMEOUT_S, DEFAULT_TIMEOUT_S
     from .health import add_health_arguments
+    from .record import add_record_arguments, add_replay_arguments
     from .serve import add_serve_arguments
 
     parser = Parser(
@@ -196,6 +209,22 @@ def build_parser() -> argparse.ArgumentParser:
     add_duration_option(watch)
     watch.set_defaults(run=_watch)
     _add_sim(commands)
+    record = commands.add_parser(
+        "record",
+        help="record raw, homed, status and commands into an MCAP file",
+        description="Record every stream of the trackers (raw, homed, status, commands with "
+        "their replies) into an MCAP file that Foxglove opens, until SIGINT/SIGTERM.",
+    )
+    add_record_arguments(record, DEFAULT_TIMEOUT_S)
+    record.set_defaults(run=_record)
+    replay = commands.add_parser(
+        "replay",
+        help="publish a recording's raw samples again, with their timing",
+        description="Publish the raw samples of an MCAP recording with their recorded timing "
+        "(never its homed poses), so a recorded homing runs again against any service.",
+    )
+    add_replay_arguments(replay, DEFAULT_TIMEOUT_S)
+    replay.set_defaults(run=_replay)
     bridge = commands.add_parser("mavlink-bridge", help="MAVLink in, raw samples out on Zenoh")
     add_tracker_options(bridge)
     add_connection_options(bridge, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")

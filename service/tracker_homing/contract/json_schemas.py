@@ -22,7 +22,7 @@ from pydantic.json_schema import GenerateJsonSchema, JsonSchemaMode
 from pydantic_core import core_schema
 
 from .calibration import Calibration
-from .payloads import CommandError, CommandReply, HomedPose, RawSample, Status
+from .payloads import CommandError, CommandEvent, CommandReply, HomedPose, RawSample, Status
 
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 ID_PREFIX = "urn:tracker-homing:schema:"
@@ -83,6 +83,14 @@ SCHEMAS: tuple[SchemaSpec, ...] = (
         "Sent by the service with reply_err (JSON, like every payload). Codes: busy, too_close, "
         "collinear, moved, timeout, cancelled, shutting_down, no_file, invalid_file, save_failed, "
         "unknown_tracker, bad_request, internal.",
+    ),
+    SchemaSpec(
+        "command-event",
+        CommandEvent,
+        "serialization",
+        "CommandEvent",
+        "Published by the service on {prefix}/{id}/commands when a command has finished "
+        "(a get, a put or a ROS 2 Trigger call), with its reply.",
     ),
     SchemaSpec(
         "calibration",

@@ -75,6 +75,11 @@ class TrackerKeys:
         return f"{self.base}/calibration"
 
     @property
+    def commands(self) -> str:
+        """One :class:`~tracker_homing.contract.payloads.CommandEvent` per finished command."""
+        return f"{self.base}/commands"
+
+    @property
     def alive(self) -> str:
         return f"{self.base}/alive"
 

@@ -401,6 +401,36 @@ class CommandError(CommandFailure):
     )
 
 
+class CommandEvent(BaseModel):
+    """What the service publishes on ``{prefix}/{id}/commands`` when a command has finished:
+    the request as it came, its reply, and where in the raw stream it arrived.
+
+    Commands are queries (or puts) that only the service sees with their replies, so the
+    service itself tells a recorder about each one; ``after_seq`` lets a replay issue the
+    command between the same two raw samples as the original did.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    tracker: TrackerId
+    command: str = Field(description="teach, zero, reset, load, cancel or verify")
+    via: Literal["query", "put", "ros2"] = Field(
+        description="a Zenoh get, a Zenoh put (no reply was sent) or a ROS 2 Trigger call"
+    )
+    parameters: str = Field(description="the selector parameters as sent, e.g. samples=20")
+    payload: str | None = Field(description="the request's payload as text; null: none")
+    received: float = Field(description="when the service received it (UNIX time) [s]")
+    replied: float = Field(description="when its result was final (UNIX time) [s]")
+    after_seq: int | None = Field(
+        description="seq of the last raw sample the tracker accepted before the command; null: "
+        "none yet"
+    )
+    ok: bool
+    reply: dict[str, Any] = Field(
+        description="the reply document (ok reply or error reply), as a get would receive it"
+    )
+
+
 class _At(BaseModel):
     at: datetime = Field(description="when the command finished (UTC)")
 

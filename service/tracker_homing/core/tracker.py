@@ -193,9 +193,19 @@ class TrackerCore:
     # --- commands --------------------------------------------------------------------
 
     def command(
-        self, request: Request | CommandFailure, holder: Holder | None, now: float, wall: float
+        self,
+        request: Request | CommandFailure,
+        holder: Holder | None,
+        now: float,
+        wall: float,
+        *,
+        source: Literal["query", "put"] | None = None,
     ) -> Effects:
-        """Runs teach, zero, verify, reset or cancel (a refused request is answered as is)."""
+        """Runs teach, zero, verify, reset or cancel (a refused request is answered as is).
+
+        ``source`` says whether a caller waits for the reply (default: a ``holder`` means a
+        query, None a put); an adapter that wraps every command in a holder says it here.
+        """
         self._require_no_proposal()
         effects = Effects()
         if isinstance(request, CommandFailure):
@@ -224,7 +234,7 @@ class TrackerCore:
                 self._finish(refusal, holder, wall, effects)
                 return effects
             self._holder = holder
-            self._source = "put" if holder is None else "query"
+            self._source = source or ("put" if holder is None else "query")
             pending = homing.pending
             assert pending is not None
             what = request.name if pending.point is None else f"{request.name} P{pending.point}"

@@ -31,7 +31,7 @@ from ..core.homing import OutputPose, VerifyTarget
 from ..core.requests import Request
 from ..core.tracker import TrackerCore
 from .settings import ServiceSettings
-from .tracker_server import TrackerServer
+from .tracker_server import CommandOrigin, TrackerServer
 
 log = logging.LoggerAdapter(logging.getLogger("tracker_homing"), {"tracker": "-"})
 
@@ -143,7 +143,8 @@ class _Service:
         try:
             client = self._client_of(query)
             if isinstance(client, ros.Attachment):
-                self._server.command(self._request, _TriggerReply(query, self.key, client))
+                reply = _TriggerReply(query, self.key, client)
+                self._server.command(self._request, reply, CommandOrigin("ros2"))
                 return
             error = client
         except Exception as exc:

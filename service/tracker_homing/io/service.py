@@ -41,7 +41,7 @@ from .mavlink_udp import MavlinkReceiver, MavlinkSender, parse_tracker_map
 from .reference_feed import ReferenceFeed
 from .settings import ServiceSettings
 from .signals import stop_on_signals
-from .tracker_server import JSON, TrackerServer, ZenohReply, answering, reply
+from .tracker_server import JSON, CommandOrigin, TrackerServer, ZenohReply, answering, reply
 from .zenoh_config import service_config, zenoh_error_text
 
 if TYPE_CHECKING:
@@ -259,8 +259,9 @@ class HomingService:
             return
         payload = query.payload
         body = None if payload is None else payload.to_bytes()[: self.settings.max_payload_bytes]
-        request = parse_get(name, query_parameters(str(query.parameters)), body)
-        server.command(request, ZenohReply(query))
+        parameters = str(query.parameters)
+        request = parse_get(name, query_parameters(parameters), body)
+        server.command(request, ZenohReply(query), CommandOrigin("query", parameters, body))
 
     def _on_command_put(self, sample: zenoh.Sample) -> None:
         try:
@@ -276,12 +277,13 @@ class HomingService:
             if len(payload) > self.settings.max_payload_bytes:
                 server.count_put("invalid")
                 return
-            parsed = parse_put(name, payload.to_bytes())
+            body = payload.to_bytes()
+            parsed = parse_put(name, body)
             if isinstance(parsed, str):
                 server.count_put(parsed)
                 return
             server.count_put("executed")
-            server.command(parsed, None)
+            server.command(parsed, None, CommandOrigin("put", "", body))
         except Exception:
             log.exception("command put failed", extra={"tracker": "-"})
 

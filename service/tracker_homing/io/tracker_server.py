@@ -18,8 +18,9 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, cast
+from typing import Literal, Protocol, cast
 
 import orjson
 import zenoh
@@ -63,6 +64,59 @@ class ZenohReply:
 
     def send(self, tracker: str, result: CommandResult) -> None:
         reply(self.query, tracker, result)
+
+
+@dataclass(frozen=True)
+class CommandOrigin:
+    """How a command came, for its event on ``{prefix}/{id}/commands``."""
+
+    via: Literal["query", "put", "ros2"]
+    parameters: str = ""
+    payload: bytes | None = None
+
+
+class LoggedCommand:
+    """The holder of every command: sends the reply (if anyone waits), then publishes the
+    command's event with what came, when, after which raw sample, and the reply."""
+
+    __slots__ = ("after_seq", "inner", "origin", "publish", "received")
+
+    def __init__(
+        self,
+        inner: Replier | None,
+        origin: CommandOrigin,
+        received: float,
+        after_seq: int | None,
+        publish: Callable[[bytes], None],
+    ) -> None:
+        self.inner, self.origin, self.received = inner, origin, received
+        self.after_seq, self.publish = after_seq, publish
+
+    def send(self, tracker: str, result: CommandResult) -> None:
+        replied = time.time()
+        try:
+            if self.inner is not None:
+                self.inner.send(tracker, result)
+        finally:
+            payload = self.origin.payload
+            self.publish(
+                orjson.dumps(
+                    {
+                        "tracker": tracker,
+                        "command": result.command,
+                        "via": self.origin.via,
+                        "parameters": self.origin.parameters,
+                        "payload": None
+                        if payload is None
+                        else payload.decode("utf-8", errors="replace"),
+                        "received": self.received,
+                        "replied": replied,
+                        "after_seq": self.after_seq,
+                        "ok": result.ok,
+                        "reply": reply_document(tracker, result),
+                    }
+                )
+            )
 
 
 _RX_THREAD = threading.local()
@@ -120,8 +174,10 @@ class TrackerServer:
         self._reply_thread: threading.Thread | None = None
         self._failures = 0
         self._failure_logged_at = -_LOG_EVERY_S
+        self._last_seq: int | None = None
         self._homed: zenoh.Publisher | None = None
         self._status: zenoh.Publisher | None = None
+        self._commands: zenoh.Publisher | None = None
         self._raw: zenoh.Subscriber[None] | None = None
         self._token: zenoh.LivelinessToken | None = None
         self._closed = False
@@ -140,6 +196,9 @@ class TrackerServer:
         )
         self._status = session.declare_publisher(
             self.keys.status, encoding=JSON, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._commands = session.declare_publisher(
+            self.keys.commands, encoding=JSON, congestion_control=zenoh.CongestionControl.DROP
         )
         self._raw = session.declare_subscriber(
             self.keys.raw, zenoh.handlers.Callback(self._on_raw, indirect=False)
@@ -164,6 +223,8 @@ class TrackerServer:
             self._homed.undeclare()
         if self._status is not None:
             self._status.undeclare()
+        if self._commands is not None:
+            self._commands.undeclare()
 
     # --- samples ------------------------------------------------------------------------
 
@@ -191,6 +252,7 @@ class TrackerServer:
             if self._reference_feed is not None:  # this tracker is the cell's reference
                 self._reference_feed.add(parsed)
             pose, payload, effects = self.core.sample(parsed, now, wall)
+            self._last_seq = pose.seq
             turn = not self._publishing
             if turn:  # nothing queued: this thread publishes, then drains what others queue
                 self._publishing = True
@@ -244,14 +306,25 @@ class TrackerServer:
 
     # --- commands and timers ------------------------------------------------------------
 
-    def command(self, request: Request | CommandFailure, replier: Replier | None) -> None:
-        """Runs a command; its result goes to ``replier`` (if any) when it is done."""
+    def command(
+        self,
+        request: Request | CommandFailure,
+        replier: Replier | None,
+        origin: CommandOrigin | None = None,
+    ) -> None:
+        """Runs a command; its result goes to ``replier`` (if any) when it is done, and its
+        event (``origin``: how it came; default a query, or a put without ``replier``) to
+        ``{prefix}/{id}/commands``."""
         now, wall = time.monotonic(), time.time()
+        if origin is None:
+            origin = CommandOrigin("put" if replier is None else "query")
         with self._lock:
+            holder = LoggedCommand(replier, origin, wall, self._last_seq, self._publish_event)
             if isinstance(request, Request) and request.name == "load":
-                effects = self.core.load(self._read_file(), replier, wall)
+                effects = self.core.load(self._read_file(), holder, wall)
             else:
-                effects = self.core.command(request, replier, now, wall)
+                source: Literal["query", "put"] = "put" if replier is None else "query"
+                effects = self.core.command(request, holder, now, wall, source=source)
             self._apply(effects)
         self._publish_status_if_changed()
 
@@ -283,6 +356,11 @@ class TrackerServer:
         with self._lock:
             calibration = self.core.calibration()
         return calibration.model_dump_json().encode()
+
+    def _publish_event(self, payload: bytes) -> None:
+        """Puts one command event (from the reply thread)."""
+        if self._commands is not None:
+            self._commands.put(payload)
 
     def _publish_status_if_changed(self) -> None:
         with self._lock:
@@ -403,9 +481,14 @@ def answering(
     return callback
 
 
+def reply_document(tracker: str | None, result: CommandResult) -> dict[str, object]:
+    """The reply of a command as a get receives it: ``result`` with ``tracker``."""
+    return {"tracker": tracker, **result.model_dump(mode="json")}
+
+
 def reply(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:
     """Replies ``result`` (ok: ``reply``, failure: ``reply_err``) with ``tracker``, then drops."""
-    payload = orjson.dumps({"tracker": tracker, **result.model_dump(mode="json")})
+    payload = orjson.dumps(reply_document(tracker, result))
     try:
         if result.ok:
             query.reply(query.key_expr, payload, encoding=JSON)
