@@ -86,7 +86,7 @@ def run_record(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
         raise CommandFailed(f"{path} exists: record into a new file", ExitCode.USAGE) from None
     except OSError as exc:
         raise CommandFailed(f"cannot create {path}: {exc.strerror}", ExitCode.USAGE) from None
-    recorder = Recorder(file, args.prefix, trackers)
+    recorder = Recorder(file, args.prefix, trackers, lambda topic: say(f"recording {topic}"))
     try:
         timeout = args.timeout if ends is None else max(0.0, min(args.timeout, args.duration))
         config = client_config(args.connect, timeout, args.zenoh_config, reconnect=True)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Literal
@@ -50,7 +50,7 @@ BASE_FRAME = "tracker_base"
 CELL_FRAME = "cell"
 TF_TOPIC = "/tf"
 FOXGLOVE_SUFFIX = "/foxglove"
-_CALIBRATION_TIMEOUT_S = 2.0
+_ASK_TIMEOUT_S = 2.0
 
 
 def stream_topic(prefix: str, tracker: str, stream: Stream) -> str:
@@ -87,8 +87,16 @@ class Recorder:
     """Writes what arrives on the streams of ``trackers`` (None: every tracker under
     ``prefix``) into an MCAP file, from Zenoh's threads through a queue to :meth:`pump`."""
 
-    def __init__(self, output: IO[bytes], prefix: str, trackers: Sequence[str] | None) -> None:
+    def __init__(
+        self,
+        output: IO[bytes],
+        prefix: str,
+        trackers: Sequence[str] | None,
+        on_channel: Callable[[str], None] | None = None,
+    ) -> None:
+        """``on_channel`` is told each topic when its first message is written."""
         self.prefix = prefix
+        self._on_channel = on_channel
         self.trackers = None if trackers is None else list(trackers)
         self._arrivals: queue.SimpleQueue[_Arrival] = queue.SimpleQueue()
         self._writer = Writer(output, compression=CompressionType.ZSTD, enable_data_crcs=True)
@@ -111,8 +119,8 @@ class Recorder:
             for stream in STREAMS:
                 key = f"{keys.base}/{stream}"
                 self._subscribers.append(session.declare_subscriber(key, self._on_sample(stream)))
-            if tracker != "*":
-                self.ask_calibration(tracker)
+            self._ask(tracker, "status")  # the state at the start
+            self._ask(tracker, "calibration")
 
     def _on_sample(self, stream: Stream) -> Any:
         def callback(sample: zenoh.Sample) -> None:
@@ -122,23 +130,27 @@ class Recorder:
 
         return callback
 
-    def ask_calibration(self, tracker: str) -> None:
-        """Gets the tracker's calibration; its taught frame goes on ``/tf`` when it comes."""
+    def _ask(self, tracker: str, leaf: Literal["status", "calibration"]) -> None:
+        """Gets ``status`` (recorded on its channel) or ``calibration`` (its taught frame goes
+        on ``/tf``) of ``tracker`` (``*``: every one that answers)."""
         session = self._session
         if session is None:
             return
-        key = TrackerKeys(self.prefix, tracker).calibration
+        kind: Stream | Literal["calibration"] = leaf
 
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
+                sample = reply.ok
                 self._arrivals.put(
-                    _Arrival("calibration", key, reply.ok.payload.to_bytes(), time.time_ns())
+                    _Arrival(kind, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
                 )
 
         try:
-            session.get(key, on_reply, timeout=_CALIBRATION_TIMEOUT_S)
+            session.get(
+                f"{TrackerKeys(self.prefix, tracker).base}/{leaf}", on_reply, timeout=_ASK_TIMEOUT_S
+            )
         except zenoh.ZError:
-            return  # the session is closing: the frame is then simply not recorded
+            return  # the session is closing: that document is then simply not recorded
 
     def detach(self) -> None:
         """Undeclares the subscribers: nothing arrives after this."""
@@ -177,14 +189,14 @@ class Recorder:
         stream: Stream = arrival.kind
         topic = stream_topic(self.prefix, tracker, stream)
         if topic not in self._channels and stream != "commands":
-            self.ask_calibration(tracker)  # a tracker seen for the first time
+            self._ask(tracker, "calibration")  # a tracker seen for the first time
         self._add(topic, stream, tracker, arrival.payload, arrival.log_time)
         if stream == "raw":
             self._write_raw_view(tracker, topic, arrival)
         elif stream == "homed":
             self._write_homed_view(tracker, topic, arrival)
         elif stream == "commands":
-            self.ask_calibration(tracker)  # a command may have changed the taught frame
+            self._ask(tracker, "calibration")  # a command may have changed the taught frame
 
     def _add(
         self, topic: str, stream: Stream | None, tracker: str, data: bytes, log_time: int
@@ -192,6 +204,8 @@ class Recorder:
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._channels[topic] = self._channel(topic, stream, tracker)
+            if self._on_channel is not None:
+                self._on_channel(topic)
         sequence = self._sequence[channel] = self._sequence.get(channel, 0) + 1
         self._writer.add_message(channel, log_time, data, log_time, sequence)
         self.counts[topic] = self.counts.get(topic, 0) + 1
