@@ -105,6 +105,7 @@ def test_generator_writes_one_file_per_payload(regenerated: dict[str, bytes]) ->
         "status",
         "command-reply",
         "command-error",
+        "command-event",
         "calibration",
     }
     assert set(NAMES) == expected_names
@@ -350,6 +351,7 @@ def _capture(folder: Path, args: list[str]) -> Iterator[Captured]:
         Collector(session, "tracker/*/raw") as raw,
         Collector(session, f"{T}/homed") as homed,
         Collector(session, f"{T}/status") as status,
+        Collector(session, f"{T}/commands") as events,
     ):
         first = get_json_when_ready(session, f"{T}/status", timeout_s=WAIT_S)
         with SimulatedTracker(session, "vive1", seed=7) as sim:
@@ -373,6 +375,9 @@ def _capture(folder: Path, args: list[str]) -> Iterator[Captured]:
             cap.add("homed-pose", f"homed {doc['frame']} zero={doc['zero_done']}", doc)
         for item in status.items():
             cap.add("status", "status published", item.json())
+        for item in events.items():
+            doc = item.json()
+            cap.add("command-event", f"event {doc['via']} {'ok' if doc['ok'] else 'error'}", doc)
         yield cap
 
 
@@ -408,6 +413,7 @@ EXPECTED_LABELS = {
         "teach shutting_down",
     },
     "calibration": {"calibration homed", "calibration never saved", "file homed", "file zero raw"},
+    "command-event": {"event query ok", "event query error", "event put error"},
 }
 
 
