@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from support.calibration import make_homing
+from support.ros2_cdr import pose_stamped_cdr
 from tracker_homing.contract.calibration import CalibrationState
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import ReferenceStatus, ServiceInfo, Status, VerifyResult
@@ -394,3 +395,49 @@ def test_verify_outside_tolerance_is_not_a_success() -> None:
         results.append(finished)
     assert [ros.trigger_success(r) for r in results] == [True, False]
     assert math.isclose(results[1].deviation_mm, 5.0, rel_tol=1e-9)
+
+
+# --- PoseStamped in (--ros2-input) -------------------------------------------------------
+
+
+@pytest.mark.parametrize("big_endian", [False, True])
+def test_pose_stamped_in_gives_the_raw_sample(big_endian: bool) -> None:
+    q = Rotation.from_euler("zyx", [30, -10, 5], degrees=True).as_quat()  # x y z w
+    cdr = pose_stamped_cdr(
+        (0.1, -2.0, 3.5), tuple(q), 1765700000, 125_000_000, b"mocap", big_endian
+    )
+    sample = ros.pose_stamped_sample(cdr, seq=41)
+    assert isinstance(sample, Sample)
+    assert sample.position == (0.1, -2.0, 3.5)
+    assert np.allclose(sample.orientation, (q[3], q[0], q[1], q[2]), atol=1e-15)
+    assert sample.stamp == pytest.approx(1765700000.125, abs=1e-6) and sample.seq == 41
+
+
+def test_pose_stamped_with_a_zero_stamp_has_none() -> None:
+    sample = ros.pose_stamped_sample(pose_stamped_cdr((0, 0, 0), (0, 0, 0, 1), 0, 0))
+    assert isinstance(sample, Sample) and sample.stamp is None and sample.seq is None
+
+
+@pytest.mark.parametrize(
+    ("cdr", "reason"),
+    [
+        (b"", "ros2_bad_cdr"),
+        (b"\x00\x01\x00\x00\x05", "ros2_bad_cdr"),
+        (pose_stamped_cdr((1, 2, 3), (0, 0, 0, 1), 5, 0)[:-4], "ros2_bad_cdr"),
+        (b"\x00\x01\x00\x00" + struct.pack("<iII", 5, 0, 2**31) + bytes(64), "ros2_bad_cdr"),
+        (b"\x00\x07\x00\x00" + bytes(80), "ros2_bad_cdr"),  # an encapsulation nobody uses
+        (pose_stamped_cdr((1, 2, 3), (0, 0, 0, 1), 5, 0, frame=b"\xff\xfe"), "ros2_bad_cdr"),
+        (pose_stamped_cdr((1, 2, 3), (0, 0, 0, 2), 5, 0), "bad_quaternion_norm"),
+        (pose_stamped_cdr((math.nan, 2, 3), (0, 0, 0, 1), 5, 0), "non_finite"),
+        (pose_stamped_cdr((1e8, 2, 3), (0, 0, 0, 1), 5, 0), "bad_position"),
+    ],
+)
+def test_malformed_pose_stamped_gives_its_reason(cdr: bytes, reason: str) -> None:
+    assert ros.pose_stamped_sample(cdr) == reason
+
+
+@given(st.sampled_from([b"", b"\x00\x01\x00\x00", b"\x00\x00\x00\x00"]), st.binary(max_size=200))
+@settings(max_examples=500, deadline=None)
+def test_any_bytes_give_a_sample_or_a_reason(header: bytes, data: bytes) -> None:
+    result = ros.pose_stamped_sample(header + data)
+    assert isinstance(result, Sample | str)

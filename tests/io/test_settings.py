@@ -111,6 +111,11 @@ def test_options_beat_environment_beat_file(
         ({"connect": ["127.0.0.1:7447"]}, "--connect: endpoint '127.0.0.1:7447' names no "),
         ({"trackers": ["a", "b"], "calibration_path": "same.json"}, "calibration_path must "),
         ({"unknown_option": 1}, "unknown_option: is not a setting"),
+        ({"ros2_inputs": ["/a/b"]}, "--ros2-input: invalid ROS 2 input '/a/b': expected TOPIC=ID"),
+        ({"ros2_inputs": ["/a/1b=vive1"]}, "--ros2-input: invalid ROS 2 topic '/a/1b'"),
+        ({"ros2_inputs": ["a=vive1", "/a=vive1"]}, "--ros2-input: ROS 2 input topic /a is given"),
+        ({"ros2_inputs": ["/a=vive1"]}, "ros2_inputs need ros2 (--ros2)"),
+        ({"ros2": True, "ros2_inputs": ["/a=vive2"]}, "ros2 input /a feeds tracker 'vive2', which"),
     ],
 )
 def test_invalid_settings_are_refused_in_one_sentence(overrides: dict[str, Any], line: str) -> None:

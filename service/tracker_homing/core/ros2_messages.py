@@ -18,12 +18,13 @@ import math
 import struct
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import xxhash
 from rosbags.interfaces import Nodetype
 from rosbags.interfaces.typing import FieldDesc, Typesdict
+from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 from rosbags.typesys.stores.ros2_jazzy import (
@@ -70,6 +71,7 @@ from ..contract.calibration import Homing
 from ..contract.payloads import CommandResult, Status, VerifyResult
 from .homing import OutputPose
 from .rotations import matrix_to_quat
+from .samples import Sample, check_pose
 
 StaticTransform = TransformStamped
 """One transform of /tf_static (a rosbags ``geometry_msgs/msg/TransformStamped``)."""
@@ -216,12 +218,12 @@ class Qos:
         return f"{reliability}:{durability}:,{depth}:,:,:,,"
 
 
-EntityKind = Literal["MP", "SS"]
+EntityKind = Literal["MP", "MS", "SS"]
 
 
 @dataclass(frozen=True)
 class Endpoint:
-    """A publisher (``MP``) or service server (``SS``) of the node."""
+    """A publisher (``MP``), subscription (``MS``) or service server (``SS``) of the node."""
 
     kind: EntityKind
     name: str
@@ -319,6 +321,25 @@ def decode_attachment(data: bytes) -> Attachment | None:
 
 
 # --- messages ---------------------------------------------------------------------------
+
+ROS2_BAD_CDR = "ros2_bad_cdr"
+"""The reject reason of an input sample whose bytes are not a ``PoseStamped`` in CDR."""
+
+
+def pose_stamped_sample(cdr: bytes, seq: int | None = None) -> Sample | str:
+    """The raw sample of a ``geometry_msgs/msg/PoseStamped`` in CDR (either byte order): its
+    pose (p_b [m], q_b,tr) with the header stamp as ``stamp`` [s] (none when the stamp is
+    zero, i.e. unset: the receive time is taken) and ``seq``; or the reject reason:
+    :data:`ROS2_BAD_CDR`, or one of :func:`~tracker_homing.core.samples.check_pose`'s."""
+    try:
+        message: Any = TYPESTORE.deserialize_cdr(cdr, POSE_STAMPED)  # the store's own class
+    except SerdeError:
+        return ROS2_BAD_CDR
+    time = message.header.stamp
+    stamp = None if time.sec == 0 and time.nanosec == 0 else time.sec + time.nanosec * 1e-9
+    p, q = message.pose.position, message.pose.orientation
+    return check_pose((p.x, p.y, p.z), (q.w, q.x, q.y, q.z), stamp, seq)
+
 
 _INT32 = 2**31
 

@@ -29,8 +29,9 @@ from ..contract.payloads import CommandResult, Status
 from ..core import ros2_messages as ros
 from ..core.homing import OutputPose, VerifyTarget
 from ..core.requests import Request
+from ..core.samples import TOO_LARGE
 from ..core.tracker import TrackerCore
-from .settings import ServiceSettings
+from .settings import ServiceSettings, parse_ros2_inputs
 from .tracker_server import CommandOrigin, TrackerServer
 
 log = logging.LoggerAdapter(logging.getLogger("tracker_homing"), {"tracker": "-"})
@@ -177,6 +178,49 @@ class _Service:
         self._queryable.undeclare()
 
 
+class _Input:
+    """A subscription to a ``PoseStamped`` topic whose samples are one tracker's raw feed.
+
+    It subscribes to the topic's key with any type hash (Jazzy's RIHS01 as Humble's
+    ``TypeHashNotSupported``: the message has not changed) and declares rmw_zenoh's
+    subscription token, so that ``ros2 topic info`` counts it. The header stamp becomes the
+    sample's ``stamp``, the publisher's sequence number (attachment) its ``seq``.
+    """
+
+    def __init__(
+        self, entities: _Entities, topic: str, server: TrackerServer, max_payload_bytes: int
+    ) -> None:
+        key, token = entities.endpoint(ros.Endpoint("MS", topic, ros.POSE_STAMPED, POSE_QOS))
+        self.topic, self._server, self._max_bytes = topic, server, max_payload_bytes
+        self._subscriber = entities.session.declare_subscriber(
+            key.rsplit("/", 1)[0] + "/*", self._on_sample
+        )
+        self._token = entities.token(token)
+        self._failures = 0
+        self._failure_logged_at = -_LOG_EVERY_S
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            payload = sample.payload
+            if len(payload) > self._max_bytes:
+                self._server.ingest(TOO_LARGE)
+                return
+            attachment = sample.attachment
+            header = None if attachment is None else ros.decode_attachment(attachment.to_bytes())
+            seq = None if header is None or header.sequence_number < 0 else header.sequence_number
+            self._server.ingest(ros.pose_stamped_sample(payload.to_bytes(), seq))
+        except Exception:
+            self._failures += 1
+            now = time.monotonic()
+            if now - self._failure_logged_at >= _LOG_EVERY_S:
+                self._failure_logged_at = now
+                log.exception("ROS 2 input %s failed (%d times so far)", self.topic, self._failures)
+
+    def undeclare(self) -> None:
+        self._token.undeclare()
+        self._subscriber.undeclare()
+
+
 @dataclass
 class _Tracker:
     pose: _Publisher
@@ -213,6 +257,9 @@ class Ros2Node:
                 shared.pop(),
             )
         self._services: list[_Service] = []
+        self._inputs: list[_Input] = []
+        self._input_topics = parse_ros2_inputs(settings.ros2_inputs)
+        self._max_payload_bytes = settings.max_payload_bytes
         self._servers: Mapping[str, TrackerServer] = {}
         self._static: dict[str, ros.StaticTransform] = {}
         self._static_published = False
@@ -233,6 +280,11 @@ class Ros2Node:
             for name, request in _REQUESTS.items():
                 service = f"/{NODE.name}/{tracker}/{name}"
                 self._services.append(_Service(self._entities, service, server, request))
+        for topic, tracker in self._input_topics.items():
+            self._inputs.append(
+                _Input(self._entities, topic, servers[tracker], self._max_payload_bytes)
+            )
+            log.info("ROS 2: %s (geometry_msgs/msg/PoseStamped) feeds %s", topic, tracker)
         self._thread.start()
         log.info(
             "ROS 2 node /%s in domain %d: %d publishers, %d Trigger services",
@@ -246,6 +298,8 @@ class Ros2Node:
         """Undeclares services, then publishers, then the node."""
         for service in self._services:
             service.undeclare()
+        for feed in self._inputs:
+            feed.undeclare()
         if self._thread.is_alive():
             self._changes.put(_STOP)
             self._thread.join(timeout=2.0)

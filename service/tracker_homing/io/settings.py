@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, NamedTuple
 
@@ -126,6 +126,10 @@ class ServiceSettings(HomingParams, BaseSettings):
         max_length=128,
         description="ROS frame id of raw poses, the taught frame's parent ({id}: the tracker id)",
     )
+    ros2_inputs: Annotated[list[str], CliOption("TOPIC=ID", "--ros2-input")] = Field(
+        default_factory=list,
+        description="a geometry_msgs/PoseStamped topic as the raw feed of tracker ID (repeatable)",
+    )
 
     @field_validator("trackers")
     @classmethod
@@ -150,6 +154,29 @@ class ServiceSettings(HomingParams, BaseSettings):
             except ZenohConfigError as exc:
                 raise ValueError(str(exc)) from None
         return endpoints
+
+    @field_validator("ros2_inputs")
+    @classmethod
+    def _valid_ros2_inputs(cls, specs: list[str]) -> list[str]:
+        parse_ros2_inputs(specs)
+        return specs
+
+    @model_validator(mode="after")
+    def _ros2_inputs_are_served(self) -> ServiceSettings:
+        inputs = parse_ros2_inputs(self.ros2_inputs)
+        if inputs and not self.ros2:
+            raise ValueError(
+                "ros2_inputs need ros2 (--ros2): the ROS 2 node subscribes to the input topics"
+            )
+        for topic, tracker in inputs.items():
+            if tracker not in self.trackers:
+                raise ValueError(
+                    f"ros2 input {topic} feeds tracker {tracker!r}, which this service does not "
+                    f"serve (it serves {', '.join(self.trackers)})"
+                )
+        if len(set(inputs.values())) != len(inputs):
+            raise ValueError("a tracker is fed by two ROS 2 input topics")
+        return self
 
     @model_validator(mode="after")
     def _reference_is_served(self) -> ServiceSettings:
@@ -366,6 +393,31 @@ def _file_source(config_file: Path) -> TomlConfigSettingsSource:
         raise SettingsError([f"--config {config_file}: cannot read it ({exc})"]) from None
     except ValueError as exc:  # tomllib.TOMLDecodeError, UnicodeDecodeError
         raise SettingsError([f"--config {config_file}: not valid TOML ({exc})"]) from None
+
+
+def parse_ros2_inputs(specs: Iterable[str]) -> dict[str, str]:
+    """``{fully qualified topic: tracker id}`` from ``TOPIC=ID`` strings.
+
+    A topic is ``/``-separated tokens of A-Z a-z 0-9 _ (none starting with a digit); a relative
+    one is resolved in the node's namespace ``/``. ValueError with a sentence otherwise.
+    """
+    inputs: dict[str, str] = {}
+    for spec in specs:
+        topic, eq, tracker = spec.rpartition("=")
+        if not eq or not topic:
+            raise ValueError(
+                f"invalid ROS 2 input {spec[:80]!r}: expected TOPIC=ID, e.g. /mocap/rb1/pose=vive1"
+            )
+        name = topic if topic.startswith("/") else "/" + topic
+        if not all(_ROS_TOKEN.fullmatch(token) for token in name[1:].split("/")):
+            raise ValueError(
+                f"invalid ROS 2 topic {topic[:80]!r}: use tokens of A-Z a-z 0-9 _ (not starting "
+                "with a digit) joined by /"
+            )
+        if name in inputs:
+            raise ValueError(f"ROS 2 input topic {name} is given twice")
+        inputs[name] = check_tracker_id(tracker)
+    return inputs
 
 
 def ros_domain_id(text: str) -> int:
