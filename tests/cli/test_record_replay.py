@@ -10,7 +10,6 @@ from the schema stored in the file (the Rust ``mcap`` crate reads the same file 
 
 from __future__ import annotations
 
-import signal
 import time
 import zlib
 from pathlib import Path
@@ -23,8 +22,9 @@ from mcap.reader import make_reader
 from mcap.records import DataEnd, Footer
 from mcap.stream_reader import StreamReader
 
-from support.cli import CliProcess, assert_clean_error, run, stopped_within
-from support.service import ServiceProcess, served
+from support.cli import assert_clean_error, run
+from support.recordings import record_homing_session
+from support.service import ServiceProcess
 from support.sessions import (
     Collector,
     SessionFactory,
@@ -36,8 +36,6 @@ from support.sessions import (
 from tracker_homing.contract.keys import TrackerKeys
 
 KEYS = TrackerKeys("tracker", "vive1")
-ZERO_AT = (0.1, 0.1, 0.05)
-FINAL_AT = (0.3, -0.2, 0.1)
 
 
 def _messages(path: Path) -> dict[str, list[tuple[int, bytes]]]:
@@ -49,38 +47,12 @@ def _messages(path: Path) -> dict[str, list[tuple[int, bytes]]]:
     return out
 
 
-def _record_session(folder: Path, path: Path) -> tuple[dict[str, Any], list[bytes]]:
-    """A homing session under the recorder: (the calibration it left, the raw payloads the
-    simulator published while the recorder ran)."""
-    with (
-        served(folder) as cell,
-        Collector(cell.session, KEYS.raw, capacity=100_000) as raw,
-        Collector(cell.session, KEYS.commands) as events,
-    ):
-        recorder = CliProcess("record", "-o", str(path), "--connect", cell.connect)
-        try:
-            for stream in ("raw", "homed", "status"):
-                recorder.wait_stderr(f"recording {KEYS.base}/{stream}$")
-            cell.session.put(KEYS.cmd("reset"), b"")
-            events.wait_for(1)
-            cell.home()
-            cell.move(ZERO_AT)
-            ok, reply = cell.command("zero")
-            assert ok, reply
-            first = cell.move(FINAL_AT)
-            cell.homed_after(100, first)
-            stopped_within(recorder, signal.SIGINT, 0)
-        finally:
-            recorder.kill()
-        return cell.calibration(), [item.payload for item in raw.items()]
-
-
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], list[bytes]]:
     """A recorded homing session: (the file, the calibration, the raw payloads sent)."""
     folder = tmp_path_factory.mktemp("recorded")
     path = folder / "session.mcap"
-    calibration, sent = _record_session(folder, path)
+    calibration, sent = record_homing_session(folder, path)
     return path, calibration, sent
 
 

@@ -16,14 +16,16 @@ use std::time::{Duration, Instant};
 
 use clap::Parser;
 use natnet_zenoh::ros::msgs::diagnostic_msgs::DiagnosticArray;
-use natnet_zenoh::ros::msgs::geometry_msgs::PoseStamped;
+use natnet_zenoh::ros::msgs::builtin_interfaces::Time;
+use natnet_zenoh::ros::msgs::geometry_msgs::{Point, Pose, PoseStamped, Quaternion};
+use natnet_zenoh::ros::msgs::std_msgs::Header;
 use natnet_zenoh::ros::msgs::std_srvs::{Trigger, TriggerRequest};
 use natnet_zenoh::ros::msgs::tf2_msgs::TFMessage;
 use natnet_zenoh::ros::names::{
     NameError, expand_topic_name, normalize_namespace, validate_namespace, validate_node_name,
 };
 use natnet_zenoh::ros::{
-    Client, Context, ContextOptions, Message, Node, QosProfile, RosError, Service,
+    Client, Context, ContextOptions, Message, Node, Publisher, QosProfile, RosError, Service,
 };
 use serde_json::json;
 use zenoh::Wait;
@@ -53,6 +55,10 @@ struct Args {
     /// `call` declares one on first use otherwise).
     #[arg(long = "client", value_name = "SERVICE")]
     clients: Vec<String>,
+    /// Declare a geometry_msgs/msg/PoseStamped publisher on this topic (reliable, volatile,
+    /// keep last 10), which the `pose` command publishes on.
+    #[arg(long = "publish-pose", value_name = "TOPIC")]
+    publish_pose: Option<String>,
     /// Node name.
     #[arg(long, default_value = "ros2_peer")]
     node_name: String,
@@ -70,6 +76,8 @@ struct Peer {
     node: Node,
     clients: HashMap<String, Arc<Client<Trigger>>>,
     calls: Vec<JoinHandle<()>>,
+    pose_publisher: Option<(String, Publisher<PoseStamped>)>,
+    published: u64,
     _entities: Vec<Box<dyn std::any::Any>>,
 }
 
@@ -128,7 +136,7 @@ fn validate_names(args: &Args) -> Result<(), NameError> {
     validate_node_name(&args.node_name)?;
     let namespace = normalize_namespace(&args.namespace);
     validate_namespace(&namespace)?;
-    for name in args.pose_topics.iter().chain(&args.clients) {
+    for name in args.pose_topics.iter().chain(&args.clients).chain(&args.publish_pose) {
         expand_topic_name(name, &args.node_name, &namespace)?;
     }
     Ok(())
@@ -188,11 +196,24 @@ impl Peer {
             subscriptions.push(subscription_json::<DiagnosticArray>(sub.entity()));
             entities.push(Box::new(sub));
         }
+        let pose_publisher = match &args.publish_pose {
+            Some(topic) => Some((
+                node.expand(topic)?,
+                node.create_publisher::<PoseStamped>(topic, QosProfile::keep_last(10))?,
+            )),
+            None => None,
+        };
+        let publishers: Vec<_> = pose_publisher
+            .iter()
+            .map(|(topic, p)| json!({"topic": topic, "key": p.raw().entity().topic_keyexpr()}))
+            .collect();
         let mut peer = Self {
             ctx,
             node,
             clients: HashMap::new(),
             calls: Vec::new(),
+            pose_publisher,
+            published: 0,
             _entities: entities,
         };
         let mut clients = Vec::new();
@@ -209,6 +230,7 @@ impl Peer {
             "domain": peer.ctx.domain_id(),
             "node": peer.node.fully_qualified_name(),
             "subscriptions": subscriptions,
+            "publishers": publishers,
             "clients": clients,
             "types": {
                 PoseStamped::TYPE_NAME: PoseStamped::type_hash(),
@@ -250,8 +272,42 @@ impl Peer {
                     Some(t) => self.call(service, t),
                     None => command_error(&line, "TIMEOUT_S must be a non-negative number"),
                 },
-                _ => command_error(&line, "expected `call SERVICE [TIMEOUT_S]`, `ping` or `quit`"),
+                ["pose", numbers @ ..] => self.publish_pose(&line, numbers),
+                _ => command_error(
+                    &line,
+                    "expected `call SERVICE [TIMEOUT_S]`, `pose X Y Z QX QY QZ QW SEC NANOSEC`, \
+                     `ping` or `quit`",
+                ),
             }
+        }
+    }
+
+    /// Publishes one PoseStamped (frame `mocap`) on the `--publish-pose` topic: position [m],
+    /// quaternion x y z w, header stamp sec nanosec.
+    fn publish_pose(&mut self, line: &str, numbers: &[&str]) {
+        let Some((topic, publisher)) = &self.pose_publisher else {
+            return command_error(line, "`pose` needs --publish-pose TOPIC");
+        };
+        let values: Option<Vec<f64>> = numbers.iter().map(|n| n.parse().ok()).collect();
+        let (Some(v), 9) = (values, numbers.len()) else {
+            return command_error(line, "expected `pose X Y Z QX QY QZ QW SEC NANOSEC`");
+        };
+        let (Ok(sec), Ok(nanosec)) = (numbers[7].parse::<i32>(), numbers[8].parse::<u32>()) else {
+            return command_error(line, "SEC is an i32 and NANOSEC a u32");
+        };
+        let message = PoseStamped {
+            header: Header { stamp: Time { sec, nanosec }, frame_id: "mocap".into() },
+            pose: Pose {
+                position: Point { x: v[0], y: v[1], z: v[2] },
+                orientation: Quaternion { x: v[3], y: v[4], z: v[5], w: v[6] },
+            },
+        };
+        match publisher.publish(&message) {
+            Ok(()) => {
+                self.published += 1;
+                emit(&json!({"event": "published", "topic": topic, "count": self.published}));
+            }
+            Err(e) => command_error(line, &e.to_string()),
         }
     }
 

@@ -1,0 +1,124 @@
+"""A recording read back by another implementation of MCAP: the MCAP project's Rust crate.
+
+``tracker-homing record`` writes with the Python ``mcap`` package; ``mcap-reader``
+(``tests/interop/mcap_reader``, the Rust ``mcap`` crate 0.26) reads the file, checking the
+summary CRC, every chunk CRC and the data section's CRC, and reports what it found. The test
+compares that with what the simulator sent and with Foxglove's own schemas (from foxglove-sdk),
+and shows that the reader does refuse a damaged chunk.
+
+Run by ``make test-interop``; ``tests/interop/build_rust.sh`` builds the reader into the cache.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+from foxglove import messages as fox
+
+from support.recordings import KEYS, record_homing_session
+
+HERE = Path(__file__).resolve().parent
+SCHEMAS = HERE.parents[1] / "schemas"
+
+
+@pytest.fixture(scope="module")
+def mcap_reader() -> Path:
+    """``mcap-reader``, built by ``tests/interop/build_rust.sh`` (once, into the cache)."""
+    done = subprocess.run(
+        ["bash", str(HERE / "build_rust.sh")], capture_output=True, text=True, timeout=3600,
+        check=False,
+    )  # fmt: skip
+    if done.returncode != 0:
+        pytest.fail(f"build_rust.sh failed:\n{done.stderr[-3000:]}")
+    lines = done.stdout.strip().splitlines()
+    return Path(next(line.split("=", 1)[1] for line in lines if line.startswith("mcap_reader=")))
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[bytes]]:
+    folder = tmp_path_factory.mktemp("recorded")
+    path = folder / "session.mcap"
+    _calibration, sent = record_homing_session(folder, path)
+    return path, sent
+
+
+def read(reader: Path, path: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [str(reader), str(path)], capture_output=True, text=True, timeout=120, check=False
+    )
+
+
+def test_the_rust_crate_reads_every_crc_summary_and_message(
+    mcap_reader: Path, recorded: tuple[Path, list[bytes]]
+) -> None:
+    path, sent = recorded
+    done = read(mcap_reader, path)
+    assert done.returncode == 0, done.stderr
+    doc: dict[str, Any] = json.loads(done.stdout)
+    assert doc["footer"]["summary_crc"] != 0  # checked by Summary::read
+    assert doc["data_section_crc"] != 0  # checked by the message stream
+    assert doc["chunk_crcs"] and all(crc != 0 for crc in doc["chunk_crcs"])
+    stats = doc["statistics"]
+    assert doc["chunk_indexes"] == stats["chunk_count"] == len(doc["chunk_crcs"])
+    messages = doc["messages"]
+    assert stats["message_count"] == sum(len(m) for m in messages.values())
+    assert stats["channel_count"] == len(doc["channels"]) == 7
+    for topic, channel in doc["channels"].items():
+        assert channel["message_count"] == len(messages[topic]), topic
+        sequences = [m["sequence"] for m in messages[topic]]
+        assert sequences == list(range(1, len(sequences) + 1)), topic
+    raw = [m["data"].encode() for m in messages[f"{KEYS.base}/raw"]]
+    start = sent.index(raw[0])
+    assert sent[start : start + len(raw)] == raw  # bit for bit
+
+
+def test_the_schemas_are_foxgloves_and_the_projects(
+    mcap_reader: Path, recorded: tuple[Path, list[bytes]]
+) -> None:
+    path, _sent = recorded
+    done = read(mcap_reader, path)
+    assert done.returncode == 0, done.stderr
+    channels = json.loads(done.stdout)["channels"]
+    foxglove = {
+        f"{KEYS.base}/raw/foxglove": fox.PoseInFrame.get_schema(),
+        f"{KEYS.base}/homed/foxglove": fox.PoseInFrame.get_schema(),
+        "/tf": fox.FrameTransform.get_schema(),
+    }
+    for topic, schema in foxglove.items():
+        found = channels[topic]
+        assert found["message_encoding"] == "protobuf"
+        assert found["schema"] == {
+            "name": schema.name,
+            "encoding": schema.encoding,
+            "data": bytes(schema.data).hex(),
+        }, topic
+    for stream, name in (
+        ("raw", "raw-sample"),
+        ("homed", "homed-pose"),
+        ("status", "status"),
+        ("commands", "command-event"),
+    ):
+        found = channels[f"{KEYS.base}/{stream}"]
+        assert found["message_encoding"] == "json"
+        assert found["metadata"] == {"tracker": "vive1", "stream": stream}
+        assert found["schema"]["name"] == f"tracker_homing.{name}"
+        assert found["schema"]["encoding"] == "jsonschema"
+        committed = (SCHEMAS / f"{name}.schema.json").read_bytes()
+        assert bytes.fromhex(found["schema"]["data"]) == committed
+
+
+def test_a_damaged_chunk_is_refused(
+    mcap_reader: Path, recorded: tuple[Path, list[bytes]], tmp_path: Path
+) -> None:
+    path, _sent = recorded
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # inside the data section, in a compressed chunk
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    done = read(mcap_reader, damaged)
+    assert done.returncode == 1
+    assert done.stderr.startswith("mcap-reader: ") and len(done.stderr.splitlines()) == 1
