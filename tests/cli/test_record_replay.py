@@ -10,6 +10,7 @@ from the schema stored in the file (the Rust ``mcap`` crate reads the same file 
 
 from __future__ import annotations
 
+import signal
 import time
 import zlib
 from pathlib import Path
@@ -22,7 +23,7 @@ from mcap.reader import make_reader
 from mcap.records import DataEnd, Footer
 from mcap.stream_reader import StreamReader
 
-from support.cli import assert_clean_error, run
+from support.cli import CliProcess, assert_clean_error, run, stopped_within
 from support.recordings import record_homing_session
 from support.service import ServiceProcess
 from support.sessions import (
@@ -285,3 +286,53 @@ def test_a_replay_with_no_service_for_its_tracker_exits_3(
     code, _out, err, _took = run("replay", str(path), "--connect", endpoint, "--timeout", "1")
     assert code == 3 and f"nobody subscribes to {KEYS.raw}" in err
     assert_clean_error(err)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_record_stops_within_a_second_while_opening(sig: int, tmp_path: Path) -> None:
+    path = tmp_path / "opening.mcap"
+    nowhere = tcp_endpoint(free_port())
+    cli = CliProcess("-v", "record", "-o", str(path), "--connect", nowhere, "--timeout", "60")
+    try:
+        cli.wait_stderr("opening a Zenoh session")
+        stopped_within(cli, sig, 0)
+    finally:
+        cli.kill()
+    with path.open("rb") as file:  # what was written is a complete, empty recording
+        summary = make_reader(file).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == 0
+
+
+def test_record_honours_duration_with_a_complete_file(
+    tmp_path: Path, zsession: SessionFactory
+) -> None:
+    endpoint = tcp_endpoint(free_port())
+    session = zsession("peer", listen=[endpoint])
+    path = tmp_path / "timed.mcap"
+    with Collector(session, KEYS.raw):  # something to connect to; nothing is published
+        cli = CliProcess("-v", "record", "-o", str(path), "--connect", endpoint, "--duration", "1")
+        try:
+            cli.wait_stderr("opening a Zenoh session")
+            opening = time.monotonic()
+            code, _out, err = cli.finish(30.0)
+            took = time.monotonic() - opening
+        finally:
+            cli.kill()
+    assert code == 0, err
+    assert took < 1.0 + 2.0  # the duration, then the interpreter's exit (as for watch)
+    assert list(StreamReader(str(path), validate_crcs=True).records)[-1].__class__ is Footer
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_replay_stops_within_a_second_while_publishing(
+    sig: int, recording: tuple[Path, dict[str, Any], list[bytes]], tmp_path: Path
+) -> None:
+    path, _calibration, _sent = recording
+    with ServiceProcess(tmp_path) as fresh:
+        cli = CliProcess("replay", str(path), "--speed", "0.1", "--connect", fresh.endpoint)
+        try:
+            cli.wait_stderr("replaying ")
+            stopped_within(cli, sig, 0)
+        finally:
+            cli.kill()
