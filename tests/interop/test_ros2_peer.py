@@ -14,6 +14,7 @@ Run by ``make test-interop`` (not ``make test``): it needs zenohd and ros2-peer,
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -34,7 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from support.processes import LoggedProcess
 from support.service import CLI, ServiceProcess
-from support.sessions import Collector, get_json, open_session
+from support.sessions import Collector, Received, get_json, open_session
 from support.zenohd import Zenohd
 
 HERE = Path(__file__).resolve().parent
@@ -422,3 +423,102 @@ def test_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cancel(
             assert ended["success"] is False
         finally:
             cell.sim.proc.send_signal(signal.SIGCONT)
+
+
+class PoseFeed:
+    """``ros2-peer --publish-pose TOPIC`` as a mocap driver: a thread that publishes the body's
+    pose in a hidden base frame at 100 Hz (``pose`` commands), each with its header stamp."""
+
+    def __init__(self, peer: Peer, r_bc: Rotation, p_bc: np.ndarray) -> None:
+        self.peer, self.r_bc, self.p_bc = peer, r_bc, p_bc
+        self._position_c = np.zeros(3)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.stamps: list[tuple[int, int]] = []
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def move_to(self, position_c: tuple[float, float, float]) -> int:
+        """Moves the body; returns how many poses were published before."""
+        with self._lock:
+            self._position_c = np.array(position_c)
+            return len(self.stamps)
+
+    def _run(self) -> None:
+        q = self.r_bc.as_quat()  # x y z w
+        assert self.peer.proc.stdin is not None
+        while not self._stop.wait(0.01):
+            with self._lock:
+                p_b = self.p_bc + self.r_bc.apply(self._position_c)
+                now = time.time_ns()
+                stamp = (now // 10**9, now % 10**9)
+                self.stamps.append(stamp)
+                numbers = [*p_b, *q]
+            line = " ".join(repr(float(v)) for v in numbers) + f" {stamp[0]} {stamp[1]}"
+            try:
+                self.peer.proc.stdin.write(f"pose {line}\n")
+                self.peer.proc.stdin.flush()
+            except (OSError, ValueError):  # the peer has quit
+                return
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+
+def test_a_pose_stamped_from_a_ros2_node_feeds_and_homes_the_tracker(
+    tmp_path: Path, router: str, ros2_peer: Path
+) -> None:
+    topic = "/mocap/rigid_body_1/pose"
+    serve = ["--mode", "client", "--connect", router, "--ros2", "--avg-samples", str(N)]
+    serve += ["--ros2-input", f"{topic}=vive1"]
+    r_bc = Rotation.from_euler("zyx", [-64.0, 9.0, 21.0], degrees=True)
+    p_bc = np.array([-0.7, 1.1, 2.3])
+    with (
+        ServiceProcess(tmp_path, serve, listen=False) as service,
+        open_session("client", connect=[router]) as session,
+        Collector(session, "tracker/vive1/homed", capacity=10_000) as homed,
+    ):
+        service.wait_for_log(f"ROS 2: {topic} (geometry_msgs/msg/PoseStamped) feeds vive1")
+        peer = Peer(ros2_peer, router, "--publish-pose", topic)
+        feed = PoseFeed(peer, r_bc, p_bc)
+        try:
+            [publisher] = peer.ready["publishers"]
+            assert publisher["topic"] == topic
+            for position in TEACH:
+                feed.move_to(position)
+                mark = homed.mark()  # a pose at the new place has reached the service
+                at_position = functools.partial(_at, position_c=position, r_bc=r_bc, p_bc=p_bc)
+                homed.wait_for_match(at_position, 15.0, start=mark)
+                response = peer.call("/tracker_homing/vive1/teach")
+                assert response["success"] is True, response
+            assert "homing done" in response["message"]
+            ok, calibration = get_json(session, "tracker/vive1/calibration")[0]
+            assert ok and np.allclose(calibration["homing"]["r_bc"], r_bc.as_matrix(), atol=1e-9)
+            feed.move_to((0.2, -0.1, 0.05))
+            pose = homed.wait_for_match(
+                lambda r: r.json()["frame"] == "homed"
+                and math.dist([r.json()["position"][k] for k in "xyz"], (0.2, -0.1, 0.05)) < 1e-6,
+                15.0,
+            ).json()  # fmt: skip
+            assert math.dist([pose["position"][k] for k in "xyz"], (0.2, -0.1, 0.05)) <= 1e-9
+            sec, nanosec = feed.stamps[pose["seq"] - 1]  # seq: the publisher's sequence number
+            assert pose["stamp"] == pytest.approx(sec + nanosec * 1e-9, abs=1e-6)
+            subscription = [
+                e["entity"]
+                for e in peer.of("token")
+                if e.get("entity", {}).get("kind") == "subscription"
+                and e["entity"].get("name") == topic
+            ]
+            assert subscription and subscription[0]["node_name"] == "tracker_homing"
+        finally:
+            feed.stop()
+            peer.close()
+
+
+def _at(received: Received, position_c: Any, r_bc: Rotation, p_bc: np.ndarray) -> bool:
+    """A raw (or homed) pose at ``position_c``: compared in F_b while raw."""
+    doc = received.json()
+    p = np.array([doc["position"][k] for k in "xyz"])
+    expected = p_bc + r_bc.apply(position_c) if doc["frame"] == "raw" else np.array(position_c)
+    return bool(np.linalg.norm(p - expected) < 1e-6)
