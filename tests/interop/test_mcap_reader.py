@@ -4,7 +4,7 @@
 (``tests/interop/mcap_reader``, the Rust ``mcap`` crate 0.26) reads the file, checking the
 summary CRC, every chunk CRC and the data section's CRC, and reports what it found. The test
 compares that with what the simulator sent and with Foxglove's own schemas (from foxglove-sdk),
-and shows that the reader does refuse a damaged chunk.
+and shows that the reader does refuse a damaged chunk, summary or data section CRC.
 
 Run by ``make test-interop``; ``tests/interop/build_rust.sh`` builds the reader into the cache.
 """
@@ -59,8 +59,8 @@ def test_the_rust_crate_reads_every_crc_summary_and_message(
     done = read(mcap_reader, path)
     assert done.returncode == 0, done.stderr
     doc: dict[str, Any] = json.loads(done.stdout)
-    assert doc["footer"]["summary_crc"] != 0  # checked by Summary::read
-    assert doc["data_section_crc"] != 0  # checked by the message stream
+    assert doc["footer"]["summary_crc"] != 0  # checked, with the others, by the linear reader
+    assert doc["data_section_crc"] != 0
     assert doc["chunk_crcs"] and all(crc != 0 for crc in doc["chunk_crcs"])
     stats = doc["statistics"]
     assert doc["chunk_indexes"] == stats["chunk_count"] == len(doc["chunk_crcs"])
@@ -111,14 +111,35 @@ def test_the_schemas_are_foxgloves_and_the_projects(
         assert bytes.fromhex(found["schema"]["data"]) == committed
 
 
-def test_a_damaged_chunk_is_refused(
-    mcap_reader: Path, recorded: tuple[Path, list[bytes]], tmp_path: Path
+def _flip_in_chunk(data: bytearray, summary_start: int) -> str:
+    data[summary_start // 2] ^= 0xFF  # inside the data section, in a compressed chunk
+    return "mcap-reader: "
+
+
+def _flip_in_summary(data: bytearray, summary_start: int) -> str:
+    at = data.index(b'"description"', summary_start)  # a JSON Schema in the summary
+    data[at + 3] ^= 0x20
+    return "Summary section CRC failed"
+
+
+def _flip_data_crc(data: bytearray, _summary_start: int) -> str:
+    at = data.rindex(b"\x0f\x04" + bytes(7), 0, _summary_start)  # the DataEnd record
+    data[at + 9] ^= 0x01
+    return "Data section CRC failed"
+
+
+@pytest.mark.parametrize("damage", [_flip_in_chunk, _flip_in_summary, _flip_data_crc])
+def test_a_damaged_file_is_refused(
+    mcap_reader: Path, recorded: tuple[Path, list[bytes]], tmp_path: Path, damage: Any
 ) -> None:
     path, _sent = recorded
+    done = read(mcap_reader, path)
+    summary_start = json.loads(done.stdout)["footer"]["summary_start"]
     data = bytearray(path.read_bytes())
-    data[len(data) // 3] ^= 0xFF  # inside the data section, in a compressed chunk
+    expected = damage(data, summary_start)
     damaged = tmp_path / "damaged.mcap"
     damaged.write_bytes(bytes(data))
-    done = read(mcap_reader, damaged)
-    assert done.returncode == 1
-    assert done.stderr.startswith("mcap-reader: ") and len(done.stderr.splitlines()) == 1
+    refused = read(mcap_reader, damaged)
+    assert refused.returncode == 1, refused.stdout[:200]
+    assert refused.stderr.startswith("mcap-reader: ") and len(refused.stderr.splitlines()) == 1
+    assert expected in refused.stderr, refused.stderr

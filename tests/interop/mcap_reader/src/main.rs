@@ -3,13 +3,16 @@
 //! stdout: the footer and the data section's CRC, the summary (statistics, chunk indexes,
 //! channels and their schemas) and every message.
 //!
-//! `Summary::read` checks the summary CRC; the message stream checks every chunk's CRC and the
-//! data section's CRC. Any failure is one line on stderr and exit 1 (2 for bad arguments).
+//! First the crate's sans-I/O linear reader reads the whole file with every CRC check on (each
+//! chunk's, the data section's, the summary section's; the crate's slice readers leave them
+//! off by default), then the summary and the messages are read. Any failure is one line on
+//! stderr and exit 1 (2 for bad arguments).
 
 use std::collections::BTreeMap;
 use std::process::ExitCode;
 
 use mcap::records::Record;
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde_json::{Value, json};
 
 fn main() -> ExitCode {
@@ -34,8 +37,33 @@ fn hex(data: &[u8]) -> String {
     data.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// Reads every record of `file` with all CRC checks on; the number of records read.
+fn check_crcs(file: &[u8]) -> Result<u64, Box<dyn std::error::Error>> {
+    let options = LinearReaderOptions::default()
+        .with_validate_chunk_crcs(true)
+        .with_validate_data_section_crc(true)
+        .with_validate_summary_section_crc(true);
+    let mut reader = LinearReader::new_with_options(options);
+    let (mut offset, mut records) = (0usize, 0u64);
+    while let Some(event) = reader.next_event() {
+        let wanted = match event? {
+            LinearReadEvent::ReadRequest(n) => n,
+            LinearReadEvent::Record { .. } => {
+                records += 1;
+                continue;
+            }
+        };
+        let n = wanted.min(file.len() - offset);
+        reader.insert(n).copy_from_slice(&file[offset..offset + n]);
+        reader.notify_read(n); // 0 at the end of the file
+        offset += n;
+    }
+    Ok(records)
+}
+
 fn read(path: &str) -> Result<Value, Box<dyn std::error::Error>> {
     let file = std::fs::read(path)?;
+    let records = check_crcs(&file)?;
     let footer = mcap::read::footer(&file)?;
     let summary = mcap::Summary::read(&file)?.ok_or("no summary section")?;
     let stats = summary.stats.as_ref().ok_or("no statistics record")?;
@@ -88,6 +116,7 @@ fn read(path: &str) -> Result<Value, Box<dyn std::error::Error>> {
         })
         .collect();
     Ok(json!({
+        "records_checked": records,
         "footer": {"summary_start": footer.summary_start, "summary_crc": footer.summary_crc},
         "data_section_crc": data_section_crc,
         "chunk_crcs": chunk_crcs,
