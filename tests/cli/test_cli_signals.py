@@ -63,6 +63,7 @@ OPENING_CASES: list[tuple[list[str], int]] = [
     (["sim", "goto", "0", "0", "0"], 3),
     (["watch"], 0),
     (["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0"], 0),
+    (["feed", "mocap", "--system", "mock", "--body", "tool=vive1"], 0),
 ]
 
 
@@ -108,7 +109,7 @@ def test_a_quick_command_waiting_for_its_reply_stops(
         cli = _start(procs, "status", "--connect", endpoint, "--timeout", "60")
         mimic.wait_for("status")
         stopped_within(cli, sig, 3)
-        assert "interrupted while waiting for the reply to status" in "\n".join(cli.err)
+        assert "interrupted while waiting for the reply to status" in cli.stderr_tail()
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=SIG_IDS)
@@ -281,6 +282,8 @@ DURATION_CASES: list[tuple[list[str], bool, int]] = [
     (["watch"], True, 0),
     (["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0"], False, 3),
     (["mavlink-bridge", "--mavlink-in", "udpin:127.0.0.1:0"], True, 0),
+    (["feed", "mocap", "--system", "mock", "--body", "tool=vive1"], False, 3),
+    (["feed", "mocap", "--system", "mock", "--body", "tool=vive1"], True, 0),
     (["sim", "--mode", "client"], False, 3),
     (["sim"], True, 0),
 ]

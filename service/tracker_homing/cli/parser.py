@@ -63,6 +63,12 @@ def _bridge(args: argparse.Namespace, stop: threading.Event) -> int:
     return run_bridge(args, stop)
 
 
+def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
+    from .feed import run_feed
+
+    return run_feed(args, stop)
+
+
 def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from .serve import run_serve
 
@@ -107,6 +113,29 @@ def _add_averaging_options(sub: argparse.ArgumentParser) -> None:
         metavar="N",
         help="samples to average (default: the service's avg_samples)",
     )
+
+
+def _add_export(commands: argparse._SubParsersAction[Any], timeout_s: float) -> None:
+    from ..core.export import EXPORT_FORMATS
+
+    export = _add_client(
+        commands,
+        "export",
+        "print the taught frame (F_c in F_b) for a robot controller, URDF or tf2",
+        timeout_s,
+    )
+    export.add_argument(
+        "--format",
+        required=True,
+        choices=EXPORT_FORMATS,
+        help="matrix: 4x4 [m]; xyz-quat: x y z qx qy qz qw [m]; kuka: X Y Z A B C [mm, deg]; "
+        "abb: wobjdata [mm, q1..q4]; fanuc: X Y Z W P R [mm, deg]; urdf: <origin xyz rpy>; "
+        "tf2: static_transform_publisher arguments; json",
+    )
+    export.add_argument(
+        "--inverse", action="store_true", help="F_b in F_c instead (the inverse transform)"
+    )
+    export.add_argument("--json", action="store_true", help="the whole reply as JSON")
 
 
 def _add_sim(commands: argparse._SubParsersAction[Any]) -> None:
@@ -163,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     from ..console.cli import add_console_arguments
     from ..io.client import DEFAULT_AVERAGING_TIMEOUT_S, DEFAULT_TIMEOUT_S
+    from .feed import add_feed_arguments
     from .health import add_health_arguments
     from .record import add_record_arguments, add_replay_arguments
     from .serve import add_serve_arguments
@@ -203,10 +233,19 @@ def build_parser() -> argparse.ArgumentParser:
         sub = _add_client(commands, name, text, DEFAULT_TIMEOUT_S)
         if name == "status":
             sub.add_argument("--json", action="store_true", help="JSON even on a terminal")
+    _add_export(commands, DEFAULT_TIMEOUT_S)
     watch = commands.add_parser("watch", help="show the live homed pose")
     add_tracker_options(watch)
     add_connection_options(watch, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")
     add_duration_option(watch)
+    watch.add_argument(
+        "--jitter",
+        type=number(int, ge=2, le=10_000),
+        nargs="?",
+        const=100,
+        metavar="N",
+        help="also show the noise of the last N poses [mm, deg]: check it before teaching (100)",
+    )
     watch.set_defaults(run=_watch)
     _add_sim(commands)
     record = commands.add_parser(
@@ -233,6 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
     bridge.add_argument("--convention", choices=CONVENTIONS, default=CONVENTIONS[0])
     bridge.add_argument("--mavlink-tracker", action="append", default=[], metavar="SYSID:COMPID=ID")
     bridge.set_defaults(run=_bridge)
+    feed = commands.add_parser(
+        "feed", help="real trackers in: motion capture (mocap) or SteamVR (openvr)"
+    )
+    add_feed_arguments(feed, _feed)
     console = commands.add_parser(
         "console", help="the operator console (a web page)", description="The operator console."
     )
