@@ -10,7 +10,9 @@ from the schema stored in the file (the Rust ``mcap`` crate reads the same file 
 
 from __future__ import annotations
 
+import resource
 import signal
+import subprocess
 import time
 import zlib
 from pathlib import Path
@@ -25,7 +27,7 @@ from mcap.stream_reader import StreamReader
 
 from support.cli import CliProcess, assert_clean_error, run, stopped_within
 from support.recordings import record_homing_session
-from support.service import ServiceProcess
+from support.service import CLI, ServiceProcess, served
 from support.sessions import (
     Collector,
     SessionFactory,
@@ -336,3 +338,27 @@ def test_replay_stops_within_a_second_while_publishing(
             stopped_within(cli, sig, 0)
         finally:
             cli.kill()
+
+
+def _file_size_limit(limit_bytes: int) -> Any:
+    """A child's file size limit; writes beyond it fail with EFBIG instead of killing it."""
+
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return apply
+
+
+def test_a_recording_that_cannot_be_written_is_one_line_exit_2(tmp_path: Path) -> None:
+    path = tmp_path / "limited.mcap"
+    with served(tmp_path / "cell") as cell:
+        done = subprocess.run(
+            [*CLI, "record", "-o", str(path), "--connect", cell.connect, "--duration", "3"],
+            capture_output=True, text=True, timeout=60, check=False,
+            preexec_fn=_file_size_limit(64 * 1024),
+        )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"tracker-homing: cannot write {path} (the recording is incomplete)")
+    assert "Traceback" not in done.stderr

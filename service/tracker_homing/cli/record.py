@@ -14,12 +14,16 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import TrackerKeys, check_prefix, check_tracker_id
 from ..io.client import ClientError, Interrupted, client_config, open_session
 from .arguments import add_connection_options, add_duration_option, number
 from .commands import say, where
+
+if TYPE_CHECKING:
+    from ..io.recording import Recorder
 
 EXTRA_HINT = "record and replay need the extra [record]: pip install 'tracker-homing[record]'"
 
@@ -88,33 +92,52 @@ def run_record(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
         raise CommandFailed(f"cannot create {path}: {exc.strerror}", ExitCode.USAGE) from None
     recorder = Recorder(file, args.prefix, trackers, lambda topic: say(f"recording {topic}"))
     try:
-        timeout = args.timeout if ends is None else max(0.0, min(args.timeout, args.duration))
-        config = client_config(args.connect, timeout, args.zenoh_config, reconnect=True)
+        with file:
+            _record(args, stop, recorder, path, trackers, ends)
+    except OSError as exc:  # a full disk, a file size limit: what was written stays
+        raise CommandFailed(
+            f"cannot write {path} (the recording is incomplete): {exc.strerror or exc}",
+            ExitCode.USAGE,
+        ) from None
+    if path.exists():
+        counts = ", ".join(f"{topic} {n}" for topic, n in sorted(recorder.counts.items()))
+        say(f"wrote {path}: {counts or 'no messages'}")
+    return ExitCode.OK
+
+
+def _record(
+    args: argparse.Namespace,
+    stop: threading.Event,
+    recorder: Recorder,
+    path: Path,
+    trackers: list[str] | None,
+    ends: float | None,
+) -> None:
+    """Connects, records until stopped, then writes the summary (also when stopped while
+    connecting); removes the file when Zenoh cannot be reached."""
+    timeout = args.timeout if ends is None else max(0.0, min(args.timeout, args.duration))
+    config = client_config(args.connect, timeout, args.zenoh_config, reconnect=True)
+    try:
+        session = open_session(config, timeout_s=timeout, stop=stop, where=where(args))
+    except Interrupted:
+        recorder.finish()
+        return
+    except ClientError:
+        path.unlink()  # nothing was recorded: leave no empty file behind
+        raise
+    with session:
+        recorder.attach(session)
+        what = ", ".join(trackers) if trackers else "every tracker"
+        say(f"recording {what} under {args.prefix}/ into {path} (Ctrl-C to stop)")
         try:
-            session = open_session(config, timeout_s=timeout, stop=stop, where=where(args))
-        except Interrupted:
-            return ExitCode.OK
-        except ClientError:
-            file.close()
-            path.unlink()  # nothing was recorded: leave no empty file behind
-            raise
-        with session:
-            recorder.attach(session)
-            what = ", ".join(trackers) if trackers else "every tracker"
-            say(f"recording {what} under {args.prefix}/ into {path} (Ctrl-C to stop)")
             while not stop.is_set():
                 remaining = None if ends is None else ends - time.monotonic()
                 if remaining is not None and remaining <= 0.0:
                     break
                 recorder.pump(0.1 if remaining is None else min(0.1, remaining))
+        finally:
             recorder.detach()
-    finally:
-        if not file.closed:
-            recorder.finish()
-            file.close()
-    counts = ", ".join(f"{topic} {n}" for topic, n in sorted(recorder.counts.items()))
-    say(f"wrote {path}: {counts or 'no messages'}")
-    return ExitCode.OK
+    recorder.finish()
 
 
 def run_replay(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
