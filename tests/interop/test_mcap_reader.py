@@ -111,9 +111,24 @@ def test_the_schemas_are_foxgloves_and_the_projects(
         assert bytes.fromhex(found["schema"]["data"]) == committed
 
 
-def _flip_in_chunk(data: bytearray, summary_start: int) -> str:
-    data[summary_start // 2] ^= 0xFF  # inside the data section, in a compressed chunk
-    return "mcap-reader: "
+def test_a_byte_flipped_anywhere_in_the_data_is_refused_in_one_line(
+    mcap_reader: Path, recorded: tuple[Path, list[bytes]], tmp_path: Path
+) -> None:
+    """40 places across the data section (chunks, their headers, message indexes): each is
+    refused by a CRC or the decompressor, one line, exit 1, never a crash of the reader (a
+    damaged length inside a chunk whose CRC is checked only at its end made the crate abort
+    on an exabyte allocation, until chunks were checked before they are read)."""
+    path, _sent = recorded
+    summary_start = json.loads(read(mcap_reader, path).stdout)["footer"]["summary_start"]
+    original = path.read_bytes()
+    damaged = tmp_path / "damaged.mcap"
+    for offset in range(20, summary_start - 20, (summary_start - 40) // 40):
+        data = bytearray(original)
+        data[offset] ^= 0xFF
+        damaged.write_bytes(bytes(data))
+        refused = read(mcap_reader, damaged)
+        assert refused.returncode == 1, (offset, refused.returncode, refused.stderr[-300:])
+        assert len(refused.stderr.splitlines()) == 1, (offset, refused.stderr[-300:])
 
 
 def _flip_in_summary(data: bytearray, summary_start: int) -> str:
@@ -128,7 +143,7 @@ def _flip_data_crc(data: bytearray, _summary_start: int) -> str:
     return "Data section CRC failed"
 
 
-@pytest.mark.parametrize("damage", [_flip_in_chunk, _flip_in_summary, _flip_data_crc])
+@pytest.mark.parametrize("damage", [_flip_in_summary, _flip_data_crc])
 def test_a_damaged_file_is_refused(
     mcap_reader: Path, recorded: tuple[Path, list[bytes]], tmp_path: Path, damage: Any
 ) -> None:

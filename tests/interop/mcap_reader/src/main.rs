@@ -37,12 +37,19 @@ fn hex(data: &[u8]) -> String {
     data.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// The largest record (or decompressed chunk) the checks accept [bytes].
+const RECORD_LIMIT: usize = 1 << 28;
+
 /// Reads every record of `file` with all CRC checks on; the number of records read.
 fn check_crcs(file: &[u8]) -> Result<u64, Box<dyn std::error::Error>> {
+    // A chunk's CRC is checked before any record of it is read (a damaged length inside an
+    // unchecked chunk made the crate try to allocate exabytes), and no record, decompressed
+    // chunk included, may claim more than RECORD_LIMIT bytes.
     let options = LinearReaderOptions::default()
-        .with_validate_chunk_crcs(true)
+        .with_prevalidate_chunk_crcs(true)
         .with_validate_data_section_crc(true)
-        .with_validate_summary_section_crc(true);
+        .with_validate_summary_section_crc(true)
+        .with_record_length_limit(RECORD_LIMIT);
     let mut reader = LinearReader::new_with_options(options);
     let (mut offset, mut records) = (0usize, 0u64);
     while let Some(event) = reader.next_event() {
