@@ -75,7 +75,7 @@ def parse_endpoint(text: str, scheme: str) -> tuple[str, int]:
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
     low = 0 if scheme == "udpin" else 1
-    if not port_text.isdigit() or not low <= int(port_text) <= 65535:
+    if not (port_text.isascii() and port_text.isdigit()) or not low <= int(port_text) <= 65535:
         raise ValueError(f"invalid port in MAVLink endpoint {text!r}: use {low}..65535")
     return host, int(port_text)
 
@@ -114,6 +114,24 @@ def _resolve(host: str, port: int, passive: bool) -> tuple[int, tuple[str, int]]
     infos.sort(key=lambda info: info[0] != socket.AF_INET)
     family, _type, _proto, _name, sockaddr = infos[0]
     return family, (str(sockaddr[0]), int(sockaddr[1]))
+
+
+def check_udpin(endpoint: str) -> None:
+    """ValueError (one sentence) unless ``udpin:HOST:PORT`` parses, resolves and can be bound
+    now (the probe socket is closed again at once)."""
+    host, port = parse_endpoint(endpoint, "udpin")
+    family, sockaddr = _resolve(host, port, passive=True)
+    with socket.socket(family, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind(sockaddr)
+        except OSError as exc:
+            raise ValueError(f"cannot listen on {endpoint!r}: {exc.strerror or exc}") from None
+
+
+def check_udpout(endpoint: str) -> None:
+    """ValueError (one sentence) unless ``udpout:HOST:PORT`` parses and resolves."""
+    host, port = parse_endpoint(endpoint, "udpout")
+    _resolve(host, port, passive=False)
 
 
 def open_udpout(endpoint: str) -> tuple[socket.socket, tuple[str, int]]:
