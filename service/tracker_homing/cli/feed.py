@@ -24,7 +24,6 @@ import zenoh
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import TrackerKeys, check_prefix
 from ..core.feeds import UP_AXES, mocap_pose, parse_mapping, raw_sample
-from ..io.client import Interrupted, client_config, open_session
 from ..io.mocap_source import MocapError, MocapSource, have_motioncapture
 from ..io.openvr_source import (
     DevicePoller,
@@ -36,7 +35,8 @@ from ..io.openvr_source import (
     open_system,
 )
 from .arguments import add_connection_options, add_duration_option, number
-from .commands import say, where
+from .commands import say
+from .streams import open_reconnecting
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 MOCAP_SYSTEMS = ("vicon", "optitrack", "qualisys", "vrpn", "nokov", "mock")
@@ -143,18 +143,7 @@ def _session(
         check_prefix(args.prefix)
     except ValueError as exc:
         raise CommandFailed(f"--prefix: {exc}", ExitCode.USAGE) from None
-    timeout = _left(ends, args.timeout)
-    config = client_config(
-        args.connect,
-        timeout,
-        args.zenoh_config,
-        reconnect=True,
-        config_label=args.zenoh_config_source,
-    )
-    try:
-        return open_session(config, timeout_s=timeout, stop=stop, where=where(args))
-    except Interrupted:
-        return None
+    return open_reconnecting(args, stop, _left(ends, args.timeout))
 
 
 def _publishers(

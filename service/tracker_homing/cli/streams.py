@@ -41,16 +41,23 @@ def _open(
     """The session (reconnecting after a restart of its peer), or None when stopped first."""
     check_target(args)
     timeout = args.timeout if ends is None else min(args.timeout, ends - time.monotonic())
-    timeout = max(0.0, timeout)
+    return open_reconnecting(args, stop, max(0.0, timeout))
+
+
+def open_reconnecting(
+    args: argparse.Namespace, stop: threading.Event, timeout_s: float
+) -> zenoh.Session | None:
+    """A client session of ``args`` that reconnects after a restart of its peer, opened within
+    ``timeout_s``; None when ``stop`` came first."""
     config = client_config(
         args.connect,
-        timeout,
+        timeout_s,
         args.zenoh_config,
         reconnect=True,
         config_label=args.zenoh_config_source,
     )
     try:
-        return open_session(config, timeout_s=timeout, stop=stop, where=where(args))
+        return open_session(config, timeout_s=timeout_s, stop=stop, where=where(args))
     except Interrupted:
         return None
 
