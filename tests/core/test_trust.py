@@ -8,6 +8,7 @@ Expected values come from scipy and the known hidden frames of :mod:`support.cel
 from __future__ import annotations
 
 from datetime import datetime, timezone
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -262,17 +263,7 @@ def _teach(
     core: TrackerCore, world: World, point: tuple[Point, Rotation], now: float
 ) -> tuple[CommandResult, float]:
     """Teaches the next point from ``world``'s samples: the one reply, and the time after."""
-    p, r = point
-    effects = core.command(Request("teach"), "query", now, 0.0)
-    results = [result for _holder, result in effects.replies]
-    for s in still(world, p, r):
-        now += 0.004
-        _pose, _payload, sampled = core.sample(s, now, 0.0)
-        if sampled is not None and sampled.save is not None:
-            sampled = core.saved(None, 0.0)
-        results += [] if sampled is None else [result for _holder, result in sampled.replies]
-    assert len(results) == 1, results
-    return results[0], now
+    return _window(core, "teach", world, point, now)
 
 
 POINTS = [(P1_C, R_P1), (P2_C, R_P2), (P3_C, R_P3)]
@@ -507,9 +498,22 @@ def test_a_window_whose_figures_overflow_still_gets_a_reply() -> None:
 
 def _zero(core: TrackerCore, world: World, now: float) -> tuple[CommandResult, float]:
     """Zeroes on ``world``'s samples at P1: the one reply, and the time after."""
-    effects = core.command(Request("zero"), "query", now, 0.0)
+    return _window(core, "zero", world, (P1_C, R_P1), now)
+
+
+def _window(
+    core: TrackerCore,
+    name: Literal["teach", "zero"],
+    world: World,
+    point: tuple[Point, Rotation],
+    now: float,
+) -> tuple[CommandResult, float]:
+    """Runs ``name`` on a still window of ``world``'s samples at ``point`` (saves succeed): the
+    one reply, and the time after."""
+    p, r = point
+    effects = core.command(Request(name), "query", now, 0.0)
     results = [result for _holder, result in effects.replies]
-    for s in still(world, P1_C, R_P1):
+    for s in still(world, p, r):
         now += 0.004
         _pose, _payload, sampled = core.sample(s, now, 0.0)
         if sampled is not None and sampled.save is not None:
