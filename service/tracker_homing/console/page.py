@@ -361,7 +361,7 @@ class PageView:
                 NOTE_COLOUR,
             )
         self.selector = gui.add_dropdown("Tracker", (NO_TRACKER,), initial_value=NO_TRACKER)
-        self.selector.on_update(lambda _event: self._choose(self.selector.value))
+        self.selector.on_update(self._on_selector)
         self.state = _Text(gui, "state", "font-size:1.05em;font-weight:600")
         self.flags = _Text(gui, "flags")
         self.tracking = _Text(gui, "tracking")
@@ -419,17 +419,26 @@ class PageView:
 
     # --- events (viser's threads) -----------------------------------------------------
 
+    async def _on_selector(self, event: viser.GuiEvent[Any]) -> None:
+        """viser awaits a coroutine callback on its event loop right after it stored the page's
+        value, so the value read here is the page's: a thread-pool callback could read it after
+        the tick thread wrote the shown tracker back over it, and lose the choice."""
+        self._choose(str(event.target.value))
+
     def _choose(self, tracker: str) -> None:
         """The page's selector changed: applied at the next tick, if the page offers it."""
         with self._lock:
             if tracker in self._options and tracker != NO_TRACKER:
                 self._wanted = tracker
                 return
+            shown = self._selected
         log.warning(
             "console: refused a selection from page %d: %.100r is not in its list",
             self.client.client_id,
             tracker,
         )
+        if shown is not None:
+            _set_value(self.selector, shown)
 
     def _check(self, action: str) -> tuple[str | None, str]:
         """(the tracker, '') when the page allows ``action`` now, else (None, the reason);
@@ -551,7 +560,9 @@ class PageView:
             self._select(shown[0])
         elif wanted is not None and wanted in shown:
             self._select(wanted)
-        if self.selector.value != self._selected:
+        # Only a change of the tracker shown is written to the selector: a value the page sent
+        # is the page's choice until _choose took it or refused it (and wrote the shown one back).
+        if self._selected != selected:
             _set_value(self.selector, self._selected)
 
     def _select(self, tracker: str) -> None:
