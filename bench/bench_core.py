@@ -33,7 +33,8 @@ import orjson
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.core.homing import Proposal, TrackerHoming
 from tracker_homing.core.rotations import Quat, Vec3
-from tracker_homing.core.samples import Sample, parse_raw
+from tracker_homing.core.samples import Sample
+from tracker_homing.wire.raw_json import parse_raw
 
 TARGET = 100_000  # samples/s the core must sustain on one core (issue 2)
 PAYLOADS = 4096  # distinct payloads cycled through (like a live stream, not one cached object)

@@ -211,7 +211,7 @@ def role_split_service(args: argparse.Namespace) -> int:
 
     One callback in SPLIT_EVERY is timed with ``perf_counter_ns`` (the vDSO clock: no system
     call, whose kernel entry would slow the code after it) around ``TrackerServer._on_raw``
-    (the callback), ``parse_raw``, ``TrackerCore.sample`` (which calls ``encode_pose``),
+    (the callback), ``parse_raw``, ``TrackerCore.sample``,
     ``encode_pose`` and ``TrackerServer._publish`` (the put). Each part's figure has the
     clock's own cost taken off: one read per part, two more per timed part inside it
     (measured at start, back to back). It is wall time on the thread that holds the GIL: CPU
@@ -261,7 +261,7 @@ def role_split_service(args: argparse.Namespace) -> int:
         (tracker_server.TrackerServer, "_on_raw", "callback"),
         (tracker_server, "parse_raw", "parse"),
         (core_tracker.TrackerCore, "sample", "sample"),
-        (core_tracker, "encode_pose", "encode"),
+        (tracker_server, "encode_pose", "encode"),
         (tracker_server.TrackerServer, "_publish", "publish"),
     )
     for owner, name, part in patches:
@@ -716,11 +716,12 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
 
     from tracker_homing.contract.params import HomingParams
     from tracker_homing.contract.payloads import ServiceInfo
-    from tracker_homing.core.pose_json import encode_pose
-    from tracker_homing.core.samples import Sample, parse_raw
+    from tracker_homing.core.samples import Sample
     from tracker_homing.core.tracker import TrackerCore
     from tracker_homing.io.calibration_store import load_calibration
     from tracker_homing.io.tracker_server import TrackerServer
+    from tracker_homing.wire.pose_json import encode_pose
+    from tracker_homing.wire.raw_json import parse_raw
 
     path = folder / "t0.json"  # homed and zeroed (write_calibrations)
     bodies = pose_bodies(random.Random(7))
@@ -824,9 +825,9 @@ def ros2_stage_costs(
     poses: list[Any], cost: Callable[[Callable[[int], object]], float]
 ) -> list[tuple[str, float]]:
     """What ``--ros2`` adds per pose: the two CDR encodings, then the whole listener call."""
-    from tracker_homing.core import ros2_messages as ros
     from tracker_homing.io.ros2_node import Ros2Node
     from tracker_homing.io.settings import ServiceSettings
+    from tracker_homing.wire import ros2_messages as ros
 
     cdr = ros.PoseCdr("t0", "cell", "tracker_base")
 

@@ -22,8 +22,8 @@ import zenoh
 from support.cli import CliProcess, stopped_within
 from support.mimic import MimicService
 from support.sessions import Collector, SessionFactory, free_port, tcp_endpoint
-from tracker_homing.core.mavlink_codec import encode_raw_pose
 from tracker_homing.sim.simulator import SimulatedTracker
+from tracker_homing.wire.mavlink_codec import encode_raw_pose
 
 SIGNALS = [signal.SIGINT, signal.SIGTERM]
 SIG_IDS = ["SIGINT", "SIGTERM"]

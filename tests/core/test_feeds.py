@@ -21,7 +21,8 @@ from tracker_homing.core.feeds import (
     raw_sample,
     to_z_up,
 )
-from tracker_homing.core.samples import Sample, parse_raw
+from tracker_homing.core.samples import Sample
+from tracker_homing.wire.raw_json import parse_raw
 
 R_UP = Rotation.from_euler("x", 90.0, degrees=True)  # the stated rule: +Y becomes +Z
 RANDOM_POSES = 500

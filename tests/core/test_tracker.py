@@ -17,8 +17,8 @@ from support.cells import EXACT, P1_C, P2_C, P3_C, R_P1, R_P2, R_P3, WORLD, N, s
 from tracker_homing.contract.calibration import Calibration
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import CommandFailure, ServiceInfo
+from tracker_homing.core.commands import Request
 from tracker_homing.core.homing import ProposalPending
-from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import Effects, LoadFailure, TrackerCore
 
@@ -64,7 +64,7 @@ def window(
     for is reported at once when ``report_save`` (written, or failed with ``save_error``)."""
     out = []
     for sample in samples:
-        _pose, _payload, effects = core.sample(sample, clock.step(), WALL)
+        _pose, effects = core.sample(sample, clock.step(), WALL)
         if effects is None:
             continue
         out.append(effects)
@@ -258,5 +258,5 @@ def test_a_sample_without_a_stamp_gets_its_receive_time() -> None:
     core = make_core()
     sample = still(WORLD, P1_C, R_P1)[0]
     sample.stamp = None
-    pose, payload, _effects = core.sample(sample, 1.0, WALL)
-    assert pose.stamp == WALL and b'"stamp":1798200000.0' in payload
+    pose, _effects = core.sample(sample, 1.0, WALL)
+    assert pose.stamp == WALL

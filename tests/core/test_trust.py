@@ -41,6 +41,7 @@ from tracker_homing.contract.payloads import (
     ServiceInfo,
     TeachHomedResult,
 )
+from tracker_homing.core.commands import Request
 from tracker_homing.core.homing import Proposal, VerifyTarget
 from tracker_homing.core.reference import (
     RELEASE_FRACTION,
@@ -49,7 +50,6 @@ from tracker_homing.core.reference import (
     ReferenceReading,
     ReferenceWatch,
 )
-from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import ReferenceConfig, TrackerCore
 
@@ -187,7 +187,7 @@ def _home(core: TrackerCore, world: World, now: float = 100.0) -> float:
         core.command(Request("teach"), None, now, 0.0)
         for s in still(world, p, r):
             now += 0.004
-            _pose, _payload, effects = core.sample(s, now, 0.0)
+            _pose, effects = core.sample(s, now, 0.0)
             if effects is not None and effects.save is not None:
                 core.saved(None, 0.0)
     assert core.homing.home_done
@@ -195,7 +195,7 @@ def _home(core: TrackerCore, world: World, now: float = 100.0) -> float:
 
 
 def _pose_c(core: TrackerCore, world: World, now: float) -> tuple[np.ndarray, bool]:
-    pose, _payload, _effects = core.sample(world.raw((0.3, 0.2, 0.1), R_P1), now, 0.0)
+    pose, _effects = core.sample(world.raw((0.3, 0.2, 0.1), R_P1), now, 0.0)
     return np.array(pose.position), pose.frame_valid
 
 
@@ -515,7 +515,7 @@ def _window(
     results = [result for _holder, result in effects.replies]
     for s in still(world, p, r):
         now += 0.004
-        _pose, _payload, sampled = core.sample(s, now, 0.0)
+        _pose, sampled = core.sample(s, now, 0.0)
         if sampled is not None and sampled.save is not None:
             sampled = core.saved(None, 0.0)
         results += [] if sampled is None else [result for _holder, result in sampled.replies]

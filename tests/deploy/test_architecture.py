@@ -1,9 +1,10 @@
 """The folders are the architecture, and `make test` holds them to it (import-linter).
 
 The contracts in pyproject.toml say that each layer imports only the layers below it (cli,
-sim, io, core, contract) and that the core and the contract import nothing that does I/O.
-They hold on the real tree, and they are not vacuous: a copy of the package in which a core
-module imports zenoh, or the contract imports the core, breaks them.
+console, sim, io, wire, core, contract) and that the wire, the core and the contract import
+nothing that does I/O, runs threads or reads clocks. They hold on the real tree, and they are
+not vacuous: a copy of the package in which a core or wire module imports zenoh, threading or
+time, or a lower layer imports a higher one, breaks them.
 """
 
 from __future__ import annotations
@@ -43,10 +44,15 @@ def test_the_tree_keeps_its_contracts() -> None:
 @pytest.mark.parametrize(
     ("module", "line", "broken"),
     [
-        ("core/rotations.py", "import zenoh", "The core and the contract do no I/O"),
-        ("contract/keys.py", "import time", "The core and the contract do no I/O"),
+        ("core/rotations.py", "import zenoh", "do no I/O"),
+        ("contract/keys.py", "import time", "do no I/O"),
+        ("wire/raw_json.py", "import socket", "do no I/O"),
+        ("wire/pose_json.py", "import threading", "do no I/O"),
+        ("wire/requests.py", "import time", "do no I/O"),
         ("contract/params.py", "from ..core import rotations", "Layers"),
         ("core/geometry.py", "from ..io import settings", "Layers"),
+        ("core/tracker.py", "from ..wire import pose_json", "Layers"),
+        ("wire/mavlink_codec.py", "from ..io import settings", "Layers"),
     ],
 )
 def test_a_planted_import_breaks_them(module: str, line: str, broken: str, tmp_path: Path) -> None:

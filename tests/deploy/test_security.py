@@ -36,7 +36,7 @@ from support.deploy import (
 from support.processes import LoggedProcess
 from support.service import READY_LINE, ServiceProcess
 from support.sessions import wait_until
-from tracker_homing.core import ros2_messages as ros
+from tracker_homing.wire import ros2_messages as ros
 
 SECURE_ROUTER = SECURE_DIR / "router.json5"
 

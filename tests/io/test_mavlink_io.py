@@ -29,11 +29,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 from scipy.spatial.transform import Rotation
 
 from support.strategies import PROPERTY_SETTINGS
-from tracker_homing.core.mavlink_codec import (
-    Convention,
-    decode_vision_position_estimate,
-    ned_to_enu,
-)
 from tracker_homing.core.pacing import CLOCK_RESET_S, WALL_BURST
 from tracker_homing.core.rotations import Quat, Vec3, quat_to_matrix
 from tracker_homing.io.mavlink_udp import (
@@ -41,6 +36,11 @@ from tracker_homing.io.mavlink_udp import (
     MavlinkSender,
     parse_endpoint,
     parse_tracker_map,
+)
+from tracker_homing.wire.mavlink_codec import (
+    Convention,
+    decode_vision_position_estimate,
+    ned_to_enu,
 )
 
 WAIT_S = 5.0

@@ -30,8 +30,8 @@ from support.sessions import (
 )
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import CancelResult, CommandError, ServiceInfo
+from tracker_homing.core.commands import Request
 from tracker_homing.core.homing import OutputPose
-from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import TrackerCore
 from tracker_homing.io.tracker_server import PoseListener, TrackerServer, answering, reply

@@ -52,10 +52,10 @@ from scipy.spatial.transform import Rotation
 from support.processes import LoggedProcess
 from support.service import CLI, ServiceProcess
 from support.sessions import Collector, SessionFactory, free_port, get_json_when_ready, wait_until
-from tracker_homing.core.mavlink_codec import check_convention, encode_rexygen, encode_standard
 from tracker_homing.core.rotations import Quat, Vec3
 from tracker_homing.core.samples import MAX_ABS_POSITION_M
 from tracker_homing.sim.simulator import MavlinkSink, SimSample, SimTruth, SimulatedTracker
+from tracker_homing.wire.mavlink_codec import check_convention, encode_rexygen, encode_standard
 
 Array = npt.NDArray[np.float64]
 

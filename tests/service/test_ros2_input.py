@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from support.ros2_cdr import pose_stamped_cdr
 from support.service import TEACH_POINTS, ServiceProcess
 from support.sessions import Collector, get_json, get_json_when_ready, open_session
-from tracker_homing.core import ros2_messages as ros
+from tracker_homing.wire import ros2_messages as ros
 
 TOPIC = "/mocap/rigid_body_1/pose"
 KEYS = "tracker/vive1"

@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from support.service import CLI, Cell, loads, served
 from support.sessions import free_port, wait_until
-from tracker_homing.core import ros2_messages as ros
+from tracker_homing.wire import ros2_messages as ros
 
 DOMAIN = 0
 SERVE = ["--ros2", "--avg-samples", "20", "--ros2-domain", str(DOMAIN)]

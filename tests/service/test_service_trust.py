@@ -26,8 +26,8 @@ from scipy.spatial.transform import Rotation
 
 from support.service import ServiceProcess, gather
 from support.sessions import Collector, get_json, open_session, wait_until
-from tracker_homing.core import ros2_messages as ros
 from tracker_homing.sim.simulator import BaseOffset, SimulatedCell
+from tracker_homing.wire import ros2_messages as ros
 
 FloatArray = npt.NDArray[np.float64]
 N = 50  # samples per window

@@ -8,7 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 from .. import __version__
-from ..core.mavlink_codec import CONVENTIONS
+from ..wire.mavlink_codec import CONVENTIONS
 from .arguments import (
     Parser,
     add_connection_options,
@@ -116,7 +116,7 @@ def _add_averaging_options(sub: argparse.ArgumentParser) -> None:
 
 
 def _add_export(commands: argparse._SubParsersAction[Any], timeout_s: float) -> None:
-    from ..core.export import EXPORT_FORMATS
+    from ..wire.export import EXPORT_FORMATS
 
     export = _add_client(
         commands,

@@ -23,8 +23,9 @@ from ..contract.keys import TrackerKeys
 from ..contract.params import MAX_WINDOW
 from ..core.averaging import average
 from ..core.rotations import Quat, Vec3
-from ..core.samples import Sample, parse_raw
+from ..core.samples import Sample
 from ..io.client import ClientError, TrackerClient
+from ..wire.raw_json import parse_raw
 
 REFRESH_S = 0.2
 """How often the live line is redrawn [s]."""

@@ -28,7 +28,6 @@ import zenoh
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import DEFAULT_PREFIX, DEFAULT_TRACKER, TrackerKeys, check_tracker_id
 from ..contract.payloads import quaternion_json, vector_json
-from ..core.mavlink_codec import CONVENTIONS, DEFAULT_COMPID, DEFAULT_SYSID
 from ..io.client import Interrupted, open_session
 from ..io.signals import stop_on_signals
 from ..io.tracker_server import answering
@@ -41,6 +40,7 @@ from ..sim.simulator import (
     parse_base_json,
     parse_pose_json,
 )
+from ..wire.mavlink_codec import CONVENTIONS, DEFAULT_COMPID, DEFAULT_SYSID
 from .arguments import (
     CONNECT_VARIABLE,
     ZENOH_CONFIG_VARIABLE,

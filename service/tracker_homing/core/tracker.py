@@ -39,11 +39,10 @@ from ..contract.payloads import (
     Vector3,
     VerifyResult,
 )
+from .commands import PutKind, Request
 from .feed_watch import DUPLICATE_WINDOW_S, FeedChange, FeedWatch
 from .homing import OutputPose, Proposal, ProposalPending, TrackerHoming, failure
-from .pose_json import encode_pose
 from .reference import ReferenceMode, ReferenceReading, ReferenceVerdict, ReferenceWatch
-from .requests import PutKind, Request
 from .rotations import angles_to_deg, matrix_to_quat
 from .samples import Sample
 from .tracking import TrackingMonitor
@@ -140,8 +139,8 @@ class TrackerCore:
 
     def sample(
         self, sample: Sample, now: float, wall: float, source: str | None = None
-    ) -> tuple[OutputPose, bytes, Effects | None]:
-        """The output pose of one accepted sample, its ``homed`` JSON, and effects if any.
+    ) -> tuple[OutputPose, Effects | None]:
+        """The output pose of one accepted sample, and effects if any.
 
         ``source``: what the adapter knows of the sender (a Zenoh source id), or None; it
         tells two feeds apart. A sample without a stamp gets ``wall`` (its receive time).
@@ -164,7 +163,6 @@ class TrackerCore:
                     ("info", f"tracking regained after {gap:.3f} s without samples")
                 )
         pose, finished = self.homing.feed(sample, now)
-        payload = encode_pose(self.tracker, pose)
         if finished is not None:
             effects = effects or Effects()
             if isinstance(finished, Proposal):
@@ -172,7 +170,7 @@ class TrackerCore:
                 effects.save = self._calibration_of(finished, wall)
             else:
                 self._finish(finished, self._take_holder(), wall, effects)
-        return pose, payload, effects
+        return pose, effects
 
     def reject(self, reason: str) -> None:
         """Counts a sample dropped by reason (not JSON, bad quaternion, a bad datagram, ...)."""

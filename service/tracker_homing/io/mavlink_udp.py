@@ -5,7 +5,7 @@ Plain ``socket`` UDP rather than ``pymavlink.mavutil``: mavutil keeps process-wi
 state (``os.environ`` ``MAVLINK_DIALECT``/``MAVLINK20``, a module-level dialect),
 has no clean way to stop a blocking reader from another thread, and would hide
 the per-datagram errors we count. All MAVLink messages are still packed and decoded
-by pymavlink (:mod:`tracker_homing.core.mavlink_codec`).
+by pymavlink (:mod:`tracker_homing.wire.mavlink_codec`).
 
 - ``udpin:HOST:PORT`` binds HOST:PORT (``0.0.0.0`` for all interfaces, port 0 for
   any free port) and accepts datagrams from any sender, MAVLink 1 and 2 mixed.
@@ -29,7 +29,9 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 
 from ..contract.keys import check_tracker_id
-from ..core.mavlink_codec import (
+from ..core.pacing import OutputPacer
+from ..core.rotations import Quat, Vec3
+from ..wire.mavlink_codec import (
     DEFAULT_COMPID,
     DEFAULT_SYSID,
     Convention,
@@ -41,8 +43,6 @@ from ..core.mavlink_codec import (
     encode_heartbeat,
     encode_vision_position_estimate,
 )
-from ..core.pacing import OutputPacer
-from ..core.rotations import Quat, Vec3
 
 log = logging.getLogger(__name__)
 

@@ -34,7 +34,8 @@ from .. import __version__
 from ..contract.json_schemas import SCHEMAS, build_schema, render
 from ..contract.keys import TrackerKeys, is_tracker_id, split_key
 from ..core.rotations import matrix_to_quat
-from ..core.samples import Sample, parse_raw
+from ..core.samples import Sample
+from ..wire.raw_json import parse_raw
 
 Stream = Literal["raw", "homed", "status", "commands"]
 STREAMS: tuple[Stream, ...] = ("raw", "homed", "status", "commands")

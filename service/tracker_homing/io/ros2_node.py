@@ -27,11 +27,11 @@ import zenoh.ext
 
 from ..contract.calibration import Homing
 from ..contract.payloads import CommandResult, Status
-from ..core import ros2_messages as ros
+from ..core.commands import Request
 from ..core.homing import OutputPose, VerifyTarget
-from ..core.requests import Request
 from ..core.samples import TOO_LARGE
 from ..core.tracker import TrackerCore
+from ..wire import ros2_messages as ros
 from .settings import ServiceSettings, parse_ros2_inputs
 from .tracker_server import CommandOrigin, TrackerServer
 

@@ -35,11 +35,11 @@ from .. import __version__
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import EXPORT, TrackerKeys, is_tracker_id, split_key
 from ..contract.payloads import CommandFailure, ServiceInfo
-from ..core.export import parse_export
 from ..core.homing import failure
-from ..core.requests import command_name, parse_get, parse_put, query_parameters
 from ..core.samples import Sample
 from ..core.tracker import ReferenceConfig, TrackerCore
+from ..wire.export import parse_export
+from ..wire.requests import command_name, parse_get, parse_put, query_parameters
 from .calibration_store import (
     CalibrationError,
     calibration_path,

@@ -32,7 +32,7 @@ from pydantic_settings import SettingsError as PydanticSettingsError
 
 from ..contract.keys import DEFAULT_PREFIX, DEFAULT_TRACKER, check_prefix, check_tracker_id
 from ..contract.params import HomingParams
-from ..core.mavlink_codec import Convention, OutFrame
+from ..wire.mavlink_codec import Convention, OutFrame
 from .mavlink_udp import DEFAULT_OUT_RATE_HZ
 from .zenoh_config import Mode, ZenohConfigError, check_endpoint
 

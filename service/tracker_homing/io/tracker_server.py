@@ -28,11 +28,13 @@ import zenoh
 from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
 from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
-from ..core.export import ExportRequest, export_homing
+from ..core.commands import PutKind, Request
 from ..core.homing import OutputPose, failure
-from ..core.requests import PutKind, Request
-from ..core.samples import TOO_LARGE, Sample, parse_raw
+from ..core.samples import TOO_LARGE, Sample
 from ..core.tracker import Effects, LoadFailure, TrackerCore
+from ..wire.export import ExportRequest, export_homing
+from ..wire.pose_json import encode_pose
+from ..wire.raw_json import parse_raw
 from .calibration_store import (
     CalibrationError,
     file_to_write,
@@ -281,7 +283,8 @@ class TrackerServer:
                 return
             if self._reference_feed is not None:  # this tracker is the cell's reference
                 self._reference_feed.add(parsed)
-            pose, payload, effects = self.core.sample(parsed, now, wall, source)
+            pose, effects = self.core.sample(parsed, now, wall, source)
+            payload = encode_pose(self.core.tracker, pose)
             self._last_seq = pose.seq
             turn = not self._publishing
             if turn:  # nothing queued: this thread publishes, then drains what others queue

@@ -47,13 +47,6 @@ import zenoh
 
 from ..contract.keys import DEFAULT_PREFIX, TrackerKeys
 from ..contract.payloads import quaternion_json, vector_json
-from ..core.mavlink_codec import (
-    DEFAULT_COMPID,
-    DEFAULT_SYSID,
-    Convention,
-    check_convention,
-    encode_raw_pose,
-)
 from ..core.rotations import (
     IDENTITY_QUAT,
     FloatArray,
@@ -67,6 +60,13 @@ from ..core.rotations import (
     zyx_deg_to_matrix,
 )
 from ..io.mavlink_udp import open_udpout
+from ..wire.mavlink_codec import (
+    DEFAULT_COMPID,
+    DEFAULT_SYSID,
+    Convention,
+    check_convention,
+    encode_raw_pose,
+)
 
 __all__ = [
     "BaseOffset",

@@ -14,18 +14,14 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import orjson
 
 from ..contract.keys import COMMANDS
 from ..contract.payloads import CommandFailure
-from .homing import VerifyTarget, failure
-
-CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify"]
-PutKind = Literal["executed", "falling_edge", "invalid", "not_put"]
-"""What a sample on ``cmd/<name>`` did: ``not_put`` is any other sample kind (a DELETE)."""
+from ..core.commands import CommandName, PutKind, Request
+from ..core.homing import VerifyTarget, failure
 
 _PARAMETERS: dict[str, frozenset[str]] = {
     "teach": frozenset({"samples", "timeout"}),
@@ -40,16 +36,6 @@ _DECIMAL_NUMBER = re.compile(
 """Parameter grammars: ASCII digits only. Python's ``int`` and ``float`` also take other
 scripts' digits (``٣``), underscores, spaces, ``nan`` and ``inf``, and ``str.isdigit`` takes
 ``²``, which ``int`` then refuses: a parameter is a number only when it matches these."""
-
-
-@dataclass(frozen=True)
-class Request:
-    """A parsed command: its name and, for teach/zero/verify, the window overrides."""
-
-    name: CommandName
-    samples: int | None = None
-    timeout_s: float | None = None
-    verify: VerifyTarget | None = None
 
 
 def query_parameters(text: str) -> dict[str, str]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import orjson
 
 from ..contract.payloads import quaternion_json, vector_json
-from .homing import OutputPose
+from ..core.homing import OutputPose
 
 
 def encode_pose(tracker: str, pose: OutputPose) -> bytes:

@@ -13,9 +13,9 @@ from support.strategies import PROPERTY_SETTINGS
 from tracker_homing.contract.calibration import CalibrationState
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import CommandFailure
+from tracker_homing.core.commands import Request
 from tracker_homing.core.homing import Proposal, TrackerHoming, VerifyTarget
-from tracker_homing.core.requests import (
-    Request,
+from tracker_homing.wire.requests import (
     classify_put,
     command_name,
     parse_get,

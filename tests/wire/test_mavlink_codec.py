@@ -1,4 +1,4 @@
-"""tracker_homing.core.mavlink_codec against pymavlink-built frames and scipy (contract §7).
+"""tracker_homing.wire.mavlink_codec against pymavlink-built frames and scipy (contract §7).
 
 Input frames are packed here with pymavlink directly (never with the encoder
 under test) and output frames are parsed here with pymavlink directly; expected
@@ -25,7 +25,9 @@ from pymavlink.generator.mavcrc import x25crc
 from scipy.spatial.transform import Rotation
 
 from support.strategies import PROPERTY_SETTINGS, FloatArray, QuatTuple, positions, unit_quaternions
-from tracker_homing.core.mavlink_codec import (
+from tracker_homing.core.rotations import Mat3, quat_to_matrix
+from tracker_homing.core.samples import MAX_ABS_POSITION_M
+from tracker_homing.wire.mavlink_codec import (
     Convention,
     DecodedPose,
     MavlinkDecoder,
@@ -37,8 +39,7 @@ from tracker_homing.core.mavlink_codec import (
     encode_vision_position_estimate,
     ned_to_enu,
 )
-from tracker_homing.core.rotations import Mat3, quat_to_matrix
-from tracker_homing.core.samples import MAX_ABS_POSITION_M, parse_raw
+from tracker_homing.wire.raw_json import parse_raw
 
 ROT_TOL = 1e-6  # float32 matrix entries / angles
 T_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -642,7 +643,7 @@ def test_encoder_errors() -> None:
 
 def test_importing_leaves_the_environment_alone() -> None:
     code = (
-        "import os, tracker_homing.io.mavlink_udp, tracker_homing.core.mavlink_codec;"
+        "import os, tracker_homing.io.mavlink_udp, tracker_homing.wire.mavlink_codec;"
         "print(sorted(k for k in os.environ if k.startswith('MAVLINK')))"
     )
     env_keys = subprocess.run(

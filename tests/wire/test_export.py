@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from support.strategies import PROPERTY_SETTINGS
-from tracker_homing.core.export import EXPORT_FORMATS, FramePose, export_frame
+from tracker_homing.wire.export import EXPORT_FORMATS, FramePose, export_frame
 
 FloatArray = np.ndarray
 EXACT = 1e-9

@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 from support.cells import WORLD, Cell, still
 from support.strategies import PROPERTY_SETTINGS, unit_quaternions
 from tracker_homing.contract.payloads import HomedPose
-from tracker_homing.core.pose_json import encode_pose
 from tracker_homing.core.samples import Sample
+from tracker_homing.wire.pose_json import encode_pose
 
 COORDINATES = st.floats(-1e3, 1e3, allow_nan=False)
 

@@ -70,7 +70,7 @@ from typing import Any, Literal
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from .rotations import (
+from ..core.rotations import (
     Mat3,
     Quat,
     Vec3,
@@ -79,7 +79,7 @@ from .rotations import (
     quat_to_matrix,
     zyx_deg_to_matrix,
 )
-from .samples import BAD_POSITION, NON_FINITE, NOT_ROTATION, check_pose
+from ..core.samples import BAD_POSITION, NON_FINITE, NOT_ROTATION, check_pose
 
 Convention = Literal["rexygen", "standard"]
 OutFrame = Literal["enu-to-ned", "none"]

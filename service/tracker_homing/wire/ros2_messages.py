@@ -69,9 +69,9 @@ from rosbags.typesys.stores.ros2_jazzy import (
 
 from ..contract.calibration import Homing
 from ..contract.payloads import CommandResult, Status, VerifyResult
-from .homing import OutputPose
-from .rotations import matrix_to_quat
-from .samples import Sample, check_pose
+from ..core.homing import OutputPose
+from ..core.rotations import matrix_to_quat
+from ..core.samples import Sample, check_pose
 
 StaticTransform = TransformStamped
 """One transform of /tf_static (a rosbags ``geometry_msgs/msg/TransformStamped``)."""

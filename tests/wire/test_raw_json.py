@@ -15,12 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from tracker_homing.core.samples import (
-    MAX_PAYLOAD_BYTES,
-    REJECT_REASONS,
-    Sample,
-    parse_raw,
-)
+from tracker_homing.core.samples import REJECT_REASONS, Sample
+from tracker_homing.wire.raw_json import MAX_PAYLOAD_BYTES, parse_raw
 
 IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 POSITION = {"x": 0.1, "y": -0.2, "z": 1.3}

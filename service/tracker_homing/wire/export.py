@@ -32,8 +32,8 @@ import orjson
 
 from ..contract.calibration import Homing
 from ..contract.payloads import CommandFailure, ExportFormat, ExportResult
-from .homing import failure
-from .rotations import Mat3, Quat, Vec3, matrix_to_quat, matrix_to_zyx_deg
+from ..core.homing import failure
+from ..core.rotations import Mat3, Quat, Vec3, matrix_to_quat, matrix_to_zyx_deg
 
 EXPORT_FORMATS: Final[tuple[ExportFormat, ...]] = get_args(ExportFormat)
 

@@ -26,11 +26,11 @@ from support.ros2_cdr import pose_stamped_cdr
 from tracker_homing.contract.calibration import CalibrationState
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import ReferenceStatus, ServiceInfo, Status, VerifyResult
-from tracker_homing.core import ros2_messages as ros
+from tracker_homing.core.commands import Request
 from tracker_homing.core.homing import OutputPose, TrackerHoming, VerifyTarget, failure
-from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import TrackerCore
+from tracker_homing.wire import ros2_messages as ros
 
 # Published RIHS01 hashes (ROS 2 Jazzy; also Kilted: these types did not change).
 PUBLISHED = {

@@ -1,0 +1,22 @@
+"""A command as the state machine takes it: parsed from the key space by ``wire.requests``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from .homing import VerifyTarget
+
+CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify"]
+PutKind = Literal["executed", "falling_edge", "invalid", "not_put"]
+"""What a sample on ``cmd/<name>`` did: ``not_put`` is any other sample kind (a DELETE)."""
+
+
+@dataclass(frozen=True)
+class Request:
+    """A parsed command: its name and, for teach/zero/verify, the window overrides."""
+
+    name: CommandName
+    samples: int | None = None
+    timeout_s: float | None = None
+    verify: VerifyTarget | None = None
