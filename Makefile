@@ -94,8 +94,9 @@ lock: $(STAMP)
 test-docker: $(STAMP)
 	$(BIN)/pytest -s tests/deploy/docker_stack.py
 
-# Against a real zenohd 1.10.2 with its REST plugin (tests/interop): the README's "Use from any
-# language" recipes run as printed, and ros2-peer, a Rust ROS 2 node, against serve --ros2.
+# Against a real zenohd 1.10.2 with its REST plugin (tests/interop): the "Use from any language"
+# recipes (docs/any-language.md) run as printed, and ros2-peer, a Rust ROS 2 node, against
+# serve --ros2.
 # The first run on a machine builds the Rust programs, then zenohd and its plugin, with cargo
 # into $(CACHE) (21 minutes on a brand-new 2-core machine doing nothing else, about an hour on
 # one busy with other builds); later runs take seconds. Not part of `test`.

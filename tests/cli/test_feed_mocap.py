@@ -25,11 +25,10 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from support.cli import STOP_WITHIN_S, CliProcess, assert_clean_error
-from support.recipes import ShellRecipe, section_blocks
+from support.recipes import ShellRecipe, find_blocks
 from support.service import TEACH_POINTS, TEACH_ROTATIONS, ServiceProcess
 from support.sessions import Collector, SessionFactory, get_json, get_json_when_ready
 
-README = Path(__file__).resolve().parents[2] / "README.md"
 R_UP = Rotation.from_euler("x", 90.0, degrees=True)
 R_MC = Rotation.from_euler("zyx", [30.0, -10.0, 5.0], degrees=True)  # F_c's axes, source frame
 O_M = np.array([0.4, 1.1, -0.3])  # P1, F_c's origin, in the source frame [m]
@@ -151,9 +150,9 @@ def test_mock_feed_homes_the_known_frame_and_a_missing_body_is_lost(
 def test_readme_mock_recipe_sends_the_stated_pose(
     service: ServiceProcess, zsession: SessionFactory
 ) -> None:
-    """The README's mock recipe, as printed: its body at (0.1, 1.2, -0.4) in a Y-up system
-    arrives Z up at (0.1, 0.4, 1.2), turned Rx(+90°), accepted by the service."""
-    [block] = [b for b in section_blocks(README, "## Real trackers") if b.recipe]
+    """The documented mock recipe (Real trackers), as printed: its body at (0.1, 1.2, -0.4) in
+    a Y-up system arrives Z up at (0.1, 0.4, 1.2), turned Rx(+90°), accepted by the service."""
+    [block] = [b for b in find_blocks("Real trackers") if b.recipe]
     command = ShellRecipe.parse(block.text).find("feed mocap --system mock")
     argv = shlex.split(command.replace("\\\n", " "))
     assert argv[0] == "$th"

@@ -1,6 +1,8 @@
-"""The README's "Use from any language" recipes, run as printed against a real zenohd.
+"""The "Use from any language" recipes (docs/any-language.md), run as printed against a real
+zenohd.
 
-Each recipe is read from README.md (:mod:`support.recipes`), never retyped: a shell command
+Each recipe is read from its page, found by the section's title (:mod:`support.recipes`), never
+retyped: a shell command
 runs as ``bash -c`` of the ``endpoints`` recipe, its own recipe's assignments and the command
 itself, with ``ZENOH`` and ``REST`` set to this test's router in the environment (the
 ``endpoints`` recipe keeps values it finds there). The Python recipe runs as a file with this
@@ -26,14 +28,23 @@ import pytest
 import yaml
 
 from support.interop import CARGO_BIN, FloatArray, RoutedCell, find_cargo, json_lines
-from support.recipes import COMMAND_TIMEOUT_S, Block, Shell, ShellRecipe, section_blocks
+from support.recipes import (
+    COMMAND_TIMEOUT_S,
+    Block,
+    Shell,
+    ShellRecipe,
+    find_blocks,
+    find_section,
+    section_blocks,
+)
 from support.service import TEACH_POINTS
 from support.sessions import wait_until
 from support.zenohd import DIRECT, REPO, cache_dir
 
-README = REPO / "README.md"
 DEPLOY_README = REPO / "deploy" / "README.md"
-SECTION = "## Use from any language"
+TITLE = "Use from any language"
+SECTION = f"## {TITLE}"
+"""The section of the deploy README that points to the recipes' page."""
 TESTED = {"endpoints", "curl", "zenoh-cli", "python", "rust"}
 """Every recipe name of the section; each has a test below."""
 
@@ -51,8 +62,8 @@ Vector = Sequence[float] | FloatArray
 
 
 def recipes() -> dict[str, Block]:
-    """The README section's recipes by name."""
-    return {b.recipe: b for b in section_blocks(README, SECTION) if b.recipe is not None}
+    """The section's recipes by name."""
+    return {b.recipe: b for b in find_blocks(TITLE) if b.recipe is not None}
 
 
 def shell_recipe(name: str, env: Mapping[str, str]) -> Shell:
@@ -189,23 +200,24 @@ def test_parser_finds_marked_blocks_of_the_section_only(tmp_path: Path) -> None:
 
 
 def test_every_block_of_the_section_is_a_tested_recipe() -> None:
-    """No untested recipe can slip in: every fenced block of the README section carries a
-    marker whose name has a test here, and the deploy README's section has no blocks of its
-    own (it points to the README's)."""
-    blocks = section_blocks(README, SECTION)
+    """No untested recipe can slip in: every fenced block of the section carries a marker
+    whose name has a test here, and the deploy README's section has no blocks of its own (it
+    points to the recipes' page)."""
+    page, _ = find_section(TITLE)
+    blocks = find_blocks(TITLE)
     unmarked = [b.where() for b in blocks if b.recipe is None]
     assert not unmarked, f"fenced blocks without <!-- recipe: NAME --> above them: {unmarked}"
     names = [b.recipe for b in blocks]
     assert len(names) == len(set(names)), names
     assert set(names) == TESTED
-    text = README.read_text(encoding="utf-8")
+    text = page.read_text(encoding="utf-8")
     for block in blocks:  # what runs is cut from the file, never rebuilt
         assert block.text in text
         if block.lang == "sh":
             parsed = ShellRecipe.parse(block.text)
             assert all(part in block.text for part in (*parsed.setup, *parsed.commands))
     assert section_blocks(DEPLOY_README, SECTION) == []
-    assert "(../README.md#use-from-any-language)" in DEPLOY_README.read_text(encoding="utf-8")
+    assert f"(../{page.relative_to(REPO)})" in DEPLOY_README.read_text(encoding="utf-8")
 
 
 def test_endpoints_default_to_the_ports_compose_publishes() -> None:

@@ -1,6 +1,6 @@
 """Service settings: options over TRACKER_HOMING_* over the TOML file over the defaults; one
 declaration per setting, the same default and bounds in serve --help, the environment, the
-TOML file and the README; Zenoh configs from the one builder."""
+TOML file and the documented table; Zenoh configs from the one builder."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import zenoh
 from annotated_types import Ge, Gt, Le, Lt
 from pydantic.fields import FieldInfo
 
+from support.recipes import find_section
 from support.service import CLI, ServiceProcess
 from support.sessions import get_json_when_ready, open_session
 from tracker_homing.contract.params import HomingParams
@@ -36,7 +37,6 @@ from tracker_homing.io.zenoh_config import (
     zenoh_error_text,
 )
 
-README = Path(__file__).resolve().parents[2] / "README.md"
 FIELDS = ServiceSettings.model_fields
 
 
@@ -248,11 +248,12 @@ def _help_blocks() -> dict[str, str]:
     return {f: " ".join(text.split()) for f, text in blocks.items()}
 
 
-def _readme_table() -> dict[str, tuple[str, str]]:
-    """The README's settings table: name -> (default, range)."""
+def _documented_table() -> dict[str, tuple[str, str]]:
+    """The settings table of the documented Configuration: name -> (default, range)."""
+    page, _ = find_section("Configuration")
     rows: dict[str, tuple[str, str]] = {}
     in_table = False
-    for line in README.read_text().splitlines():
+    for line in page.read_text(encoding="utf-8").splitlines():
         if line.startswith("| setting | default | range |"):
             in_table = True
             continue
@@ -264,9 +265,9 @@ def _readme_table() -> dict[str, tuple[str, str]]:
     return rows
 
 
-def test_every_setting_has_one_default_and_range_in_help_env_toml_and_readme() -> None:
+def test_every_setting_has_one_default_and_range_in_help_env_toml_and_docs() -> None:
     help_blocks = _help_blocks()
-    table = _readme_table()
+    table = _documented_table()
     assert set(table) == set(FIELDS), set(table) ^ set(FIELDS)
     for name, field in FIELDS.items():
         default, bounds = describe_default(field), describe_range(field)

@@ -1,5 +1,8 @@
 """Running documentation verbatim: the fenced blocks of a Markdown section, and shell recipes.
 
+A section is found by its title in the README or a page of docs/ (:func:`find_blocks`), so the
+tests follow the text when it moves from one page to another.
+
 A recipe is a fenced block right below a marker line ``<!-- recipe: NAME -->`` (GitHub does
 not render the comment). A shell recipe is read as logical lines, each kept verbatim (a line
 ending in ``\\`` goes on on the next one; blank and comment-only lines are skipped): variable
@@ -27,6 +30,8 @@ MARKER = re.compile(r"^<!-- recipe: ([a-z0-9][a-z0-9-]*) -->$")
 FENCE = re.compile(r"^(`{3,}|~{3,})\s*([\w+-]*)")
 HEADING = re.compile(r"^(#{1,6}) ")
 ASSIGNMENT = re.compile(r"^(export\s+)?[A-Za-z_][A-Za-z0-9_]*=")
+REPO = Path(__file__).resolve().parents[2]
+README = REPO / "README.md"
 
 
 @dataclass(frozen=True)
@@ -47,14 +52,20 @@ class Block:
         return f"{self.path.name}:{self.line}"
 
 
-def section_blocks(path: Path, heading: str) -> list[Block]:
-    """The fenced blocks of the section titled ``heading`` (e.g. ``## Use from any language``)
-    up to the next heading of the same or a higher level; [] when the file has no such section.
-    """
+@dataclass(frozen=True)
+class Heading:
+    """A Markdown heading (a ``#`` line outside every fenced block)."""
+
+    line: int
+    level: int
+    title: str
+    """The text after the ``#``s: ``Use from any language``."""
+
+
+def outline(path: Path) -> list[Heading | Block]:
+    """The headings and fenced blocks of a Markdown file, in their order."""
     lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
-    level = len(heading) - len(heading.lstrip("#"))
-    blocks: list[Block] = []
-    inside = False
+    items: list[Heading | Block] = []
     fence: str | None = None
     start = 0
     body: list[str] = []
@@ -65,22 +76,64 @@ def section_blocks(path: Path, heading: str) -> list[Block]:
             if bare.strip() != fence:
                 body.append(line)
                 continue
-            if inside:
-                marker = MARKER.match(lines[start - 2].strip()) if start >= 2 else None
-                recipe = marker.group(1) if marker else None
-                blocks.append(Block(path, start, lang, "".join(body), recipe))
+            marker = MARKER.match(lines[start - 2].strip()) if start >= 2 else None
+            recipe = marker.group(1) if marker else None
+            items.append(Block(path, start, lang, "".join(body), recipe))
             fence = None
             continue
         heading_match = HEADING.match(bare)
         if heading_match:
-            if inside and len(heading_match.group(1)) <= level:
-                break
-            inside = inside or bare == heading
+            level = len(heading_match.group(1))
+            items.append(Heading(number, level, bare[heading_match.end() :].strip()))
             continue
         opening = FENCE.match(bare.strip())
         if opening:
             fence, lang, start, body = opening.group(1), opening.group(2), number, []
+    return items
+
+
+def section_blocks(path: Path, heading: str) -> list[Block]:
+    """The fenced blocks of the section titled ``heading`` (e.g. ``## Use from any language``)
+    up to the next heading of the same or a higher level; [] when the file has no such section.
+    """
+    level = len(heading) - len(heading.lstrip("#"))
+    title = heading[level:].strip()
+    blocks: list[Block] = []
+    inside = False
+    for item in outline(path):
+        if isinstance(item, Heading):
+            if inside and item.level <= level:
+                break
+            inside = inside or (item.level == level and item.title == title)
+        elif inside:
+            blocks.append(item)
     return blocks
+
+
+def doc_pages() -> list[Path]:
+    """The user documentation: README.md and the pages of docs/."""
+    return [README, *sorted((REPO / "docs").glob("*.md"))]
+
+
+def find_section(title: str) -> tuple[Path, str]:
+    """The page (of :func:`doc_pages`) and the heading line (``# Configuration``) of the one
+    section titled ``title``, whatever its level: a test that reads documented text finds it
+    wherever the text moves."""
+    found = [
+        (page, "#" * item.level + " " + item.title)
+        for page in doc_pages()
+        for item in outline(page)
+        if isinstance(item, Heading) and item.title == title
+    ]
+    if len(found) != 1:
+        raise AssertionError(f"{len(found)} sections titled {title!r} in the docs: {found}")
+    return found[0]
+
+
+def find_blocks(title: str) -> list[Block]:
+    """The fenced blocks of the one documented section titled ``title``
+    (:func:`find_section`)."""
+    return section_blocks(*find_section(title))
 
 
 def logical_lines(text: str) -> list[str]:

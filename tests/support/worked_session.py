@@ -144,9 +144,9 @@ default; the noise makes the last digits differ from run to run).""",
         ),
     ),
     """Put the tracker at P1 and teach. With the simulator, `th sim goto X Y Z [--rpy-deg R P Y]`
-puts it at a pose in F_c (metres, degrees; see [Simulated tracker](#simulated-tracker)); it
-prints its reply (the pose and the first `seq` there), `reset` prints its own; both are left
-out below.""",
+puts it at a pose in F_c (metres, degrees; see
+[Simulated tracker](docs/cli.md#simulated-tracker)); it prints its reply (the pose and the
+first `seq` there), `reset` prints its own; both are left out below.""",
     Block(
         "console",
         (
@@ -181,10 +181,10 @@ simply taught again:""",
     ),
     """`|P1P2|` is 0.5 m and `|P1P3|` = √(0.2² + 0.3²) = 0.361 m at 56.3° (atan(0.3/0.2)) from the X
 axis, as taught; the homed pose reads (100, 200, 50) mm within the 0.3 mm noise, and the
-frame's 1σ uncertainty (see [Keeping the frame true](#keeping-the-frame-true)) is a few
+frame's 1σ uncertainty (see [Keeping the frame true](docs/trust.md)) is a few
 hundredths of a millimetre at the origin and about a tenth at a point 1 m away. The homing is
 saved at once to `calibration/tracker/vive1.json`, relative to the folder `serve` was started
-in (see [Calibration files](#calibration-files)).
+in (see [Calibration files](docs/calibration.md)).
 
 **Zero** makes the tool's current pose the origin of the output, position and orientation
 (`p_out = p_c − p0`, `R_out = R_c,tr R0ᵀ`); the taught frame stays as it is, and the zero is

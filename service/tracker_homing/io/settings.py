@@ -293,7 +293,7 @@ def default_of(field: FieldInfo) -> Any:
 
 
 def describe_default(field: FieldInfo) -> str:
-    """The default as ``serve --help`` and the README show it (TOML spelling)."""
+    """The default as ``serve --help`` and docs/configuration.md show it (TOML spelling)."""
     value = default_of(field)
     if value is None:
         return "none"
