@@ -16,7 +16,7 @@ import pytest
 from support.cells import EXACT, P1_C, P2_C, P3_C, R_P1, R_P2, R_P3, WORLD, N, still
 from tracker_homing.contract.calibration import Calibration
 from tracker_homing.contract.params import HomingParams
-from tracker_homing.contract.payloads import CommandFailure, ServiceInfo
+from tracker_homing.contract.payloads import CommandFailure, CommandResult, ServiceInfo
 from tracker_homing.core.homing import ProposalPending
 from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
@@ -26,7 +26,16 @@ SERVICE = ServiceInfo(
     zid="0", host="test", pid=1, started_at=datetime(2026, 1, 1, tzinfo=timezone.utc)
 )
 WALL = 1_798_200_000.0  # UNIX seconds of the events (2026-12-25)
-HOLDER = object()  # stands for the adapter's held query
+
+
+class _HeldQuery:
+    """Stands for the adapter's held query (the core only hands it back)."""
+
+    def send(self, tracker: str, result: CommandResult) -> None:
+        raise AssertionError("the core never sends a reply itself")
+
+
+HOLDER = _HeldQuery()
 
 
 def make_core(**params: object) -> TrackerCore:
@@ -240,7 +249,7 @@ def test_a_silent_tracker_is_lost_on_a_tick_and_regained_by_a_sample() -> None:
 def test_reset_and_cancel_reply_to_the_averaging_they_end_and_to_their_caller() -> None:
     core, clock = make_core(), Clock()
     teach_all(core, clock)
-    waiting, caller = object(), object()
+    waiting, caller = _HeldQuery(), _HeldQuery()
     core.command(Request("zero"), waiting, clock.now, WALL)
     cancelled = core.command(Request("cancel"), caller, clock.now, WALL)
     assert [h for h, _ in cancelled.replies] == [waiting, caller]

@@ -53,6 +53,15 @@ from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import ReferenceConfig, TrackerCore
 
+
+class _HeldQuery:
+    """Stands for the adapter's held query (the core only hands it back)."""
+
+    def send(self, tracker: str, result: CommandResult) -> None:
+        raise AssertionError("the core never sends a reply itself")
+
+
+HELD_QUERY = _HeldQuery()
 SERVICE = ServiceInfo(
     zid="0", host="test", pid=1, started_at=datetime(2026, 1, 1, tzinfo=timezone.utc)
 )
@@ -511,7 +520,7 @@ def _window(
     """Runs ``name`` on a still window of ``world``'s samples at ``point`` (saves succeed): the
     one reply, and the time after."""
     p, r = point
-    effects = core.command(Request(name), "query", now, 0.0)
+    effects = core.command(Request(name), HELD_QUERY, now, 0.0)
     results = [result for _holder, result in effects.replies]
     for s in still(world, p, r):
         now += 0.004

@@ -34,7 +34,12 @@ from tracker_homing.core.homing import OutputPose
 from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import TrackerCore
-from tracker_homing.io.tracker_server import PoseListener, TrackerServer, answering, reply
+from tracker_homing.io.tracker_server import (
+    PoseListener,
+    TrackerServer,
+    answering,
+    reply,
+)
 
 THREADS = 4
 PER_THREAD = 500

@@ -30,8 +30,6 @@ from ..io.settings import (
 )
 from ..io.zenoh_config import ZenohConfigError, check_endpoint, service_config
 
-_REDELIVER_S = 0.05
-
 _UNIT_METAVARS = {"m": "M", "mm": "MM", "deg": "DEG", "s": "S", "bytes": "N", "rate": "HZ"}
 
 
@@ -143,7 +141,7 @@ def run_serve(args: argparse.Namespace, stop: threading.Event) -> int:
     if stop.is_set():  # a signal before this command installed its handler
         return ExitCode.OK
     configure_logging(logging.DEBUG if args.verbose else logging.INFO)
-    logging.getLogger("tracker_homing.cli").debug(
+    logging.getLogger("tracker_homing").debug(
         "starting the service: opening a Zenoh session (%s mode)", settings.mode or "peer"
     )
     return run_service(settings, stop)

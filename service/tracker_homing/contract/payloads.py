@@ -1,8 +1,8 @@
 """Pydantic models of the JSON payloads on the wire (contract §5).
 
 They are the contract and the source of the JSON Schemas in ``schemas/`` (see
-:mod:`tracker_homing.schemas`). The hot path does not validate through them: raw
-samples are checked by :mod:`tracker_homing.samples` and poses, status documents
+:mod:`tracker_homing.contract.json_schemas`). The hot path does not validate through them: raw
+samples are checked by :mod:`tracker_homing.core.samples` and poses, status documents
 and replies are serialised directly; tests validate real payloads against these
 models and their schemas.
 
@@ -642,13 +642,14 @@ class PutCounters(BaseModel):
     )
 
 
-_STATUS_OPTIONAL = ("mavlink_unrouted", "mavlink_out")
+STATUS_OPTIONAL_FIELDS = ("mavlink_unrouted", "mavlink_out")
+"""The status fields present only where the service has that MAVLink input or output."""
 
 
 def _status_schema(schema: dict[str, Any]) -> None:
     """The MAVLink fields are present only when the service has that MAVLink input/output."""
-    schema["required"] = [name for name in schema["required"] if name not in _STATUS_OPTIONAL]
-    for name in _STATUS_OPTIONAL:
+    schema["required"] = [name for name in schema["required"] if name not in STATUS_OPTIONAL_FIELDS]
+    for name in STATUS_OPTIONAL_FIELDS:
         prop = schema["properties"][name]
         (value,) = [s for s in prop.pop("anyOf") if s.get("type") != "null"]
         prop.pop("default", None)

@@ -2,10 +2,11 @@
 
 :class:`TrackerCore` takes parsed samples, requests, timer ticks, loaded files and the
 outcome of saves, each with the time (``now`` monotonic, ``wall`` UNIX seconds), and returns
-what the adapter must do as :class:`Effects`: replies to held queries (opaque *holders*), a
-calibration to save, log lines, and whether the status or the calibration changed. It also
-builds the status and calibration documents. The adapter (``io/tracker_server.py``) only
-moves bytes: it owns the Zenoh entities, the file store and the lock.
+what the adapter must do as :class:`Effects`: replies to held queries (the adapter's
+:class:`Replier`), a calibration to save, log lines, and whether the status or the calibration
+changed. It also builds the status and calibration documents. The adapter
+(``io/tracker_server.py``) only moves bytes: it owns the Zenoh entities, the file store and the
+lock.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from pydantic import TypeAdapter
@@ -49,15 +50,21 @@ from .samples import Sample
 from .tracking import TrackingMonitor
 
 LogLevel = Literal["info", "warning", "error"]
-Holder = object
-"""What a reply goes to: the adapter's held query (None for a put: no reply)."""
+
+
+class Replier(Protocol):
+    """Where a command's result goes: a held Zenoh query, a ROS 2 service call, ... (the
+    adapter's; the core hands it back with the result, None for a put: no reply)."""
+
+    def send(self, tracker: str, result: CommandResult) -> None:
+        """Delivers ``result`` (called once, from the adapter's reply thread)."""
 
 
 @dataclass
 class Effects:
     """What the adapter must do after one event, in order."""
 
-    replies: list[tuple[Holder | None, CommandResult]] = field(default_factory=list)
+    replies: list[tuple[Replier | None, CommandResult]] = field(default_factory=list)
     save: Calibration | None = None
     """A completed homing or zeroing to write; report the outcome with :meth:`saved`."""
     logs: list[tuple[LogLevel, str]] = field(default_factory=list)
@@ -125,7 +132,7 @@ class TrackerCore:
         self.feed = FeedWatch()
         self._rejected: Counter[str] = Counter()
         self._puts: Counter[PutKind] = Counter()
-        self._holder: Holder | None = None
+        self._holder: Replier | None = None
         self._source: Literal["query", "put"] = "put"
         self._proposal: Proposal | None = None
         self._in_force: Calibration | None = None
@@ -203,7 +210,7 @@ class TrackerCore:
     def command(
         self,
         request: Request | CommandFailure,
-        holder: Holder | None,
+        holder: Replier | None,
         now: float,
         wall: float,
         *,
@@ -264,7 +271,7 @@ class TrackerCore:
         return effects
 
     def load(
-        self, loaded: Calibration | LoadFailure, holder: Holder | None, wall: float
+        self, loaded: Calibration | LoadFailure, holder: Replier | None, wall: float
     ) -> Effects:
         """Replaces homing and zeroing with a file's (``loaded``, read by the adapter)."""
         self._require_no_proposal()
@@ -590,12 +597,12 @@ class TrackerCore:
         if self._proposal is not None:
             raise ProposalPending("report the pending save with saved() first")
 
-    def _take_holder(self) -> Holder | None:
+    def _take_holder(self) -> Replier | None:
         holder, self._holder = self._holder, None
         return holder
 
     def _finish(
-        self, result: CommandResult, holder: Holder | None, wall: float, effects: Effects
+        self, result: CommandResult, holder: Replier | None, wall: float, effects: Effects
     ) -> None:
         """Records ``result`` in the status, logs it and queues its reply."""
         at = {"at": _utc(wall)}

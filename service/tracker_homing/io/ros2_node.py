@@ -35,7 +35,7 @@ from ..core.tracker import TrackerCore
 from .settings import ServiceSettings, parse_ros2_inputs
 from .tracker_server import CommandOrigin, TrackerServer
 
-log = logging.LoggerAdapter(logging.getLogger("tracker_homing"), {"tracker": "-"})
+log = logging.getLogger("tracker_homing")
 
 NODE = ros.NodeName("tracker_homing")
 POSE_QOS = ros.Qos(depth=10)

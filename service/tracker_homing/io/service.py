@@ -58,7 +58,14 @@ from .mavlink_udp import (
 from .reference_feed import ReferenceFeed
 from .settings import ServiceSettings
 from .signals import stop_on_signals
-from .tracker_server import JSON, CommandOrigin, TrackerServer, ZenohReply, answering, reply
+from .tracker_server import (
+    JSON,
+    CommandOrigin,
+    TrackerServer,
+    ZenohReply,
+    answering,
+    reply,
+)
 from .zenoh_config import service_config, set_service_runtime, zenoh_error_text
 
 if TYPE_CHECKING:
@@ -131,7 +138,6 @@ class HomingService:
                 "(a start from another folder uses other files)",
                 settings.calibration_path,
                 Path.cwd(),
-                extra={"tracker": "-"},
             )
         for tracker in settings.trackers:
             path = calibration_path(settings.calibration_path, tracker, self.prefix).absolute()
@@ -182,7 +188,6 @@ class HomingService:
                 self._out_tracker,
                 settings.mavlink_out_frame,
                 settings.mavlink_out_rate,
-                extra={"tracker": "-"},
             )
         if settings.health_file is not None:
             self._health = HealthFile(settings.health_file, session, self.trackers)
@@ -210,7 +215,6 @@ class HomingService:
                 "MAVLink out: %(sent)d sent, %(dropped)d dropped by the rate limit, "
                 "%(errors)d errors",
                 self._mavlink_out.stats(),
-                extra={"tracker": "-"},
             )
 
     # --- routing ------------------------------------------------------------------------
@@ -318,7 +322,7 @@ class HomingService:
             server.count_put("executed")
             server.command(parsed, None, CommandOrigin("put", "", body))
         except Exception:
-            log.exception("command put failed", extra={"tracker": "-"})
+            log.exception("command put failed")
 
     def _matching(self, query: zenoh.Query, leaf: str) -> list[TrackerServer] | None:
         key = str(query.key_expr)
@@ -403,7 +407,6 @@ class HomingService:
             host,
             port,
             self.settings.mavlink_convention,
-            extra={"tracker": "-"},
         )
         return receiver
 
@@ -713,7 +716,6 @@ def warn_if_ros2_open(settings: ServiceSettings, config: zenoh.Config) -> None:
         "can teach, zero, reset or load its trackers through the Trigger services; use the "
         "secure deployment (credentials and the router's roles) or --ros2-read-only",
         settings.ros_domain(),
-        extra={"tracker": "-"},
     )
 
 
@@ -754,15 +756,12 @@ def _log_session(config: zenoh.Config, runtime: str | None) -> None:
         _endpoints(config, "listen/endpoints"),
         _endpoints(config, "connect/endpoints"),
         runtime or "not set (Zenoh's default threads)",
-        extra={"tracker": "-"},
     )
 
 
 def run_service(settings: ServiceSettings, stop: threading.Event) -> int:
     """Serves until ``stop`` is set (SIGINT/SIGTERM); returns the exit code (2: cannot start)."""
-    stop_on_signals(
-        stop, lambda name: log.info("%s received: stopping", name, extra={"tracker": "-"})
-    )
+    stop_on_signals(stop, lambda name: log.info("%s received: stopping", name))
     try:
         check_mavlink(settings)
         check_ros2_packages(settings)
@@ -804,7 +803,7 @@ def _serve(settings: ServiceSettings, stop: threading.Event) -> int:
             f"cannot open the Zenoh session: {zenoh_error_text(failures[0])}", ExitCode.USAGE
         )
     if not opened:
-        log.info("stopped before the Zenoh session opened", extra={"tracker": "-"})
+        log.info("stopped before the Zenoh session opened")
         logging.shutdown()
         os._exit(ExitCode.OK)  # the opening thread is blocked inside zenoh; do not wait for it
     with opened[0] as session:
@@ -828,11 +827,10 @@ def _serve(settings: ServiceSettings, stop: threading.Event) -> int:
             ", ".join(service.trackers),
             settings.prefix,
             info.zid,
-            extra={"tracker": "-"},
         )
         try:
             stop.wait()
         finally:
             service.close()
-    log.info("stopped", extra={"tracker": "-"})
+    log.info("stopped")
     return ExitCode.OK

@@ -20,19 +20,25 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol, cast
+from typing import Literal, Protocol
 
 import orjson
 import zenoh
 
 from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
-from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
+from ..contract.payloads import (
+    STATUS_OPTIONAL_FIELDS,
+    CommandFailure,
+    CommandResult,
+    MavlinkOutStats,
+    Status,
+)
 from ..core.export import ExportRequest, export_homing
 from ..core.homing import OutputPose, failure
 from ..core.requests import PutKind, Request
 from ..core.samples import TOO_LARGE, Sample, parse_raw
-from ..core.tracker import Effects, LoadFailure, TrackerCore
+from ..core.tracker import Effects, LoadFailure, Replier, TrackerCore
 from .calibration_store import (
     CalibrationError,
     file_to_write,
@@ -44,13 +50,6 @@ from .reference_feed import ReferenceFeed
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 _log = logging.getLogger("tracker_homing")
-
-
-class Replier(Protocol):
-    """Where a command's result goes: a held Zenoh query, a ROS 2 service call, ..."""
-
-    def send(self, tracker: str, result: CommandResult) -> None:
-        """Delivers ``result`` (called once, from the tracker's reply thread)."""
 
 
 class PoseListener(Protocol):
@@ -154,7 +153,6 @@ def _source_of(sample: zenoh.Sample) -> str | None:
 
 _CLOSE_WAIT_S = 2.0  # close waits this long at most for a homed put in progress
 _LOG_EVERY_S = 60.0  # a failure on the sample path is logged once per this period
-_MAVLINK_FIELDS = ("mavlink_unrouted", "mavlink_out")  # in status only where MAVLink is used
 
 
 class TrackerServer:
@@ -177,9 +175,7 @@ class TrackerServer:
         self.keys = TrackerKeys(core.prefix, core.tracker)
         self.path = path
         self.max_payload_bytes = max_payload_bytes
-        self.log = logging.LoggerAdapter(
-            logging.getLogger("tracker_homing"), {"tracker": self.tracker}
-        )
+        self.log = logging.LoggerAdapter(_log, {"tracker": self.tracker})
         self._homed_congestion = homed_congestion
         self._mavlink_out = mavlink_out
         self._pose_listener = pose_listener
@@ -417,7 +413,7 @@ class TrackerServer:
     def _status_json(self, doc: Status, mavlink_unrouted: dict[str, int] | None) -> bytes:
         out = None if self._mavlink_out is None else MavlinkOutStats(**self._mavlink_out.stats())
         doc = doc.model_copy(update={"mavlink_unrouted": mavlink_unrouted, "mavlink_out": out})
-        absent = {name for name in _MAVLINK_FIELDS if getattr(doc, name) is None}
+        absent = {name for name in STATUS_OPTIONAL_FIELDS if getattr(doc, name) is None}
         return doc.model_dump_json(exclude=absent).encode()
 
     # --- effects ------------------------------------------------------------------------
@@ -435,7 +431,7 @@ class TrackerServer:
                 self._on_calibration_changed(self.core)
         for holder, result in effects.replies:
             if holder is not None:  # the core hands back what command() was given
-                self._replies.put((cast(Replier, holder), result))
+                self._replies.put((holder, result))
 
     def _save(self, calibration: Calibration, effects: Effects) -> Effects:
         """Writes the proposal's file and resolves the proposal whatever happens."""
@@ -509,7 +505,7 @@ def answering(
     ``command``, with ``tracker``.
     """
 
-    where = {"tracker": tracker or "-"}
+    where = {} if tracker is None else {"tracker": tracker}  # the log shows "-" without one
 
     def callback(query: zenoh.Query) -> None:
         try:
