@@ -37,13 +37,17 @@ from support.sessions import (
     zenoh_config,
 )
 from tracker_homing.cli.status_text import format_status
+from tracker_homing.cli.streams import format_pose, read_pose
 from tracker_homing.contract.params import HomingParams
+from tracker_homing.contract.payloads import Status
+from tracker_homing.contract.reading import read
 from tracker_homing.io.client import (
     DEFAULT_AVERAGING_TIMEOUT_S,
     REPLY_MARGIN_S,
     AmbiguousReply,
     Reply,
     TrackerClient,
+    UnreadableReply,
     choose_reply,
     window_timeout,
 )
@@ -60,10 +64,15 @@ def _json(stdout: str) -> Any:
 
 
 # ---------------------------------------------------------------------- choosing a reply
+def _error(code: str) -> dict[str, Any]:
+    """An error reply of teach with ``code``, as the contract has it."""
+    return {"ok": False, "command": "teach", "error": code, "message": code, "tracker": "vive1"}
+
+
 def test_choose_reply_counts_only_services_that_own_the_tracker() -> None:
-    ok = Reply(True, {"ok": True}, "a")
-    unknown = Reply(False, {"ok": False, "error": "unknown_tracker"}, "b")
-    busy = Reply(False, {"ok": False, "error": "busy"}, "c")
+    ok: Reply[Any] = Reply(True, {"ok": True}, "a")
+    unknown: Reply[Any] = Reply(False, _error("unknown_tracker"), "b")
+    busy: Reply[Any] = Reply(False, _error("busy"), "c")
     assert choose_reply([unknown, ok, unknown], "x") is ok
     assert choose_reply([unknown, busy], "x") is busy
     assert choose_reply([unknown], "x") is unknown  # nobody owns it: that is the answer
@@ -234,9 +243,38 @@ def test_status_is_json_in_a_pipe_and_a_summary_on_a_terminal(
 
 def test_the_summary_shouts_about_two_feeds() -> None:
     doc = status_document("vive1")
-    assert "TWO FEEDS" not in format_status(doc)
-    tracking = format_status({**doc, "duplicate_feed": True}).splitlines()[2]
+    assert "TWO FEEDS" not in format_status(Status.model_validate(doc))
+    tracking = format_status(Status.model_validate({**doc, "duplicate_feed": True}))
+    tracking = tracking.splitlines()[2]
     assert "TWO FEEDS on raw (duplicate_feed): stop one" in tracking
+
+
+def test_a_renamed_field_fails_status_and_watch_loudly(peer: tuple[str, zenoh.Session]) -> None:
+    """A service whose model renamed ``home_done`` (to ``homed``): ``status`` exits 3 with one
+    line naming the field, not a summary or JSON with a blank; ``watch``'s line for such a pose
+    fails the same way. A newer service's extra field is read (an older CLI, a newer service)."""
+    endpoint, session = peer
+    newer = {**status_document("vive1"), "a_field_of_tomorrow": 1}
+    assert "homed no" in format_status(read(Status, newer, "the status"))
+    renamed = status_document("vive1")
+    renamed["homed"] = renamed.pop("home_done")
+    with MimicService(session, status=renamed):
+        code, stdout, stderr, _ = run("status", "--connect", endpoint)
+    assert code == 3 and stdout == ""
+    (line,) = stderr.splitlines()
+    assert line.startswith("tracker-homing: the reply to status of tracker/vive1 does not match")
+    assert "home_done: Field required" in line
+    pose = {
+        "tracker": "vive1", "seq": 1, "stamp": 0.0, "frame": "homed",
+        "position": {"x": 0.1, "y": 0.2, "z": 0.3},
+        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        "rotmat": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "zyx_deg": [0.0, 0.0, 0.0],
+        "homed": True, "zero_done": False, "teach_point_order": 3, "waiting_for_avg": False,
+        "frame_valid": True,
+    }  # fmt: skip
+    with pytest.raises(UnreadableReply, match="home_done: Field required") as caught:
+        format_pose(read_pose(orjson.dumps(pose)), 250.0)
+    assert caught.value.exit_code == 3
 
 
 def _on_a_terminal(*args: str) -> str:

@@ -194,6 +194,7 @@ def _publish_poses(session: zenoh.Session, stop: threading.Event) -> None:
             "zero_done": False,
             "teach_point_order": 3,
             "waiting_for_avg": False,
+            "frame_valid": True,
         }
         publisher.put(orjson.dumps(pose))
     publisher.undeclare()

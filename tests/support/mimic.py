@@ -36,10 +36,45 @@ class Received:
     payload: Any
 
 
+_FLAGS: dict[str, Any] = {"home_done": False, "zero_done": False, "teach_point_order": 1}
+_WINDOW: dict[str, Any] = {
+    "samples": 100,
+    "spread_mm": 0.3,
+    "spread_deg": 0.05,
+    "rms_mm": 0.1,
+    "rms_deg": 0.02,
+}
+_ORIGIN = {"x": 0.0, "y": 0.0, "z": 0.0}
+_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def ok_reply(command: str, message: str, **fields: Any) -> dict[str, Any]:
+    """An ok reply of ``command`` as the contract has it (without ``tracker``): P1 stored for
+    teach, a zero at the origin, a verify of P1 0.4 mm off; ``fields`` set."""
+    shape: dict[str, dict[str, Any]] = {
+        "teach": {"point": 1, **_WINDOW, "position_b": _ORIGIN, "orientation_b": _IDENTITY},
+        "zero": {**_WINDOW, "p0": _ORIGIN, "r0": _IDENTITY},
+        "verify": {
+            **_WINDOW,
+            "point": 1,
+            "expected_c": _ORIGIN,
+            "measured_c": {"x": 0.0004, "y": 0.0, "z": 0.0},
+            "deviation_mm": 0.4,
+            "deviation_c_mm": {"x": 0.4, "y": 0.0, "z": 0.0},
+            "tolerance_mm": 2.0,
+            "within_tolerance": True,
+        },
+        "cancel": {"cancelled": None},
+    }
+    base = {"ok": True, "command": command, "message": message, **_FLAGS}
+    return base | shape.get(command, {}) | fields
+
+
 def status_document(tracker: str, **fields: Any) -> dict[str, Any]:
     """A status document of the shape the service publishes (SPEC 5), with ``fields`` set."""
     doc: dict[str, Any] = {
         "tracker": tracker,
+        "status_seq": 7,
         "frame": "raw",
         "home_done": False,
         "zero_done": False,
@@ -59,6 +94,7 @@ def status_document(tracker: str, **fields: Any) -> dict[str, Any]:
         "last_lost_at": None,
         "last_gap_s": None,
         "samples": {"accepted": 12345, "rejected": 2, "rejected_by_reason": {"not_json": 2}},
+        "puts": {"executed": 0, "falling_edge": 0, "invalid": 0, "not_put": 0},
         "last_error": {
             "ok": False,
             "command": "teach",
@@ -67,14 +103,17 @@ def status_document(tracker: str, **fields: Any) -> dict[str, Any]:
             "at": "2026-12-15T10:00:00+00:00",
         },
         "last_result": {
-            "ok": True,
-            "command": "teach",
-            "message": "P1 stored; teach P2 next",
-            "point": 1,
+            **ok_reply("teach", "P1 stored; teach P2 next"),
             "at": "2026-12-15T09:59:00+00:00",
         },
+        "verify": None,
+        "uncertainty": None,
+        "frame_valid": True,
+        "reference": None,
         "parameters": {"avg_samples": 100},
+        "taught_parameters": None,
         "calibration_path": f"calibration/tracker/{tracker}.json",
+        "service": {"zid": "0", "host": "mimic", "pid": 1, "started_at": "2026-12-15T09:00:00Z"},
         "version": "0.1.0",
     }
     doc.update(fields)
@@ -158,7 +197,7 @@ class MimicService:
             self._on_cancel(query)
             return
         if name not in AVERAGING:
-            self._reply(query, {"ok": True, "command": name, "message": f"{name} done"})
+            self._reply(query, ok_reply(name, f"{name} done"))
             query.drop()
             return
         with self._cond:
@@ -178,9 +217,9 @@ class MimicService:
                 return
             self._held.remove((name, query))
         if self.window_s is not None:
-            doc = {"ok": True, "command": name, "message": f"{name} done"}
+            doc = ok_reply(name, f"{name} done")
             if name == "verify":
-                doc |= {"within_tolerance": self.within_tolerance, "deviation_mm": 0.4}
+                doc |= {"within_tolerance": self.within_tolerance}
             self._reply(query, doc)
         else:
             self._error(query, name, "timeout", f"{name}: 0 of 100 samples in {delay:g} s")
@@ -198,7 +237,8 @@ class MimicService:
             self._error(pending, name, "cancelled", f"{name} cancelled")
             pending.drop()
         message = f"cancelled {held[0][0]}" if held else "nothing to cancel"
-        self._reply(query, {"ok": True, "command": "cancel", "message": message})
+        cancelled = held[0][0] if held else None
+        self._reply(query, ok_reply("cancel", message, cancelled=cancelled))
         query.drop()
 
     # --- for the test ---------------------------------------------------------------------

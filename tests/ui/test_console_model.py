@@ -10,26 +10,50 @@ import pytest
 import zenoh
 from scipy.spatial.transform import Rotation
 
+from support.mimic import ok_reply, status_document
 from tracker_homing.console.link import GONE_KEPT, ServiceLink
 from tracker_homing.console.poses import (
     NOT_TAUGHT,
+    PoseSample,
+    Taught,
     base_pose,
     frame_b_in_c,
     frame_c_in_b,
-    parse_calibration,
-    parse_pose,
+    pose_sample,
+    taught_of,
     unzeroed,
 )
 from tracker_homing.console.words import (
+    Result,
     describe_outcome,
     next_teach_point,
     outcome_tone,
-    parse_status,
     pose_numbers,
     state_sentence,
 )
+from tracker_homing.contract.calibration import Calibration
+from tracker_homing.contract.payloads import CommandError, CommandReply, HomedPose, Status
+from tracker_homing.contract.reading import Unreadable, read
 
 RNG = np.random.default_rng(14)
+
+
+def parse_pose(doc: Any) -> PoseSample:
+    return pose_sample(read(HomedPose, doc, "the homed pose"))
+
+
+def parse_calibration(doc: Any) -> Taught:
+    return taught_of(read(Calibration, doc, "the calibration"))
+
+
+def parse_status(doc: Any) -> Status:
+    return read(Status, doc, "the status")
+
+
+def _result(doc: dict[str, Any]) -> Result:
+    """A reply as the console reads it: an ok reply, or an error reply."""
+    reply: Result = read(CommandReply if doc["ok"] else CommandError, doc, "the reply")
+    return reply
 
 
 def _xyz(v: Any) -> dict[str, float]:
@@ -55,20 +79,33 @@ def _pose_doc(frame: str, zero_done: bool, p: Any, r: Rotation) -> dict[str, Any
         "zero_done": zero_done,
         "teach_point_order": 3 if frame == "homed" else 0,
         "waiting_for_avg": False,
+        "frame_valid": True,
     }
 
 
-def _calibration_doc(r_bc: Rotation, points: list[Any], zero: Any = None) -> dict[str, Any]:
-    window = {"samples": 50, "spread_mm": 0.3, "spread_deg": 0.05}
-    homing = {
-        **{
-            f"p{n}": {"position": _xyz(p), "orientation": _quat(r_bc), **window}
-            for n, p in zip((1, 2, 3), points, strict=True)
-        },
-        "r_bc": r_bc.as_matrix().tolist(),
-        "quality": {"p1_p2_m": 0.5, "p1_p3_m": 0.45, "angle_deg": 63.4},
+WINDOW = {"samples": 50, "spread_mm": 0.3, "spread_deg": 0.05, "rms_mm": 0.1, "rms_deg": 0.02}
+
+
+def _calibration_doc(r_bc: Rotation | None, points: list[Any], zero: Any = None) -> dict[str, Any]:
+    homing = None
+    if r_bc is not None:
+        homing = {
+            **{
+                f"p{n}": {"position": _xyz(p), "orientation": _quat(r_bc), **WINDOW}
+                for n, p in zip((1, 2, 3), points, strict=True)
+            },
+            "r_bc": r_bc.as_matrix().tolist(),
+            "quality": {"p1_p2_m": 0.5, "p1_p3_m": 0.45, "angle_deg": 63.4},
+            "parameters": {},
+        }
+    return {
+        "prefix": "tracker",
+        "tracker": "vive1",
+        "saved_at": None,
+        "parameters": {},
+        "homing": homing,
+        "zero": zero,
     }
-    return {"tracker": "vive1", "homing": homing, "zero": zero}
 
 
 @pytest.mark.parametrize("trial", range(20))
@@ -85,9 +122,7 @@ def test_a_zeroed_homed_pose_reads_back_in_f_b_and_f_c(trial: int) -> None:
         "frame": "homed",
         "position": _xyz(p0),
         "orientation": _quat(r0),
-        "samples": 50,
-        "spread_mm": 0.3,
-        "spread_deg": 0.05,
+        **WINDOW,
     }
     taught = parse_calibration(_calibration_doc(r_bc, points, zero))
     sample = parse_pose(_pose_doc("homed", True, p_out, r_out))
@@ -115,13 +150,11 @@ def test_a_raw_zeroed_pose_reads_back_in_f_b() -> None:
         "frame": "raw",
         "position": _xyz(p0),
         "orientation": _quat(r0),
-        "samples": 5,
-        "spread_mm": 0.1,
-        "spread_deg": 0.01,
+        **WINDOW,
     }
     sample = parse_pose(_pose_doc("raw", True, p_b - p0, r_b * r0.inv()))
     assert sample is not None
-    in_b = base_pose(sample, parse_calibration({"tracker": "vive1", "homing": None, "zero": zero}))
+    in_b = base_pose(sample, parse_calibration(_calibration_doc(None, [], zero)))
     assert in_b is not None
     np.testing.assert_allclose(in_b.position, p_b, atol=1e-12)
     np.testing.assert_allclose(in_b.rotation, r_b.as_matrix(), atol=1e-12)
@@ -136,70 +169,58 @@ def test_a_pose_the_calibration_shown_cannot_explain_reads_as_none() -> None:
 
 
 @pytest.mark.parametrize(
-    "junk",
+    ("junk", "named"),
     [
-        None,
-        1,
-        "x",
-        [],
-        {},
-        {"position": {"x": 0, "y": 0, "z": 0}},
-        {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "frame": "moon"},
-        {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "rotmat": [[2, 0, 0]] * 3},
-        {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "position": {"x": "1"}},
-        {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "zyx_deg": [1, 2]},
-        {
-            **_pose_doc("raw", False, [0, 0, 0], Rotation.identity()),
-            "rotmat": [[1, 0, 0], [0, 1, 0], [0, 0, -1]],
-        },
+        (None, "the homed pose"),
+        ("x", "the homed pose"),
+        ({"position": {"x": 0, "y": 0, "z": 0}}, "tracker"),
+        ({**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "frame": "moon"}, "frame"),
+        (
+            {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "rotmat": [[1, 0, 0]]},
+            "rotmat",
+        ),
+        (
+            {**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "position": {"x": "a"}},
+            "position",
+        ),
+        ({**_pose_doc("raw", False, [0, 0, 0], Rotation.identity()), "zyx_deg": [1, 2]}, "zyx_deg"),
     ],
 )
-def test_hostile_poses_read_as_nothing(junk: Any) -> None:
-    assert parse_pose(junk) is None
-    assert parse_calibration(junk) == NOT_TAUGHT
+def test_a_pose_that_is_not_the_contracts_is_refused_by_name(junk: Any, named: str) -> None:
+    with pytest.raises(Unreadable, match=named):
+        parse_pose(junk)
 
 
 @pytest.mark.parametrize(
     "junk", [None, 1, "x", [], {}, {"tracker": "../etc"}, {"tracker": 5}, {"tracker": "a/b"}]
 )
-def test_a_status_without_a_valid_tracker_reads_as_nothing(junk: Any) -> None:
-    assert parse_status(junk) is None
+def test_a_status_that_is_not_the_contracts_is_refused(junk: Any) -> None:
+    with pytest.raises(Unreadable, match="the status does not match the contract"):
+        parse_status(junk)
 
 
-def test_a_status_with_bad_fields_reads_as_their_defaults() -> None:
-    status = parse_status(
-        _status(
-            teach_point_order="3",
-            home_done="yes",
-            pending="busy",
-            tracking=5,
-            parameters={"avg_timeout_s": -1},
-            last_result=[1],
-            reference={"tracker": "a b"},
-        )
-    )
-    assert status is not None
-    assert (status.teach_point_order, status.home_done, status.pending) == (0, False, None)
-    assert (status.tracking, status.avg_timeout_s, status.last_result) == ("unknown", 10.0, None)
-    assert status.reference is None
+def test_a_status_of_a_newer_service_reads_and_a_renamed_field_is_named() -> None:
+    """Unknown fields are ignored (an older console, a newer service); a field the console
+    needs under another name is named, never read as a default."""
+    newer = parse_status({**_status(), "a_field_of_tomorrow": {"x": 1}})
+    assert newer.tracker == "vive1" and newer.teach_point_order == 0
+    renamed = _status()
+    renamed["homed"] = renamed.pop("home_done")
+    with pytest.raises(Unreadable, match="home_done: Field required"):
+        parse_status(renamed)
 
 
 def _status(**fields: Any) -> dict[str, Any]:
-    doc: dict[str, Any] = {
-        "tracker": "vive1",
-        "frame": "raw",
-        "home_done": False,
-        "zero_done": False,
+    quiet = {
         "teach_point_order": 0,
         "waiting_for_avg": False,
         "pending": None,
-        "tracking": "ok",
-        "last_sample_age_s": 0.004,
-        "parameters": {"avg_timeout_s": 10.0},
         "last_result": None,
         "last_error": None,
+        "parameters": {"avg_timeout_s": 10.0},
     }
-    return {**doc, **fields}
+    fields = {**quiet, **fields}
+    return status_document(fields.pop("tracker", "vive1"), **fields)
 
 
 @pytest.mark.parametrize(
@@ -245,7 +266,6 @@ def _status(**fields: Any) -> dict[str, Any]:
 )
 def test_the_state_in_words(fields: dict[str, Any], sentence: str) -> None:
     status = parse_status(_status(**fields))
-    assert status is not None
     assert state_sentence("vive1", status, alive=True) == sentence
 
 
@@ -257,37 +277,44 @@ def test_the_next_point_and_a_tracker_nobody_serves() -> None:
 
 
 def test_results_in_words() -> None:
-    homed = {
-        "ok": True,
-        "command": "teach",
-        "point": 3,
-        "message": "P3 stored; homing done",
-        "samples": 100,
-        "spread_mm": 0.31,
-        "spread_deg": 0.052,
-        "quality": {"p1_p2_m": 0.5, "p1_p3_m": 0.4472, "angle_deg": 63.43},
-    }
-    assert describe_outcome(True, homed) == (
+    homed = ok_reply(
+        "teach",
+        "P3 stored; homing done",
+        tracker="vive1",
+        point=3,
+        samples=100,
+        spread_mm=0.31,
+        spread_deg=0.052,
+        quality={"p1_p2_m": 0.5, "p1_p3_m": 0.4472, "angle_deg": 63.43},
+        uncertainty=None,
+    )
+    assert describe_outcome(_result(homed)) == (
         "P3 stored; homing done (|P1P2| 500.0 mm, |P1P3| 447.2 mm, angle 63.4°; "
         "100 samples, spread 0.31 mm / 0.052°)"
     )
-    refusal = {"ok": False, "command": "teach", "error": "too_close", "message": "P2 is 5.0 mm"}
-    assert describe_outcome(False, refusal) == "Teach refused (too_close): P2 is 5.0 mm"
+    refusal = {
+        "ok": False,
+        "command": "teach",
+        "error": "too_close",
+        "message": "P2 is 5.0 mm",
+        "tracker": "vive1",
+    }
+    assert describe_outcome(_result(refusal)) == "Teach refused (too_close): P2 is 5.0 mm"
     lost = {**refusal, "error": "reference_lost", "message": "P3 refused: ref1 is not tracked"}
-    assert describe_outcome(False, lost) == (
+    assert describe_outcome(_result(lost)) == (
         "Teach refused (reference_lost): P3 refused: ref1 is not tracked"
     )
-    verify = {
-        "ok": True,
-        "command": "verify",
-        "point": 2,
-        "message": "P2 verified",
-        "deviation_mm": 4.02,
-        "deviation_c_mm": {"x": 4.0, "y": -0.3, "z": 0.25},
-        "tolerance_mm": 2.0,
-        "within_tolerance": False,
-    }
-    assert describe_outcome(True, verify) == (
+    verify = ok_reply(
+        "verify",
+        "P2 verified",
+        tracker="vive1",
+        point=2,
+        deviation_mm=4.02,
+        deviation_c_mm={"x": 4.0, "y": -0.3, "z": 0.25},
+        tolerance_mm=2.0,
+        within_tolerance=False,
+    )
+    assert describe_outcome(_result(verify)) == (
         "Verify P2: deviation 4.02 mm (x +4.00, y -0.30, z +0.25 mm along F_c): "
         "OUTSIDE the 2 mm tolerance"
     )
@@ -299,8 +326,9 @@ def test_a_status_reply_older_than_a_publication_is_dropped() -> None:
     link = ServiceLink(zenoh.Config(), "tracker", "nowhere")  # never started: no session
     try:
         link.served("vive1", True)  # its alive token
-        newer = _status(tracking="ok", samples={"accepted": 1, "rejected": 0})
-        older = _status(tracking="never", samples={"accepted": 0, "rejected": 0})
+        counted = {"rejected": 0, "rejected_by_reason": {}}
+        newer = _status(tracking="ok", samples={"accepted": 1, **counted})
+        older = _status(tracking="never", samples={"accepted": 0, **counted})
         link._store_status("vive1", orjson.dumps(newer))
         link._store_status("vive1", orjson.dumps(older))
         status = link.snapshot("vive1").status
@@ -313,18 +341,12 @@ def test_a_status_reply_older_than_a_publication_is_dropped() -> None:
 
 
 def test_a_verify_outside_its_tolerance_reads_as_a_warning() -> None:
-    outside = {
-        "ok": True,
-        "command": "verify",
-        "point": 2,
-        "deviation_mm": 4.02,
-        "tolerance_mm": 2.0,
-        "within_tolerance": False,
-    }
-    assert outcome_tone(True, outside) == "warning"
-    assert outcome_tone(True, {**outside, "within_tolerance": True, "deviation_mm": 0.4}) == "ok"
-    assert outcome_tone(True, {"ok": True, "command": "zero", "message": "zeroed"}) == "ok"
-    assert outcome_tone(False, {"ok": False, "command": "teach", "error": "too_close"}) == "error"
+    outside = ok_reply("verify", "P2 verified", tracker="vive1", point=2, within_tolerance=False)
+    assert outcome_tone(_result(outside)) == "warning"
+    assert outcome_tone(_result({**outside, "within_tolerance": True})) == "ok"
+    assert outcome_tone(_result(ok_reply("zero", "zeroed", tracker="vive1"))) == "ok"
+    refused = {"ok": False, "command": "teach", "error": "too_close", "message": "too close"}
+    assert outcome_tone(_result({**refused, "tracker": "vive1"})) == "error"
 
 
 def test_the_tracker_list_follows_liveliness_and_keeps_the_newest_gone() -> None:
@@ -345,5 +367,28 @@ def test_the_tracker_list_follows_liveliness_and_keeps_the_newest_gone() -> None
         kept = [g for g in ghosts if link.snapshot(g).status is not None]
         assert kept == ghosts[-GONE_KEPT:]  # the oldest gone went first
         assert not link.snapshot(ghosts[-1]).alive
+    finally:
+        link.close()
+
+
+def test_a_renamed_field_is_said_on_the_console_not_shown_blank() -> None:
+    """A service whose model renamed ``home_done`` (to ``homed``): the console keeps no status
+    built of defaults but says which field it misses, in the tracker's ``problem`` (the page
+    shows it in the state line); a readable status clears it."""
+    link = ServiceLink(zenoh.Config(), "tracker", "nowhere")  # never started: no session
+    try:
+        link.served("vive1", True)
+        renamed = _status(teach_point_order=2)
+        renamed["homed"] = renamed.pop("home_done")
+        link._store_status("vive1", orjson.dumps(renamed))
+        shown = link.snapshot("vive1")
+        assert shown.status is None
+        assert shown.problem is not None
+        assert "the status of vive1 does not match the contract" in shown.problem
+        assert "home_done: Field required" in shown.problem
+        link._store_status("vive1", orjson.dumps(_status(teach_point_order=2)))
+        shown = link.snapshot("vive1")
+        assert shown.problem is None
+        assert shown.status is not None and shown.status.teach_point_order == 2
     finally:
         link.close()

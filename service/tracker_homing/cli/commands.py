@@ -1,8 +1,10 @@
 """The one-shot client commands: teach, zero, verify, cancel, reset, load, status,
 calibration, export, and ``sim goto`` / ``sim base``.
 
-Each prints the reply JSON on stdout (``status`` on a terminal: a summary, and ``export``:
-the exported text, unless ``--json``) and exits with
+Each reads the reply with the contract's models (a reply that does not match them, e.g. a
+renamed field, is one line on stderr and exit 3), prints its JSON on stdout as it came
+(``status`` on a terminal: a summary, and ``export``: the exported text, unless ``--json``)
+and exits with
 :class:`~tracker_homing.contract.exit_codes.ExitCode`: 0 ok, 1 an error reply, 2 a usage
 error, 3 no reply / unreachable / more than one service answered.
 """
@@ -20,6 +22,7 @@ from typing import Any
 
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import check_prefix, check_tracker_id
+from ..contract.payloads import ExportReply, Status, VerifyReply
 from ..io.client import AmbiguousReply, Reply, TrackerClient, client_config, open_session
 from ..io.zenoh_config import DEFAULT_ENDPOINT
 from .progress import AveragingProgress
@@ -28,7 +31,7 @@ from .status_text import format_status
 AVERAGING = frozenset({"teach", "zero", "verify"})
 """The commands that show a live line on a terminal while their window fills."""
 
-Handler = Callable[[TrackerClient, argparse.Namespace, float], Reply]
+Handler = Callable[[TrackerClient, argparse.Namespace, float], Reply[Any]]
 
 
 def print_json(doc: Any) -> None:
@@ -42,7 +45,9 @@ def say(message: str) -> None:
     print(f"tracker-homing: {message}", file=sys.stderr, flush=True)
 
 
-def _verify(client: TrackerClient, args: argparse.Namespace, timeout_s: float) -> Reply:
+def _verify(
+    client: TrackerClient, args: argparse.Namespace, timeout_s: float
+) -> Reply[VerifyReply]:
     return client.verify(
         point=args.point, expected=args.expected, samples=args.samples, timeout_s=timeout_s
     )
@@ -112,27 +117,29 @@ def run_client_command(args: argparse.Namespace, stop: threading.Event) -> ExitC
     return report(reply, args)
 
 
-def report(reply: Reply, args: argparse.Namespace) -> ExitCode:
-    """Print ``reply`` for ``args.client_command``; the exit code it stands for."""
-    command = args.client_command
-    summary = command == "status" and not args.json and sys.stdout.isatty()
-    if summary and reply.ok and isinstance(reply.doc, dict):
-        sys.stdout.write(format_status(reply.doc) + "\n")
+def report(reply: Reply[Any], args: argparse.Namespace) -> ExitCode:
+    """Print ``reply`` for ``args.client_command``; the exit code it stands for.
+
+    The reply is read with its model first (UnreadableReply, exit 3, when it does not match).
+    """
+    value = reply.value if reply.ok else None
+    failure = None if reply.ok else reply.failure
+    if isinstance(value, Status) and not args.json and sys.stdout.isatty():
+        sys.stdout.write(format_status(value) + "\n")
         sys.stdout.flush()
         return ExitCode.OK
-    if command == "export" and not args.json and reply.ok and isinstance(reply.doc, dict):
-        sys.stdout.write(f"{reply.doc['text']}\n")  # the text to paste, as it is
+    if isinstance(value, ExportReply) and not args.json:
+        sys.stdout.write(f"{value.text}\n")  # the text to paste, as it is
         sys.stdout.flush()
         return ExitCode.OK
     print_json(reply.doc)
     if reply.interrupted:
         cancel = "no reply to cancel" if reply.cancel is None else reply.cancel.message
         say(f"interrupted: sent cancel ({cancel})")
-    if not reply.ok:
-        say(reply.message)
+    if failure is not None:
+        say(failure.message)
         return ExitCode.REFUSED
-    within = isinstance(reply.doc, dict) and reply.doc.get("within_tolerance") is True
-    if command == "verify" and not within:
-        say(f"outside the tolerance: {reply.message}")
+    if isinstance(value, VerifyReply) and not value.within_tolerance:
+        say(f"outside the tolerance: {value.message}")
         return ExitCode.REFUSED
     return ExitCode.OK

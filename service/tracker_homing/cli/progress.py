@@ -15,12 +15,13 @@ import threading
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import IO
 
 import zenoh
 
 from ..contract.keys import TrackerKeys
 from ..contract.params import MAX_WINDOW
+from ..contract.payloads import HomedPose
 from ..core.averaging import average
 from ..core.rotations import Quat, Vec3
 from ..core.samples import Sample, parse_raw
@@ -97,19 +98,9 @@ def jitter_text(spread: Spread | None) -> str:
     )
 
 
-def homed_poses(docs: Iterable[Any]) -> list[tuple[Vec3, Quat]]:
-    """The (position, orientation) of homed-pose documents (others skipped)."""
-    poses: list[tuple[Vec3, Quat]] = []
-    for doc in docs:
-        try:
-            p, q = doc["position"], doc["orientation"]
-            poses.append(
-                ((float(p["x"]), float(p["y"]), float(p["z"])),
-                 (float(q["w"]), float(q["x"]), float(q["y"]), float(q["z"])))
-            )  # fmt: skip
-        except (KeyError, TypeError, ValueError):
-            continue
-    return poses
+def homed_poses(poses: Iterable[HomedPose]) -> list[tuple[Vec3, Quat]]:
+    """The (position, orientation ``(w, x, y, z)``) of homed poses."""
+    return [(pose.position.as_tuple(), pose.orientation.wxyz()) for pose in poses]
 
 
 class AveragingProgress:
@@ -147,20 +138,17 @@ class AveragingProgress:
             reply = client.status(timeout_s=1.0)
         except ClientError:
             return "waiting for the service's status ...", before
-        doc = reply.doc if reply.ok and isinstance(reply.doc, dict) else {}
-        pending = doc.get("pending")
-        if not isinstance(pending, dict):
+        status = reply.value if reply.ok else None
+        pending = None if status is None else status.pending
+        if status is None or pending is None:
             return "waiting for the window to start ...", None
-        point = pending.get("point")
-        what = f"{pending.get('command')} P{point}" if point else str(pending.get("command"))
-        collected, target = int(pending.get("collected", 0)), int(pending.get("target", 1))
-        spread = spread_of(self._window(collected))
-        params = doc.get("parameters", {})
+        what = f"{pending.command} P{pending.point}" if pending.point else pending.command
+        spread = spread_of(self._window(pending.collected))
+        params = status.parameters
         still = spread is not None and hold_still(
-            spread, before, float(params.get("max_spread_mm", 5.0)),
-            float(params.get("max_spread_deg", 2.0)),
-        )  # fmt: skip
-        return progress_line(what, collected, target, spread, still), spread
+            spread, before, params.max_spread_mm, params.max_spread_deg
+        )
+        return progress_line(what, pending.collected, pending.target, spread, still), spread
 
     def _run(self) -> None:
         client = TrackerClient(self.session, self.keys.tracker, self.keys.prefix, stop=self._done)

@@ -22,8 +22,16 @@ import zenoh
 
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import TrackerKeys
-from ..contract.payloads import quaternion_json, vector_json
-from ..io.client import Interrupted, NoReply, TrackerClient, client_config, open_session
+from ..contract.payloads import HomedPose, quaternion_json, vector_json
+from ..contract.reading import Unreadable, read_json
+from ..io.client import (
+    Interrupted,
+    NoReply,
+    TrackerClient,
+    UnreadableReply,
+    client_config,
+    open_session,
+)
 from ..io.mavlink_udp import MavlinkReceiver, parse_tracker_map
 from .commands import check_target, say, where
 from .progress import homed_poses, jitter_text, spread_of
@@ -72,30 +80,32 @@ def _wait(stop: threading.Event, ends: float | None, interval_s: float | None = 
     return not stop.wait(interval_s)
 
 
-def format_pose(doc: dict[str, Any], rate_hz: float) -> str:
+def format_pose(pose: HomedPose, rate_hz: float) -> str:
     """One ``watch`` line: rate, position [mm], ZYX [deg], flags [Homed Zeroed order Avg]."""
-    p = doc["position"]
-    gamma, beta, alpha = doc["zyx_deg"]
+    p = pose.position
+    gamma, beta, alpha = pose.zyx_deg
     flags = "".join(
         (
-            "H" if doc["home_done"] else "-",
-            "Z" if doc["zero_done"] else "-",
-            str(doc["teach_point_order"]),
-            "A" if doc["waiting_for_avg"] else "-",
+            "H" if pose.home_done else "-",
+            "Z" if pose.zero_done else "-",
+            str(pose.teach_point_order),
+            "A" if pose.waiting_for_avg else "-",
         )
     )
     return (
-        f"{doc['tracker']} {doc['frame']:5} {rate_hz:7.1f} Hz  "
-        f"x {p['x'] * 1000:9.2f} y {p['y'] * 1000:9.2f} z {p['z'] * 1000:9.2f} mm  "
-        f"zyx {gamma:8.2f} {beta:7.2f} {alpha:8.2f} deg  [{flags}] seq {doc['seq']}"
+        f"{pose.tracker} {pose.frame:5} {rate_hz:7.1f} Hz  "
+        f"x {p.x * 1000:9.2f} y {p.y * 1000:9.2f} z {p.z * 1000:9.2f} mm  "
+        f"zyx {gamma:8.2f} {beta:7.2f} {alpha:8.2f} deg  [{flags}] seq {pose.seq}"
     )
 
 
-def _decode(payload: bytes) -> Any:
+def read_pose(payload: bytes) -> HomedPose:
+    """A homed-pose payload as its model (unknown fields ignored); UnreadableReply (exit 3)
+    naming the first problem when it does not match the contract."""
     try:
-        return orjson.loads(payload)
-    except orjson.JSONDecodeError:
-        return None
+        return read_json(HomedPose, payload, "a homed pose")
+    except Unreadable as exc:
+        raise UnreadableReply(str(exc)) from None
 
 
 def _refusal(
@@ -147,12 +157,10 @@ def run_watch(args: argparse.Namespace, stop: threading.Event) -> ExitCode:
         while _wait(stop, ends, 0.1):
             now = time.monotonic()
             rate = sum(1 for t in list(arrivals) if now - t <= 1.0)
-            doc = _decode(latest[0]) if latest else None
-            line = (
-                format_pose(doc, float(rate)) if isinstance(doc, dict) else f"waiting for {key} ..."
-            )
+            pose = read_pose(latest[0]) if latest else None
+            line = f"waiting for {key} ..." if pose is None else format_pose(pose, float(rate))
             if args.jitter:
-                line += "  " + jitter_text(spread_of(homed_poses(map(_decode, list(recent)))))
+                line += "  " + jitter_text(spread_of(homed_poses(map(read_pose, list(recent)))))
             sys.stdout.write(f"\r\033[K{line}" if tty else line + "\n")
             sys.stdout.flush()
     if tty:

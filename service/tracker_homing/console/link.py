@@ -10,10 +10,15 @@ Zenoh callbacks only store what arrived; queries (status, calibration, commands)
 worker threads, never on the page's thread: a teach is held until its averaging ends.
 Homed poses arrive into a ring of one (Zenoh keeps the newest, in Rust): the console runs
 no Python per pose, only once per page update.
+
+Every payload is read with the contract's models (:mod:`~tracker_homing.contract.reading`):
+one that lacks a field the console needs is not shown as blanks but said, in the tracker's
+``problem`` (and the log), until a readable one comes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import threading
@@ -27,10 +32,20 @@ from typing import Any
 import orjson
 import zenoh
 
+from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys, is_tracker_id, split_key
-from ..io.client import PendingQuery, Reply
-from .poses import NOT_TAUGHT, PoseSample, Taught, parse_calibration, parse_pose
-from .words import StatusView, describe_outcome, outcome_tone, parse_status
+from ..contract.payloads import CommandError, CommandFailure, CommandReply, HomedPose, Status
+from ..contract.reading import Unreadable, read, read_json
+from ..io.client import (
+    DEFAULT_AVG_TIMEOUT_S,
+    ClientError,
+    PendingQuery,
+    Reply,
+    choose_reply,
+    reply_timeout,
+)
+from .poses import NOT_TAUGHT, PoseSample, Taught, pose_sample, taught_of
+from .words import Result, describe_outcome, newest_outcome, newest_result, outcome_tone, signature
 
 log = logging.getLogger("tracker_homing.console")
 
@@ -38,7 +53,6 @@ GONE_KEPT = 64  # trackers whose token went away, kept (oldest dropped first) fo
 MAX_PAYLOAD_BYTES = 1 << 20
 QUERY_TIMEOUT_S = 5.0
 QUERY_GRACE_S = 0.5  # a query past its timeout is given up this much later
-HELD_MARGIN_S = 5.0  # a held command's reply may come this long after avg_timeout_s
 OUTCOMES_KEPT = 3
 AVERAGING_COMMANDS = ("teach", "zero", "verify")
 
@@ -57,13 +71,14 @@ class Outcome:
 @dataclass
 class _Tracker:
     alive: bool = False
-    status: StatusView | None = None
+    status: Status | None = None
     taught: Taught = NOT_TAUGHT
     pose_payload: bytes | None = None
     pose_at: float | None = None  # when the page last found a new pose (monotonic)
     outcomes: list[tuple[bytes, Outcome]] = field(default_factory=list)
     running: str | None = None  # the console's own command in flight
     seen_outcome_at: tuple[Any, Any] = (None, None)
+    problem: str | None = None  # why the last status, calibration or pose could not be read
 
 
 @dataclass(frozen=True)
@@ -72,12 +87,14 @@ class TrackerSnapshot:
 
     tracker: str
     alive: bool
-    status: StatusView | None
+    status: Status | None
     taught: Taught
     pose: PoseSample | None
     pose_at: float | None
     outcomes: tuple[Outcome, ...]
     running: str | None
+    problem: str | None = None
+    """Why a payload of this tracker could not be read (it does not match the contract)."""
 
 
 class ServiceLink:
@@ -193,39 +210,55 @@ class ServiceLink:
             return
         self._store_status(tracker, payload)
 
+    def _unreadable(self, tracker: str, problem: str) -> None:
+        """A payload of ``tracker`` that does not match the contract: said, not shown blank."""
+        with self._lock:
+            entry = self._trackers.get(tracker)
+            if entry is None or entry.problem == problem:
+                return
+            entry.problem = problem
+        log.error("console: %s", problem)
+
     def _store_status(self, tracker: str, payload: bytes) -> None:
         try:
-            status = parse_status(orjson.loads(payload))
-        except orjson.JSONDecodeError:
+            status = read_json(Status, payload, f"the status of {tracker}")
+        except Unreadable as exc:
+            self._unreadable(tracker, str(exc))
             return
-        if status is None or status.tracker != tracker:
+        if status.tracker != tracker:
             return
         with self._lock:
             entry = self._trackers.get(tracker)
             if entry is None or _older(status, entry.status):
                 return
-            previous, entry.status = entry.status, status
-            outcome = status.newest_outcome()
+            previous, entry.status, entry.problem = entry.status, status, None
+            outcome = newest_outcome(status)
+            result = newest_result(status)
+            error = status.last_error
             outcome_at = (
-                None if status.last_result is None else status.last_result.get("at"),
-                None if status.last_error is None else status.last_error.get("at"),
+                None if result is None else result.at,
+                None if error is None else error.at,
             )
             if outcome is not None and outcome_at != entry.seen_outcome_at:
-                self._add_outcome(entry, *outcome)
+                self._add_outcome(entry, outcome)
             entry.seen_outcome_at = outcome_at
-        if previous is None or previous.signature != status.signature:
+        if previous is None or signature(previous) != signature(status):
             self._submit_query("calibration", tracker, self._fetch_calibration)
 
     @staticmethod
-    def _add_outcome(entry: _Tracker, ok: bool, doc: dict[str, Any]) -> None:
+    def _add_outcome(entry: _Tracker, result: Result) -> None:
         """Adds a result to the tracker's list, once (its reply and its status record match)."""
         key = orjson.dumps(
-            {k: v for k, v in doc.items() if k not in ("at", "tracker")},
+            result.model_dump(mode="json", exclude={"at", "tracker"}),
             option=orjson.OPT_SORT_KEYS,
         )
-        kept = [(k, o) for k, o in entry.outcomes if k != key]
-        outcome = Outcome(ok, describe_outcome(ok, doc), time.monotonic(), outcome_tone(ok, doc))
-        entry.outcomes = [(key, outcome), *kept][:OUTCOMES_KEPT]
+        outcome = Outcome(
+            not isinstance(result, CommandFailure),
+            describe_outcome(result),
+            time.monotonic(),
+            outcome_tone(result),
+        )
+        _keep(entry, key, outcome)
 
     # --- what the page asks for -------------------------------------------------------
 
@@ -254,14 +287,16 @@ class ServiceLink:
                 pose_at=entry.pose_at,
                 outcomes=tuple(o for _k, o in entry.outcomes),
                 running=entry.running,
+                problem=entry.problem,
             )
         if payload is None or len(payload) > MAX_PAYLOAD_BYTES:
             return snapshot
         try:
-            pose = parse_pose(orjson.loads(payload))
-        except orjson.JSONDecodeError:
-            return snapshot
-        return dataclasses.replace(snapshot, pose=pose)
+            pose = read_json(HomedPose, payload, f"the homed pose of {tracker}")
+        except Unreadable as exc:
+            self._unreadable(tracker, str(exc))
+            return dataclasses.replace(snapshot, problem=str(exc))
+        return dataclasses.replace(snapshot, pose=pose_sample(pose))
 
     def watch_poses(self, trackers: set[str]) -> None:
         """Subscribes to the homed poses of exactly these trackers."""
@@ -300,26 +335,35 @@ class ServiceLink:
 
         self._queries.submit(run)
 
-    def _get(self, selector: str, timeout_s: float) -> list[Reply]:
-        """Every reply to ``selector`` within ``timeout_s`` (none without a session)."""
+    def _get(self, selector: str, timeout_s: float) -> Reply[Any]:
+        """The one reply to ``selector`` within ``timeout_s``, as :func:`choose_reply` chooses
+        it (NoReply, also without a session; AmbiguousReply)."""
         session = self._session
-        if session is None:
-            return []
-        pending = PendingQuery(session, selector, None, timeout_s)
-        pending.wait(time.monotonic() + timeout_s + QUERY_GRACE_S)
-        return pending.replies
+        pending = None if session is None else PendingQuery(session, selector, None, timeout_s)
+        if pending is not None:
+            pending.wait(time.monotonic() + timeout_s + QUERY_GRACE_S)
+        return choose_reply([] if pending is None else pending.replies, selector)
 
     def _fetch_status(self, tracker: str) -> None:
-        chosen = _pick(self._get(TrackerKeys(self.prefix, tracker).status, QUERY_TIMEOUT_S))
-        if chosen is not None and chosen.ok:
-            self._store_status(tracker, orjson.dumps(chosen.doc))
+        with contextlib.suppress(ClientError):  # no answer: the publications keep it current
+            chosen = self._get(TrackerKeys(self.prefix, tracker).status, QUERY_TIMEOUT_S)
+            if chosen.ok:
+                self._store_status(tracker, orjson.dumps(chosen.doc))
 
     def _fetch_calibration(self, tracker: str) -> None:
         key = TrackerKeys(self.prefix, tracker).calibration
-        chosen = _pick(self._get(key, QUERY_TIMEOUT_S))
-        if chosen is None or not chosen.ok:
+        try:
+            chosen = self._get(key, QUERY_TIMEOUT_S)
+        except ClientError:
             return
-        taught = parse_calibration(chosen.doc)
+        if not chosen.ok:
+            return
+        try:
+            calibration = read(Calibration, chosen.doc, f"the calibration of {tracker}")
+        except Unreadable as exc:
+            self._unreadable(tracker, str(exc))
+            return
+        taught = taught_of(calibration)
         with self._lock:
             entry = self._trackers.get(tracker)
             if entry is not None:
@@ -338,9 +382,8 @@ class ServiceLink:
                 return False
             status = entry.status
             entry.running = name
-        held = name in AVERAGING_COMMANDS
-        timeout_s = (status.avg_timeout_s if status is not None else 10.0) + HELD_MARGIN_S
-        timeout_s = timeout_s if held else QUERY_TIMEOUT_S
+        window_s = DEFAULT_AVG_TIMEOUT_S if status is None else status.parameters.avg_timeout_s
+        timeout_s = reply_timeout(window_s) if name in AVERAGING_COMMANDS else QUERY_TIMEOUT_S
         key = TrackerKeys(self.prefix, tracker).cmd(name)
         selector = f"{key}?{parameters}" if parameters else key
         log.info("console: %s on %s", selector, tracker)
@@ -348,46 +391,45 @@ class ServiceLink:
         return True
 
     def _run_command(self, tracker: str, name: str, selector: str, timeout_s: float) -> None:
+        result: Result | None = None
         try:
-            replies = self._get(selector, timeout_s)
-            owned = [r for r in replies if r.error != "unknown_tracker"]
-            chosen = _pick(replies)
-            ok: bool
-            doc: dict[str, Any]
-            if len(owned) > 1:
-                ok, doc = False, _local_error(name, f"{len(owned)} services answered for {tracker}")
-            elif chosen is None:
-                ok, doc = False, _local_error(name, f"no reply within {timeout_s:g} s")
+            chosen = self._get(selector, timeout_s)
+            what = f"the reply to {name} of {tracker}"
+            if chosen.ok:
+                reply: CommandReply = read(CommandReply, chosen.doc, what)
+                result = reply
             else:
-                ok, reply = chosen.ok, chosen.doc
-                doc = reply if isinstance(reply, dict) else _local_error(name, "a reply not JSON")
+                result = read(CommandError, chosen.doc, f"the error {what}")
+        except (ClientError, Unreadable) as exc:  # no reply, two replies, or not the contract's
+            failed = _failed(name, str(exc))
         except Exception as exc:
             log.exception("console: %s failed", selector)
-            ok, doc = False, _local_error(name, f"{type(exc).__name__}: {exc}")
+            failed = _failed(name, f"{type(exc).__name__}: {exc}")
         with self._lock:
             entry = self._trackers.get(tracker)
             if entry is None:
                 return
             entry.running = None
-            self._add_outcome(entry, ok, doc)
+            if result is not None:
+                self._add_outcome(entry, result)
+            else:
+                _keep(entry, failed.text.encode(), failed)
         self.refresh(tracker)
 
 
-def _older(status: StatusView, than: StatusView | None) -> bool:
+def _keep(entry: _Tracker, key: bytes, outcome: Outcome) -> None:
+    """``outcome`` first in the tracker's list, in place of an equal one (same ``key``)."""
+    kept = [(k, o) for k, o in entry.outcomes if k != key]
+    entry.outcomes = [(key, outcome), *kept][:OUTCOMES_KEPT]
+
+
+def _failed(command: str, message: str) -> Outcome:
+    """A command that got no usable reply (none, more than one, or one not the contract's)."""
+    text = f"{command.capitalize()} failed (no usable reply): {message}"
+    return Outcome(False, text, time.monotonic(), "error")
+
+
+def _older(status: Status, than: Status | None) -> bool:
     """True for a status older than the one kept: a query's reply that arrives after a newer
     publication (fewer samples accepted by the same service process)."""
-    if than is None or status.accepted is None or than.accepted is None:
-        return False
-    return status.accepted < than.accepted
-
-
-def _pick(replies: list[Reply]) -> Reply | None:
-    """The reply of the service that owns the tracker (``unknown_tracker`` errors of the
-    others count only when nothing else came)."""
-    owned = [r for r in replies if r.error != "unknown_tracker"]
-    chosen = owned or replies
-    return chosen[0] if chosen else None
-
-
-def _local_error(command: str, message: str) -> dict[str, Any]:
-    return {"ok": False, "command": command, "error": "no_reply", "message": message}
+    return than is not None and status.samples.accepted < than.samples.accepted

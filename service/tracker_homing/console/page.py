@@ -40,13 +40,14 @@ from websockets.asyncio.server import ServerConnection
 from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
+from ..contract.payloads import RecordedTeachPoint, Status
 from ..core.rotations import FloatArray
 from .access import Access, query_token
 from .link import AVERAGING_COMMANDS, ServiceLink, TrackerSnapshot
 from .poses import Pose, Taught, base_pose, frame_b_in_c, frame_c_in_b, unzeroed, vector, wxyz
 from .words import (
-    StatusView,
     flags_line,
+    newest_result,
     next_teach_point,
     numbers_lines,
     pose_numbers,
@@ -583,12 +584,15 @@ class PageView:
             self._allowed = (tracker, actions)
 
     def _draw_panel(
-        self, snap: TrackerSnapshot, status: StatusView | None, live: bool, now: float
+        self, snap: TrackerSnapshot, status: Status | None, live: bool, now: float
     ) -> None:
         sentence = state_sentence(snap.tracker, status, snap.alive)
         if live and snap.running in AVERAGING_COMMANDS and (status is None or not status.pending):
             sentence = f"{snap.running.capitalize()} sent: waiting for the averaging to start…"
-        self.state.show(sentence)
+        if snap.problem is not None:  # a payload this console cannot read: say so, loudly
+            self.state.show(f"Cannot read the service: {snap.problem}", BAD_COLOUR)
+        else:
+            self.state.show(sentence)
         self.flags.show("" if status is None else flags_line(status))
         rate = self._rate(snap, now)
         if now - self._rate_at >= RATE_SHOWN_S:  # the rate's text changes twice a second
@@ -611,7 +615,7 @@ class PageView:
         rows = [(o.text, TONE_COLOURS.get(o.tone, BAD_COLOUR)) for o in snap.outcomes]
         self.results.rows(rows or [("No result yet.", NOTE_COLOUR)])
 
-    def _draw_controls(self, snap: TrackerSnapshot, status: StatusView | None, live: bool) -> None:
+    def _draw_controls(self, snap: TrackerSnapshot, status: Status | None, live: bool) -> None:
         """The buttons' states, and the same as the actions a click may run."""
         pending = None if status is None else status.pending
         busy = pending is not None or snap.running in AVERAGING_COMMANDS
@@ -688,15 +692,13 @@ class PageView:
         self._draw_reference(ref_snap, status)
         self._follow(taught, pose_b)
 
-    def _draw_points(self, taught: Taught, status: StatusView | None) -> None:
+    def _draw_points(self, taught: Taught, status: Status | None) -> None:
         order = 0 if status is None else status.teach_point_order
-        result = None if status is None else status.last_result
+        result = None if status is None else newest_result(status)
         if order == 0:
             self._sequence.clear()
-        if isinstance(result, dict) and result.get("command") == "teach":
-            point, stored = result.get("point"), vector(result.get("position_b"))
-            if point in (1, 2) and stored is not None and order >= point:
-                self._sequence[int(point)] = stored
+        if isinstance(result, RecordedTeachPoint) and order >= result.point:
+            self._sequence[result.point] = vector(result.position_b)
         for n in list(self._sequence):
             if n > order:
                 del self._sequence[n]
@@ -746,7 +748,7 @@ class PageView:
             columns = np.array(self._plot).T
             self.plot.data = (columns[0] - now, columns[1], columns[2], columns[3])
 
-    def _draw_reference(self, ref_snap: TrackerSnapshot | None, status: StatusView | None) -> None:
+    def _draw_reference(self, ref_snap: TrackerSnapshot | None, status: Status | None) -> None:
         reference = None if status is None else status.reference
         pose = None
         if ref_snap is not None and ref_snap.pose is not None:

@@ -1,20 +1,29 @@
-"""The console's words: a status payload read defensively, and sentences for a person.
+"""The console's words: sentences for a person, from the contract's models of the status and
+the replies (read by :mod:`~tracker_homing.contract.reading`, so a field this console needs
+that a service does not send fails loudly there, never reads as absent here).
 
 Everything here is pure (no I/O, no clock): the page passes in what it measured.
-Payloads come from the network, so every field is checked and a bad one reads as absent.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-from typing import Any
-
-from ..contract.keys import is_tracker_id
+from ..contract.params import HomingParams
+from ..contract.payloads import (
+    CommandFailure,
+    CommandReply,
+    FrameUncertainty,
+    PendingCommand,
+    RecordedResult,
+    RecordedVerify,
+    ReferenceStatus,
+    Status,
+    TeachHomedResult,
+    VerifyResult,
+    _Window,
+)
 from ..core.rotations import matrix_to_zyx_deg
 from .poses import Pose
 
-DEFAULT_AVG_TIMEOUT_S = 10.0
 # error codes that mean "the service would not do it" rather than "it did not happen"
 REFUSALS = (
     "busy",
@@ -32,150 +41,39 @@ POINT_HINTS = {
     3: "P3, any point on the +Y side of the X axis",
 }
 
-
-def _number(value: Any) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    number = float(value)
-    return number if math.isfinite(number) else None
+Result = CommandReply | RecordedResult | RecordedVerify | CommandFailure
+"""A command's outcome as the console shows it: an ok reply or a recorded result (verify's
+included), or a failure (an error reply or ``status.last_error``)."""
 
 
-def _count(value: Any) -> int | None:
-    return value if isinstance(value, int) and not isinstance(value, bool) else None
+def newest_result(status: Status) -> RecordedResult | RecordedVerify | None:
+    """``last_result`` or ``verify``, whichever came last: the status keeps verify results
+    apart from the others, the page shows the newest."""
+    present = [r for r in (status.last_result, status.verify) if r is not None]
+    return max(present, key=lambda r: r.at, default=None)
 
 
-def _dict(value: Any) -> dict[str, Any] | None:
-    return value if isinstance(value, dict) else None
+def newest_outcome(status: Status) -> Result | None:
+    """The newest of :func:`newest_result` and ``last_error``."""
+    result, failure = newest_result(status), status.last_error
+    if result is None or failure is None:
+        return result if result is not None else failure
+    return result if result.at >= failure.at else failure
 
 
-@dataclass(frozen=True)
-class Pending:
-    """The averaging in progress: teach (point 1..3), zero or verify (point 1..3)."""
-
-    command: str
-    point: int | None
-    collected: int
-    target: int
+def signature(status: Status) -> tuple[object, ...]:
+    """Changes whenever the calibration in force may have changed."""
+    at = None if status.last_result is None else status.last_result.at
+    return (status.home_done, status.zero_done, status.teach_point_order, at)
 
 
-@dataclass(frozen=True)
-class Reference:
-    """``status.reference``: the reference tracker and how far it moved since homing."""
-
-    tracker: str
-    state: str
-    drift_mm: float | None
-    drift_deg: float | None
-
-
-@dataclass(frozen=True)
-class StatusView:
-    """What the console uses of a status payload (SPEC 5)."""
-
-    tracker: str
-    home_done: bool
-    zero_done: bool
-    teach_point_order: int
-    pending: Pending | None
-    tracking: str
-    last_sample_age_s: float | None
-    avg_timeout_s: float
-    parameters: dict[str, Any]
-    last_result: dict[str, Any] | None
-    last_error: dict[str, Any] | None
-    reference: Reference | None
-    accepted: int | None  # samples accepted so far: grows while one service process runs
-
-    @property
-    def signature(self) -> tuple[Any, ...]:
-        """Changes whenever the calibration in force may have changed."""
-        at = None if self.last_result is None else self.last_result.get("at")
-        return (self.home_done, self.zero_done, self.teach_point_order, at)
-
-    def newest_outcome(self) -> tuple[bool, dict[str, Any]] | None:
-        """``last_result`` or ``last_error``, whichever is newer (ISO times of one clock)."""
-        result, failure = self.last_result, self.last_error
-        if result is None or failure is None:
-            if result is not None:
-                return True, result
-            return None if failure is None else (False, failure)
-        newer = str(result.get("at")) >= str(failure.get("at"))
-        return (True, result) if newer else (False, failure)
-
-
-def _newest(*results: dict[str, Any] | None) -> dict[str, Any] | None:
-    """The newest of results with an ``at`` (ISO times of one clock); verify results are kept
-    apart from the others in the status, the page shows whichever came last."""
-    present = [r for r in results if r is not None]
-    return max(present, key=lambda r: str(r.get("at")), default=None)
-
-
-def _pending(doc: Any) -> Pending | None:
-    pending = _dict(doc)
-    if pending is None or not isinstance(pending.get("command"), str):
-        return None
-    point = _count(pending.get("point"))
-    collected = _count(pending.get("collected")) or 0
-    target = _count(pending.get("target"))
-    return Pending(
-        command=pending["command"],
-        point=point if point in (1, 2, 3) else None,
-        collected=max(collected, 0),
-        target=target if target is not None and target > 0 else max(collected, 1),
-    )
-
-
-def _reference(doc: Any) -> Reference | None:
-    reference = _dict(doc)
-    if reference is None or not isinstance(reference.get("tracker"), str):
-        return None
-    if not is_tracker_id(reference["tracker"]):
-        return None
-    state = reference.get("state")
-    return Reference(
-        tracker=reference["tracker"],
-        state=state if isinstance(state, str) else "unknown",
-        drift_mm=_number(reference.get("drift_mm")),
-        drift_deg=_number(reference.get("drift_deg")),
-    )
-
-
-def parse_status(doc: Any) -> StatusView | None:
-    """A status payload, or None when it is not one (no valid ``tracker``)."""
-    status = _dict(doc)
-    if status is None:
-        return None
-    tracker = status.get("tracker")
-    if not isinstance(tracker, str) or not is_tracker_id(tracker):
-        return None
-    order = _count(status.get("teach_point_order"))
-    parameters = _dict(status.get("parameters")) or {}
-    timeout = _number(parameters.get("avg_timeout_s"))
-    tracking = status.get("tracking")
-    return StatusView(
-        tracker=tracker,
-        home_done=status.get("home_done") is True,
-        zero_done=status.get("zero_done") is True,
-        teach_point_order=order if order in (0, 1, 2, 3) else 0,
-        pending=_pending(status.get("pending")),
-        tracking=tracking if isinstance(tracking, str) else "unknown",
-        last_sample_age_s=_number(status.get("last_sample_age_s")),
-        avg_timeout_s=timeout if timeout is not None and timeout > 0 else DEFAULT_AVG_TIMEOUT_S,
-        parameters=parameters,
-        last_result=_newest(_dict(status.get("last_result")), _dict(status.get("verify"))),
-        last_error=_dict(status.get("last_error")),
-        reference=_reference(status.get("reference")),
-        accepted=_count((_dict(status.get("samples")) or {}).get("accepted")),
-    )
-
-
-def next_teach_point(status: StatusView | None) -> int:
+def next_teach_point(status: Status | None) -> int:
     """The point the next ``teach`` stores: after P3 (homed) a new sequence starts at P1."""
     order = 0 if status is None else status.teach_point_order
     return 1 if order >= 3 else order + 1
 
 
-def _averaging(pending: Pending) -> str:
+def _averaging(pending: PendingCommand) -> str:
     samples = f"{pending.collected} of {pending.target} samples"
     if pending.command == "zero":
         return f"Zeroing: hold the tracker still ({samples})."
@@ -187,7 +85,7 @@ def _averaging(pending: Pending) -> str:
     return f"{pending.command.capitalize()}: averaging ({samples})."
 
 
-def state_sentence(tracker: str, status: StatusView | None, alive: bool) -> str:
+def state_sentence(tracker: str, status: Status | None, alive: bool) -> str:
     """What the operator should do now, in one or two sentences."""
     if not alive:
         return (
@@ -214,7 +112,7 @@ def state_sentence(tracker: str, status: StatusView | None, alive: bool) -> str:
     return teach[0].upper() + teach[1:]
 
 
-def flags_line(status: StatusView) -> str:
+def flags_line(status: Status) -> str:
     """teach_point_order and the Home / Zero done flags."""
     order = status.teach_point_order
     stored = " ".join(f"P{n} {'✓' if order >= n else '·'}" for n in (1, 2, 3))
@@ -223,7 +121,7 @@ def flags_line(status: StatusView) -> str:
     return f"teach_point_order {order} ({stored}) · Home done {home} · Zero done {zero}"
 
 
-def tracking_line(status: StatusView | None, rate_hz: float, silence_s: float | None) -> str:
+def tracking_line(status: Status | None, rate_hz: float, silence_s: float | None) -> str:
     """Tracking ok/lost and the rate of homed poses the console receives."""
     if status is not None and status.tracking == "lost":
         age = status.last_sample_age_s
@@ -236,108 +134,72 @@ def tracking_line(status: StatusView | None, rate_hz: float, silence_s: float | 
     return f"Tracking ok · {rate_hz:.0f} Hz"
 
 
-def _mm(value: Any) -> str:
-    number = _number(value)
-    return "?" if number is None else f"{number * 1000.0:.1f} mm"
+def _mm(metres: float) -> str:
+    return f"{metres * 1000.0:.1f} mm"
 
 
-def _figure(key: str, value: Any) -> str | None:
-    number = _number(value)
-    if number is None:
-        return None
-    for suffix, unit in (("_mm", "mm"), ("_deg", "°"), ("_m", "m")):
-        if key.endswith(suffix):
-            name = key[: -len(suffix)].replace("_", " ")
-            shown = f"{number:.2f}" if unit != "m" else f"{number:.4f}"
-            return f"{name} {shown}{'' if unit == '°' else ' '}{unit}"
-    return f"{key.replace('_', ' ')} {number:g}"
+def _uncertainty(uncertainty: FrameUncertainty) -> str:
+    """The frame's 1σ figures, with their units."""
+    u = uncertainty
+    return (
+        f"origin {u.origin_mm:.2f} mm, x axis {u.x_axis_deg:.2f}°, y axis {u.y_axis_deg:.2f}°, "
+        f"z axis {u.z_axis_deg:.2f}°, point 1m {u.point_1m_mm:.2f} mm, "
+        f"point 1m worst {u.point_1m_worst_mm:.2f} mm"
+    )
 
 
-def _figures(doc: Any) -> str:
-    """Every numeric entry of a dict, with units from its key's suffix (_mm, _deg, _m)."""
-    if not isinstance(doc, dict):
-        return ""
-    shown = [_figure(str(k), v) for k, v in doc.items()]
-    return ", ".join(s for s in shown if s is not None)
+def _window(window: _Window) -> str:
+    return f"{window.samples} samples, spread {window.spread_mm:.2f} mm / {window.spread_deg:.3f}°"
 
 
-def _window(doc: dict[str, Any]) -> str:
-    samples = _count(doc.get("samples"))
-    spread_mm, spread_deg = _number(doc.get("spread_mm")), _number(doc.get("spread_deg"))
-    if samples is None or spread_mm is None or spread_deg is None:
-        return ""
-    return f"{samples} samples, spread {spread_mm:.2f} mm / {spread_deg:.3f}°"
+def _verify(result: VerifyResult) -> str:
+    what = f"Verify P{result.point}" if result.point is not None else "Verify"
+    along = result.deviation_c_mm
+    parts = ", ".join(f"{k} {v:+.2f}" for k, v in zip("xyz", along.as_tuple(), strict=True))
+    text = f"{what}: deviation {result.deviation_mm:.2f} mm ({parts} mm along F_c)"
+    within = "within" if result.within_tolerance else "OUTSIDE"
+    return f"{text}: {within} the {result.tolerance_mm:g} mm tolerance"
 
 
-def _verify(doc: dict[str, Any]) -> str:
-    point = _count(doc.get("point"))
-    what = f"Verify P{point}" if point is not None else "Verify"
-    deviation = _number(doc.get("deviation_mm"))
-    tolerance = _number(doc.get("tolerance_mm"))
-    along = _dict(doc.get("deviation_c_mm")) or {}
-    parts = [f"{k} {v:+.2f}" for k in "xyz" if (v := _number(along.get(k))) is not None]
-    text = f"{what}: deviation {'?' if deviation is None else f'{deviation:.2f}'} mm"
-    if parts:
-        text += f" ({', '.join(parts)} mm along F_c)"
-    within = doc.get("within_tolerance")
-    limit = "" if tolerance is None else f" the {tolerance:g} mm tolerance"
-    if within is True:
-        text += f": within{limit}"
-    elif within is False:
-        text += f": OUTSIDE{limit}"
-    return text
-
-
-def outcome_tone(ok: bool, doc: dict[str, Any]) -> str:
+def outcome_tone(result: Result) -> str:
     """How a result reads: ``ok``, ``warning`` (done, but a verify OUTSIDE its tolerance) or
     ``error`` (refused or failed)."""
-    if not ok:
+    if isinstance(result, CommandFailure):
         return "error"
-    if doc.get("command") == "verify" and doc.get("within_tolerance") is not True:
+    if isinstance(result, VerifyResult) and not result.within_tolerance:
         return "warning"
     return "ok"
 
 
-def describe_outcome(ok: bool, doc: dict[str, Any]) -> str:
-    """A command's reply (or ``status.last_result``/``last_error``) as a sentence."""
-    command = str(doc["command"]) if isinstance(doc.get("command"), str) else "command"
-    message = str(doc["message"]) if isinstance(doc.get("message"), str) else ""
-    if not ok:
-        code = str(doc["error"]) if isinstance(doc.get("error"), str) else "error"
-        verb = "refused" if code in REFUSALS else "failed"
-        return f"{command.capitalize()} {verb} ({code}): {message}"
-    if command == "verify":
-        return _verify(doc)
-    details = [_window(doc)]
-    quality = _dict(doc.get("quality"))
-    if quality is not None:
-        angle = _number(quality.get("angle_deg"))
-        details.insert(
-            0,
-            f"|P1P2| {_mm(quality.get('p1_p2_m'))}, |P1P3| {_mm(quality.get('p1_p3_m'))}, "
-            f"angle {'?' if angle is None else f'{angle:.1f}'}°",
+def describe_outcome(result: Result) -> str:
+    """A command's reply (or ``status.last_result``/``verify``/``last_error``) as a sentence."""
+    if isinstance(result, CommandFailure):
+        verb = "refused" if result.error in REFUSALS else "failed"
+        return f"{result.command.capitalize()} {verb} ({result.error}): {result.message}"
+    if isinstance(result, VerifyResult):
+        return _verify(result)
+    details: list[str] = []
+    if isinstance(result, TeachHomedResult):
+        quality = result.quality
+        details.append(
+            f"|P1P2| {_mm(quality.p1_p2_m)}, |P1P3| {_mm(quality.p1_p3_m)}, "
+            f"angle {quality.angle_deg:.1f}°"
         )
-    uncertainty = _figures(doc.get("uncertainty"))
-    if uncertainty:
-        details.append(f"1σ uncertainty: {uncertainty}")
-    shown = "; ".join(d for d in details if d)
-    return f"{message} ({shown})" if shown else message
+    if isinstance(result, _Window):
+        details.append(_window(result))
+    if isinstance(result, TeachHomedResult) and result.uncertainty is not None:
+        details.append(f"1σ uncertainty: {_uncertainty(result.uncertainty)}")
+    return f"{result.message} ({'; '.join(details)})" if details else result.message
 
 
-def reference_line(reference: Reference, parameters: dict[str, Any]) -> str:
+def reference_line(reference: ReferenceStatus, parameters: HomingParams) -> str:
     """The reference tracker's state and its drift against the limits."""
-    limit_mm = _number(parameters.get("reference_drift_mm"))
-    limit_deg = _number(parameters.get("reference_drift_deg"))
     drift = (
         "no recorded pose"
         if reference.drift_mm is None or reference.drift_deg is None
         else f"drift {reference.drift_mm:.2f} mm / {reference.drift_deg:.3f}°"
     )
-    limits = (
-        ""
-        if limit_mm is None or limit_deg is None
-        else f" (limits {limit_mm:g} mm / {limit_deg:g}°)"
-    )
+    limits = f" (limits {parameters.reference_drift_mm:g} mm / {parameters.reference_drift_deg:g}°)"
     return f"Reference {reference.tracker}: {reference.state}, {drift}{limits}"
 
 

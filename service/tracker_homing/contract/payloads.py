@@ -513,6 +513,12 @@ CommandReply = Annotated[
 ]
 """The ok reply to ``get`` on ``cmd/<name>``: one of eight shapes (exactly one matches)."""
 
+TeachReply = Annotated[
+    Annotated[TeachPointReply, Tag("teach-point")] | Annotated[TeachHomedReply, Tag("teach-homed")],
+    Discriminator(_result_tag),
+]
+"""The ok reply to ``cmd/teach``: a point stored (1, 2) or homing done (3)."""
+
 RecordedResult = Annotated[
     Annotated[RecordedTeachPoint, Tag("teach-point")]
     | Annotated[RecordedTeachHomed, Tag("teach-homed")]

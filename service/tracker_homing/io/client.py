@@ -7,10 +7,14 @@ The command line, the demo and the tests use it; so can any Python program::
     with open_session(client_config(["tcp/127.0.0.1:7447"], 5.0), timeout_s=5.0) as session:
         client = TrackerClient(session, "vive1")
         reply = client.teach()          # held until the window is averaged
-        print(reply.ok, reply.doc["message"])
+        print(reply.ok, reply.message, reply.value.point if reply.ok else reply.failure.error)
 
 Rules: every call has a timeout and may be given a ``stop`` event (Ctrl-C) that ends its wait
-at once. A reply is a :class:`Reply` (ok or error); no reply raises :class:`NoReply`, more
+at once. A reply is a :class:`Reply` (ok or error): its JSON as it came (``doc``) and, read
+with the contract's models (:mod:`~tracker_homing.contract.reading`: unknown fields ignored,
+a missing one raises :class:`UnreadableReply`), ``value`` (an ok reply: the model of what was
+asked) or ``failure`` (a :class:`~tracker_homing.contract.payloads.CommandError`). No reply
+raises :class:`NoReply`, more
 than one reply from services that own the tracker raises :class:`AmbiguousReply` (two services
 answered; ``unknown_tracker`` errors from services that do not own it are not counted).
 ``teach``, ``zero`` and ``verify`` ask the service for a window that ends
@@ -24,15 +28,16 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import orjson
 import zenoh
 from annotated_types import Ge, Le
 
+from ..contract.calibration import Calibration
 from ..contract.exit_codes import CommandFailed, ExitCode
 from ..contract.keys import (
     DEFAULT_PREFIX,
@@ -42,6 +47,19 @@ from ..contract.keys import (
     check_tracker_id,
 )
 from ..contract.params import HomingParams
+from ..contract.payloads import (
+    CancelReply,
+    CommandError,
+    CommandReply,
+    ExportReply,
+    Status,
+    TeachHomedReply,
+    TeachPointReply,
+    TeachReply,
+    VerifyReply,
+    ZeroReply,
+)
+from ..contract.reading import Unreadable, read
 from .zenoh_config import DEFAULT_ENDPOINT, build_config, zenoh_error_text
 
 log = logging.getLogger("tracker_homing.cli")
@@ -50,9 +68,17 @@ REPLY_MARGIN_S = 2.0
 """The service's averaging window ends this long before the client's timeout [s]."""
 DEFAULT_TIMEOUT_S = 5.0
 """Timeout of the quick commands (status, reset, load, ...) [s]."""
-DEFAULT_AVERAGING_TIMEOUT_S = float(HomingParams.model_fields["avg_timeout_s"].default) + (
-    REPLY_MARGIN_S
-)
+
+
+def reply_timeout(avg_timeout_s: float) -> float:
+    """How long to wait for the reply to an averaging command whose window may last
+    ``avg_timeout_s`` (the service's ``avg_timeout_s``, or the ``timeout`` asked) [s]."""
+    return avg_timeout_s + REPLY_MARGIN_S
+
+
+DEFAULT_AVG_TIMEOUT_S = float(HomingParams.model_fields["avg_timeout_s"].default)
+"""The service's window when its ``avg_timeout_s`` is not known [s]."""
+DEFAULT_AVERAGING_TIMEOUT_S = reply_timeout(DEFAULT_AVG_TIMEOUT_S)
 """Timeout of teach, zero and verify: the service's default window and the margin [s]."""
 CANCEL_TIMEOUT_S = 0.3
 """How long a ``cancel`` sent on Ctrl-C or on a timeout waits for its reply [s]."""
@@ -106,9 +132,14 @@ class NoReply(ClientError):
 class AmbiguousReply(ClientError):
     """More than one service that owns the tracker answered; ``replies`` holds them all."""
 
-    def __init__(self, message: str, replies: Sequence[Reply]) -> None:
+    def __init__(self, message: str, replies: Sequence[Reply[Any]]) -> None:
         super().__init__(message)
         self.replies = list(replies)
+
+
+class UnreadableReply(ClientError):
+    """A reply that does not match the contract this program reads (a field it needs is
+    missing or malformed): the service speaks another version of it."""
 
 
 # ---------------------------------------------------------------------- sessions
@@ -208,9 +239,30 @@ def open_session(
 
 
 # ---------------------------------------------------------------------- replies
+M = TypeVar("M")
+Reader = Callable[[Any, str], M]
+"""Reads an ok reply's JSON (and what it answers, for the error): the contract's model of it."""
+
+
+def as_is(doc: Any, _what: str) -> Any:
+    """The reader of replies that have no model (the simulator's): the JSON itself."""
+    return doc
+
+
+def reading(model: Any) -> Reader[Any]:
+    """The reader of replies of ``model`` (a model, or a union of models); annotate the reader
+    with the model where it is a union."""
+
+    def read_reply(doc: Any, what: str) -> Any:
+        return read(model, doc, what)
+
+    return read_reply
+
+
 @dataclass(frozen=True)
-class Reply:
-    """One reply: ``ok`` (a reply) or not (a ``reply_err``), its JSON (or text) and who sent it.
+class Reply(Generic[M]):
+    """One reply: ``ok`` (a reply) or not (a ``reply_err``), its JSON (or text) as it came and
+    who sent it; :attr:`value` and :attr:`failure` read it with the contract's models.
 
     ``interrupted`` is set when the request was interrupted and this reply came after the
     client sent ``cancel`` (whose own reply is ``cancel``).
@@ -220,21 +272,47 @@ class Reply:
     doc: Any
     replier: str | None = None
     interrupted: bool = False
-    cancel: Reply | None = field(default=None, compare=False)
+    cancel: Reply[CancelReply] | None = field(default=None, compare=False)
+    reader: Reader[M] = field(default=as_is, compare=False, repr=False)
+    what: str = field(default="the reply", compare=False, repr=False)
+
+    @property
+    def value(self) -> M:
+        """The ok reply as its model; :class:`UnreadableReply` when it does not match it."""
+        if not self.ok:
+            raise ValueError(f"{self.what} is an error reply: {self.message}")
+        try:
+            return self.reader(self.doc, f"the reply to {self.what}")
+        except Unreadable as exc:
+            raise UnreadableReply(str(exc)) from None
+
+    @property
+    def failure(self) -> CommandError:
+        """The error reply as its model; :class:`UnreadableReply` when it does not match it."""
+        if self.ok:
+            raise ValueError(f"{self.what} is not an error reply")
+        try:
+            return read(CommandError, self.doc, f"the error reply to {self.what}")
+        except Unreadable as exc:
+            raise UnreadableReply(str(exc)) from None
 
     @property
     def error(self) -> str | None:
-        """The error code of an error reply (``busy``, ``timeout``, ...)."""
-        if self.ok or not isinstance(self.doc, dict):
+        """The error code of an error reply (``busy``, ``timeout``, ...); None for an ok reply
+        (and for an error that is not the contract's, e.g. a text)."""
+        if self.ok:
             return None
-        code = self.doc.get("error")
-        return code if isinstance(code, str) else None
+        try:
+            return self.failure.error
+        except UnreadableReply:
+            return None
 
     @property
     def message(self) -> str:
         """The reply's sentence for a person (its ``message``, else the whole reply)."""
-        if isinstance(self.doc, dict) and isinstance(self.doc.get("message"), str):
-            return str(self.doc["message"])
+        text = self.doc.get("message") if isinstance(self.doc, dict) else None
+        if isinstance(text, str):
+            return text
         return self.doc if isinstance(self.doc, str) else orjson.dumps(self.doc).decode()
 
 
@@ -253,7 +331,7 @@ class PendingQuery:
     ) -> None:
         self.selector = selector
         self._lock = threading.Lock()
-        self._replies: list[Reply] = []
+        self._replies: list[Reply[Any]] = []
         self.finished = threading.Event()
         kwargs: dict[str, Any] = {}
         if payload is not None:
@@ -281,7 +359,7 @@ class PendingQuery:
             self._replies.append(Reply(ok, _decode(payload), replier))
 
     @property
-    def replies(self) -> list[Reply]:
+    def replies(self) -> list[Reply[Any]]:
         """The replies received so far."""
         with self._lock:
             return list(self._replies)
@@ -294,7 +372,7 @@ class PendingQuery:
         return True
 
 
-def choose_reply(replies: Sequence[Reply], what: str) -> Reply:
+def choose_reply(replies: Sequence[Reply[M]], what: str) -> Reply[M]:
     """The one reply that answers ``what``.
 
     ``unknown_tracker`` errors come from services that do not own the tracker and count only
@@ -359,22 +437,26 @@ class TrackerClient:
         self,
         key: str,
         name: str,
+        reader: Reader[M],
         *,
         params: Mapping[str, object] | None = None,
         payload: Any = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
-    ) -> Reply:
-        """One ``get`` on ``key``: its one reply (NoReply, AmbiguousReply, Interrupted)."""
+    ) -> Reply[M]:
+        """One ``get`` on ``key``: its one reply, read by ``reader`` (NoReply, AmbiguousReply,
+        Interrupted)."""
         what = self._what(name)
         query = PendingQuery(self.session, _selector(key, params or {}), payload, timeout_s)
         log.debug("sent %s", query.selector)
         finished = query.wait(time.monotonic() + timeout_s, self.stop)
         if not finished and not query.replies and self.stop is not None and self.stop.is_set():
             raise Interrupted(f"interrupted while waiting for the reply to {what}")
-        return self._choose(query, what, timeout_s)
+        return self._choose(query, what, timeout_s, reader)
 
-    def _choose(self, query: PendingQuery, what: str, timeout_s: float) -> Reply:
-        replies = query.replies
+    def _choose(
+        self, query: PendingQuery, what: str, timeout_s: float, reader: Reader[M]
+    ) -> Reply[M]:
+        replies = [replace(r, reader=reader, what=what) for r in query.replies]
         if not replies:
             raise NoReply(
                 f"no reply to {what} within {_secs(timeout_s)} s: is a service for "
@@ -383,39 +465,51 @@ class TrackerClient:
         return choose_reply(replies, what)
 
     # --- quick commands -----------------------------------------------------------------
-    def status(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+    def status(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply[Status]:
         """The tracker's status document."""
-        return self.request(self.keys.status, "status", timeout_s=timeout_s)
+        return self.request(self.keys.status, "status", reading(Status), timeout_s=timeout_s)
 
-    def calibration(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+    def calibration(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply[Calibration]:
         """The calibration in force (the file's schema)."""
-        return self.request(self.keys.calibration, "calibration", timeout_s=timeout_s)
+        key = self.keys.calibration
+        return self.request(key, "calibration", reading(Calibration), timeout_s=timeout_s)
 
-    def export(self, fmt: str, inverse: bool, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+    def export(
+        self, fmt: str, inverse: bool, timeout_s: float = DEFAULT_TIMEOUT_S
+    ) -> Reply[ExportReply]:
         """The taught frame in format ``fmt`` (F_c in F_b; ``inverse``: F_b in F_c)."""
         params = {"format": fmt, "inverse": "true" if inverse else "false"}
-        return self.request(self.keys.cmd("export"), "export", params=params, timeout_s=timeout_s)
+        return self.request(
+            self.keys.cmd("export"),
+            "export",
+            reading(ExportReply),
+            params=params,
+            timeout_s=timeout_s,
+        )
 
-    def command(self, name: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+    def command(self, name: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply[CommandReply]:
         """``reset``, ``load`` or ``cancel``: one reply."""
-        return self.request(self.keys.cmd(name), name, timeout_s=timeout_s)
+        reader: Reader[CommandReply] = reading(CommandReply)
+        return self.request(self.keys.cmd(name), name, reader, timeout_s=timeout_s)
 
-    def cancel(self, timeout_s: float = CANCEL_TIMEOUT_S) -> Reply:
+    def cancel(self, timeout_s: float = CANCEL_TIMEOUT_S) -> Reply[CancelReply]:
         """End an averaging in progress (its caller gets ``cancelled``); ok no-op otherwise."""
-        return self.command("cancel", timeout_s)
+        key = self.keys.cmd("cancel")
+        return self.request(key, "cancel", reading(CancelReply), timeout_s=timeout_s)
 
     # --- averaging commands -------------------------------------------------------------
     def teach(
         self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S
-    ) -> Reply:
+    ) -> Reply[TeachPointReply | TeachHomedReply]:
         """Teach the next point (held until its window is averaged)."""
-        return self.averaging("teach", timeout_s=timeout_s, samples=samples)
+        reader: Reader[TeachPointReply | TeachHomedReply] = reading(TeachReply)
+        return self.averaging("teach", reader, timeout_s=timeout_s, samples=samples)
 
     def zero(
         self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S
-    ) -> Reply:
+    ) -> Reply[ZeroReply]:
         """Zero at the current pose (held until its window is averaged)."""
-        return self.averaging("zero", timeout_s=timeout_s, samples=samples)
+        return self.averaging("zero", reading(ZeroReply), timeout_s=timeout_s, samples=samples)
 
     def verify(
         self,
@@ -424,7 +518,7 @@ class TrackerClient:
         expected: Sequence[float] | None = None,
         samples: int | None = None,
         timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S,
-    ) -> Reply:
+    ) -> Reply[VerifyReply]:
         """Compare a window with taught point ``point`` (1, 2, 3) or ``expected`` (x, y, z in
         F_c [m]); the reply says ``within_tolerance``. Exactly one of the two."""
         if (point is None) == (expected is None):
@@ -438,18 +532,24 @@ class TrackerClient:
             x, y, z = (float(v) for v in expected)
             payload = {"expected": {"x": x, "y": y, "z": z}}
         return self.averaging(
-            "verify", timeout_s=timeout_s, samples=samples, params=params, payload=payload
+            "verify",
+            reading(VerifyReply),
+            timeout_s=timeout_s,
+            samples=samples,
+            params=params,
+            payload=payload,
         )
 
     def averaging(
         self,
         name: str,
+        reader: Reader[M],
         *,
         timeout_s: float,
         samples: int | None = None,
         params: Mapping[str, object] | None = None,
         payload: Any = None,
-    ) -> Reply:
+    ) -> Reply[M]:
         """An averaging command with the window ``timeout=`` :func:`window_timeout`.
 
         When no reply comes in ``timeout_s``, or ``stop`` is set, ``cancel`` is sent; an
@@ -468,15 +568,15 @@ class TrackerClient:
         log.debug("sent %s", query.selector)
         query.wait(time.monotonic() + timeout_s, self.stop)
         if query.replies:
-            return self._choose(query, what, timeout_s)
+            return self._choose(query, what, timeout_s, reader)
         # No answer: make sure no window goes on that nobody waits for.
         cancel = self._cancel_quietly()
         if self.stop is not None and self.stop.is_set():
             if cancel is not None:  # the service is there: its cancelled reply is on the way
                 query.wait(time.monotonic() + CANCELLED_GRACE_S)
             if query.replies:
-                reply = self._choose(query, what, timeout_s)
-                return Reply(reply.ok, reply.doc, reply.replier, interrupted=True, cancel=cancel)
+                reply = self._choose(query, what, timeout_s, reader)
+                return replace(reply, interrupted=True, cancel=cancel)
             raise Interrupted(
                 f"interrupted while waiting for the reply to {what}; {_cancel_outcome(cancel)}"
             )
@@ -485,11 +585,13 @@ class TrackerClient:
             f"running and connected?); {_cancel_outcome(cancel)}"
         )
 
-    def _cancel_quietly(self) -> Reply | None:
+    def _cancel_quietly(self) -> Reply[CancelReply] | None:
         query = PendingQuery(self.session, self.keys.cmd("cancel"), None, CANCEL_TIMEOUT_S)
         query.wait(time.monotonic() + CANCEL_TIMEOUT_S)
+        what = self._what("cancel")
         try:
-            return choose_reply(query.replies, self._what("cancel"))
+            replies = [replace(r, reader=reading(CancelReply), what=what) for r in query.replies]
+            return choose_reply(replies, what)
         except ClientError:
             return None
 
@@ -499,7 +601,7 @@ class TrackerClient:
         position_c: Sequence[float],
         rpy_deg: Sequence[float] = (0.0, 0.0, 0.0),
         timeout_s: float = DEFAULT_TIMEOUT_S,
-    ) -> Reply:
+    ) -> Reply[Any]:
         """Move the simulated tracker to ``position_c`` [m] in F_c, turned by roll, pitch,
         yaw [deg] (R_c,tr = Rz(yaw) Ry(pitch) Rx(roll))."""
         x, y, z = (float(v) for v in position_c)
@@ -509,14 +611,14 @@ class TrackerClient:
             "rpy_deg": {"roll": roll, "pitch": pitch, "yaw": yaw},
         }
         key = TrackerKeys(self.prefix, self.tracker).sim("goto")
-        return self.request(key, "sim goto", payload=payload, timeout_s=timeout_s)
+        return self.request(key, "sim goto", as_is, payload=payload, timeout_s=timeout_s)
 
     def sim_base(
         self,
         translate_mm: Sequence[float],
         rotate_deg: Sequence[float],
         timeout_s: float = DEFAULT_TIMEOUT_S,
-    ) -> Reply:
+    ) -> Reply[Any]:
         """Move the simulated base frame F_b of this tracker's sim (every tracker in it): rotate
         by roll, pitch, yaw [deg] about F_b's origin, then translate [mm], from where it began."""
         x, y, z = (float(v) for v in translate_mm)
@@ -526,15 +628,15 @@ class TrackerClient:
             "rotate_deg": {"roll": roll, "pitch": pitch, "yaw": yaw},
         }
         key = TrackerKeys(self.prefix, self.tracker).sim("base")
-        return self.request(key, "sim base", payload=payload, timeout_s=timeout_s)
+        return self.request(key, "sim base", as_is, payload=payload, timeout_s=timeout_s)
 
-    def sim_truth(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+    def sim_truth(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply[Any]:
         """The simulator's hidden F_c-in-F_b transform (``r_bc``, ``p_bc``) now in force."""
         key = TrackerKeys(self.prefix, self.tracker).sim("truth")
-        return self.request(key, "sim truth", timeout_s=timeout_s)
+        return self.request(key, "sim truth", as_is, timeout_s=timeout_s)
 
 
-def _cancel_outcome(cancel: Reply | None) -> str:
+def _cancel_outcome(cancel: Reply[CancelReply] | None) -> str:
     if cancel is None:
         return "sent cancel, which got no reply either"
     if cancel.ok:
@@ -556,8 +658,11 @@ __all__ = [
     "Reply",
     "TrackerClient",
     "Unreachable",
+    "UnreadableReply",
     "choose_reply",
     "client_config",
     "open_session",
+    "reading",
+    "reply_timeout",
     "window_timeout",
 ]

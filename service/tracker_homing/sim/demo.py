@@ -25,17 +25,20 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
-import orjson
 import zenoh
 
 from ..contract.exit_codes import CommandFailed
 from ..contract.keys import DEFAULT_TRACKER
+from ..contract.payloads import HomedPose, TeachHomedReply
+from ..contract.reading import read_json
 from ..core.rotations import Quat, Vec3, quat_angle_deg, zyx_deg_to_quat
 from ..io.client import Reply, TrackerClient, client_config, open_session
 from ..io.settings import ENV_PREFIX
 from .simulator import SimulatedTracker
+
+M = TypeVar("M")
 
 TRACKER = DEFAULT_TRACKER
 READY = " under "  # the service's "serving vive1 under tracker/": every queryable declared
@@ -107,10 +110,10 @@ def demo_service(folder: Path, endpoint: str) -> Iterator[subprocess.Popen[str]]
         print(f"service stopped (exit code {code})")
 
 
-def _ok(reply: Reply, what: str) -> dict[str, Any]:
-    if not reply.ok or not isinstance(reply.doc, dict):
+def _ok(reply: Reply[M], what: str) -> M:
+    if not reply.ok:
         raise DemoFailed(f"{what} failed: {reply.message}")
-    return reply.doc
+    return reply.value
 
 
 def _wait_for_service(client: TrackerClient, timeout_s: float = 10.0) -> None:
@@ -125,7 +128,7 @@ def _wait_for_service(client: TrackerClient, timeout_s: float = 10.0) -> None:
         time.sleep(0.1)
 
 
-def _pose_after(poses: queue.Queue[dict[str, Any]], seq: int, timeout_s: float = 5.0) -> Any:
+def _pose_after(poses: queue.Queue[HomedPose], seq: int, timeout_s: float = 5.0) -> HomedPose:
     """The first homed pose of a sample from ``seq`` on."""
     deadline = time.monotonic() + timeout_s
     while True:
@@ -133,7 +136,7 @@ def _pose_after(poses: queue.Queue[dict[str, Any]], seq: int, timeout_s: float =
             doc = poses.get(timeout=max(0.01, deadline - time.monotonic()))
         except queue.Empty:
             raise DemoFailed(f"no homed pose from seq {seq} within {timeout_s:g} s") from None
-        if doc["seq"] >= seq:
+        if doc.seq >= seq:
             return doc
 
 
@@ -175,16 +178,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(session: zenoh.Session, client: TrackerClient) -> None:
     _wait_for_service(client)
-    poses: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=10_000)
+    poses: queue.Queue[HomedPose] = queue.Queue(maxsize=10_000)
 
     def on_pose(sample: zenoh.Sample) -> None:
         with contextlib.suppress(queue.Full):
-            poses.put_nowait(orjson.loads(sample.payload.to_bytes()))
+            poses.put_nowait(read_json(HomedPose, sample.payload.to_bytes(), "a homed pose"))
 
     session.declare_subscriber(client.keys.homed, on_pose)
     with SimulatedTracker(session, TRACKER, rate_hz=250.0, seed=7) as sim:
         print("simulator: 250 Hz, noise 0.3 mm / 0.05 deg, hidden base frame (seed 7)")
-        print(f"reset: {_ok(client.command('reset'), 'reset')['message']}")
+        print(f"reset: {_ok(client.command('reset'), 'reset').message}")
         teach_points: list[tuple[str, Vec3, Quat]] = [
             ("P1 (origin)", (0.0, 0.0, 0.0), zyx_deg_to_quat(30.0, 10.0, -5.0)),
             ("P2 (+X axis)", (0.6, 0.0, 0.0), zyx_deg_to_quat(-40.0, 0.0, 20.0)),
@@ -195,14 +198,16 @@ def _run(session: zenoh.Session, client: TrackerClient) -> None:
             _pose_after(poses, sim.samples_sent)  # the service sees the new position
             reply = _ok(client.teach(), f"teach {name}")
             print(
-                f"teach {name:13} at {position} m: {reply['message']} "
-                f"({reply['samples']} samples, spread {reply['spread_mm']:.2f} mm, "
-                f"{reply['spread_deg']:.3f} deg)"
+                f"teach {name:13} at {position} m: {reply.message} "
+                f"({reply.samples} samples, spread {reply.spread_mm:.2f} mm, "
+                f"{reply.spread_deg:.3f} deg)"
             )
-        quality = reply["quality"]
+        if not isinstance(reply, TeachHomedReply):
+            raise DemoFailed(f"P3 did not complete the homing: {reply.message}")
+        quality = reply.quality
         print(
-            f"frame quality: |P1P2| {quality['p1_p2_m']:.3f} m, |P1P3| "
-            f"{quality['p1_p3_m']:.3f} m, angle {quality['angle_deg']:.1f} deg\n"
+            f"frame quality: |P1P2| {quality.p1_p2_m:.3f} m, |P1P3| "
+            f"{quality.p1_p3_m:.3f} m, angle {quality.angle_deg:.1f} deg\n"
         )
         print("  truth in F_c [mm]            homed pose [mm]                 error")
         probes: list[tuple[Vec3, Quat]] = [
@@ -213,12 +218,10 @@ def _run(session: zenoh.Session, client: TrackerClient) -> None:
         worst_mm = worst_deg = 0.0
         for position, orientation in probes:
             sim.move_to(position, orientation)
-            doc = _pose_after(poses, sim.samples_sent)
-            p = doc["position"]
-            got = (p["x"], p["y"], p["z"])
-            o = doc["orientation"]
+            pose = _pose_after(poses, sim.samples_sent)
+            got = pose.position.as_tuple()
             err_mm = 1000.0 * math.dist(got, position)
-            err_deg = quat_angle_deg((o["w"], o["x"], o["y"], o["z"]), orientation)
+            err_deg = quat_angle_deg(pose.orientation.wxyz(), orientation)
             worst_mm, worst_deg = max(worst_mm, err_mm), max(worst_deg, err_deg)
             truth_mm = " ".join(f"{1000 * v:7.1f}" for v in position)
             homed_mm = " ".join(f"{1000 * v:7.1f}" for v in got)
@@ -226,12 +229,12 @@ def _run(session: zenoh.Session, client: TrackerClient) -> None:
         sim.move_to(*probes[1])
         _pose_after(poses, sim.samples_sent)
         zero = _ok(client.zero(), "zero")
-        doc = _pose_after(poses, sim.samples_sent)
-        p = doc["position"]
+        pose = _pose_after(poses, sim.samples_sent)
+        p = pose.position
         print(
-            f"\nzero at the second probe: {zero['message']}; now reads "
-            f"({1000 * p['x']:.2f}, {1000 * p['y']:.2f}, {1000 * p['z']:.2f}) mm, "
-            f"zyx {[round(a, 2) for a in doc['zyx_deg']]} deg"
+            f"\nzero at the second probe: {zero.message}; now reads "
+            f"({1000 * p.x:.2f}, {1000 * p.y:.2f}, {1000 * p.z:.2f}) mm, "
+            f"zyx {[round(a, 2) for a in pose.zyx_deg]} deg"
         )
         print(
             f"\nworst error over the probes: {worst_mm:.2f} mm, {worst_deg:.3f} deg "
