@@ -13,7 +13,7 @@ import pytest
 from support.cli import CliProcess, assert_clean_error, run
 from support.service import ServiceProcess
 from support.sessions import free_port, tcp_endpoint
-from tracker_homing.io.client import OPEN_GRACE_S
+from tracker_homing.io.sessions import OPEN_GRACE_S
 
 BAD_ENDPOINT = "127.0.0.1:7447"
 

@@ -472,7 +472,7 @@ def test_parse_pose_json_accepts_quaternion_rotmat_or_nothing() -> None:
 # ---------------------------------------------------------------------- CLI
 @pytest.fixture
 def sim_process() -> Iterator[list[subprocess.Popen[str]]]:
-    """Started ``python -m tracker_homing.cli.sim`` processes, killed if a test leaves them."""
+    """Started ``python -m tracker_homing.cli sim`` processes, killed if a test leaves them."""
     procs: list[subprocess.Popen[str]] = []
     yield procs
     for proc in procs:
@@ -482,7 +482,7 @@ def sim_process() -> Iterator[list[subprocess.Popen[str]]]:
 
 
 def _start_sim(procs: list[subprocess.Popen[str]], *args: str) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "tracker_homing.cli.sim", *args]
+    cmd = [sys.executable, "-m", "tracker_homing.cli", "sim", *args]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
     )

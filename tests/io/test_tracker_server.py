@@ -34,12 +34,8 @@ from tracker_homing.core.homing import OutputPose
 from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
 from tracker_homing.core.tracker import TrackerCore
-from tracker_homing.io.tracker_server import (
-    PoseListener,
-    TrackerServer,
-    answering,
-    reply,
-)
+from tracker_homing.io.sessions import answering, reply
+from tracker_homing.io.tracker_server import PoseListener, TrackerServer
 
 THREADS = 4
 PER_THREAD = 500

@@ -20,26 +20,20 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any, NoReturn
 
-import orjson
 import zenoh
 
 from ..contract.exit_codes import CommandFailed, ExitCode
-from ..contract.keys import DEFAULT_PREFIX, DEFAULT_TRACKER, TrackerKeys, check_tracker_id
-from ..contract.payloads import quaternion_json, vector_json
+from ..contract.keys import DEFAULT_PREFIX, DEFAULT_TRACKER, check_tracker_id
 from ..core.mavlink_codec import CONVENTIONS, DEFAULT_COMPID, DEFAULT_SYSID
 from ..io.client import Interrupted, open_session
 from ..io.signals import stop_on_signals
-from ..io.tracker_server import answering
 from ..io.zenoh_config import DEFAULT_ENDPOINT, MODES, WAIT_FOREVER, build_config
+from ..sim.control import declare_sim_queryables
 from ..sim.simulator import (
     MavlinkSink,
     SampleSink,
     SimulatedCell,
-    SimulatedTracker,
-    parse_base_json,
-    parse_pose_json,
 )
 from .arguments import (
     CONNECT_VARIABLE,
@@ -50,7 +44,6 @@ from .arguments import (
 )
 
 log = logging.getLogger("tracker_homing.sim")
-JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -246,64 +239,6 @@ def build_extra_sinks(namespace: argparse.Namespace) -> list[SampleSink]:
     ]
 
 
-def _reply_json(query: zenoh.Query, doc: dict[str, Any]) -> None:
-    query.reply(query.key_expr, orjson.dumps(doc), encoding=JSON)
-
-
-def _payload(query: zenoh.Query, control: str) -> bytes:
-    if query.payload is None:
-        raise ValueError(f"sim/{control} needs a JSON payload")
-    return query.payload.to_bytes()
-
-
-def declare_sim_queryables(
-    session: zenoh.Session, cell: SimulatedCell
-) -> list[zenoh.Queryable[None]]:
-    """Declare ``sim/goto``, ``sim/base`` and ``sim/truth`` for every tracker of ``cell``."""
-    queryables: list[zenoh.Queryable[None]] = []
-    for sim in cell.trackers.values():
-        queryables += _declare_for(session, cell, sim)
-    return queryables
-
-
-def _declare_for(
-    session: zenoh.Session, cell: SimulatedCell, sim: SimulatedTracker
-) -> list[zenoh.Queryable[None]]:
-    tracker = sim.tracker_id
-
-    def goto(query: zenoh.Query) -> None:
-        position, q = parse_pose_json(_payload(query, "goto"))
-        sim.move_to(position, q)
-        _reply_json(
-            query,
-            {
-                "ok": True,
-                "tracker": tracker,
-                "position": vector_json(position),
-                "orientation": quaternion_json(q),
-                "seq": sim.samples_sent,
-            },
-        )
-
-    def base(query: zenoh.Query) -> None:
-        offset = parse_base_json(_payload(query, "base"))
-        seqs = cell.move_base(offset)
-        _reply_json(query, {"ok": True, "tracker": tracker, **offset.to_json(), "seq": seqs})
-
-    def truth(query: zenoh.Query) -> None:
-        doc = {"ok": True, "tracker": tracker, **sim.truth.to_json()}
-        _reply_json(query, {**doc, "base_offset": cell.base.offset.to_json()})
-
-    handlers = {"goto": goto, "base": base, "truth": truth}
-    return [
-        session.declare_queryable(
-            TrackerKeys(sim.prefix, tracker).sim(control),
-            answering(fn, tracker=tracker, command=f"sim {control}", refusals=(ValueError,)),
-        )
-        for control, fn in handlers.items()
-    ]
-
-
 def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = None) -> int:
     """Run ``tracker-homing sim`` until SIGINT/SIGTERM, ``--duration`` or ``stop_event``.
 
@@ -372,14 +307,3 @@ def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = 
         sent = sum(sim.samples_sent for sim in cell.trackers.values())
         log.info("sim: stopped after %d samples", sent)
     return ExitCode.OK
-
-
-def main(argv: Sequence[str] | None = None) -> NoReturn:
-    """``python -m tracker_homing.cli.sim``: the same as ``tracker-homing sim``."""
-    from .main import main as cli_main
-
-    cli_main(["sim", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    main()

@@ -1,11 +1,12 @@
 """The console's Zenoh side: what the service says about each tracker, and its commands.
 
 One client-mode session (connect timeout -1 and fast retry, so it waits for the router
-and comes back after a restart), opened on a thread of its own so that the page is
-served meanwhile. The trackers are those of the ``{prefix}/*/alive`` liveliness tokens
-(present while a service serves the tracker): a token that goes away takes its tracker out
-of the list (it is kept, as not served, among the last ``GONE_KEPT`` gone, so that a page
-showing it says so); statuses are kept only for trackers a token announced.
+and comes back after a restart), opened in the background
+(:func:`~tracker_homing.io.sessions.open_interruptibly`, ended by :meth:`ServiceLink.close`)
+so that the page is served meanwhile. The trackers are those of the ``{prefix}/*/alive``
+liveliness tokens (present while a service serves the tracker): a token that goes away takes
+its tracker out of the list (it is kept, as not served, among the last ``GONE_KEPT`` gone,
+so that a page showing it says so); statuses are kept only for trackers a token announced.
 Zenoh callbacks only store what arrived; queries (status, calibration, commands) run on
 worker threads, never on the page's thread: a teach is held until its averaging ends.
 Homed poses arrive into a ring of one (Zenoh keeps the newest, in Rust): the console runs
@@ -44,6 +45,7 @@ from ..io.client import (
     choose_reply,
     reply_timeout,
 )
+from ..io.sessions import NotOpened, open_interruptibly
 from .poses import NOT_TAUGHT, PoseSample, Taught, pose_sample, taught_of
 from .words import Result, describe_outcome, newest_outcome, newest_result, outcome_tone, signature
 
@@ -110,6 +112,7 @@ class ServiceLink:
         self._session: zenoh.Session | None = None
         self._open_error: str | None = None
         self._closing = False
+        self._closed = threading.Event()  # ends a wait for the session that has not opened
         self._subscribers: list[Any] = []
         self._homed: dict[str, zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]] = {}
         self._in_flight: set[tuple[str, str]] = set()
@@ -125,10 +128,11 @@ class ServiceLink:
 
     def _open(self) -> None:
         try:
-            session = zenoh.open(self._config)
-        except zenoh.ZError as exc:
-            self._open_error = str(exc)
-            log.error("cannot open the Zenoh session: %s", exc)
+            session = open_interruptibly(self._config, timeout_s=None, stop=self._closed)
+        except NotOpened as exc:  # failed, or closed before it opened
+            if exc.kind == "failed":
+                self._open_error = exc.detail
+                log.error("cannot open the Zenoh session: %s", exc.detail)
             return
         with self._lock:
             if self._closing:
@@ -162,6 +166,7 @@ class ServiceLink:
 
     def close(self) -> None:
         """Undeclares everything and closes the session; held commands are dropped."""
+        self._closed.set()
         with self._lock:
             self._closing = True
             session, self._session = self._session, None

@@ -60,7 +60,8 @@ from ..contract.payloads import (
     ZeroReply,
 )
 from ..contract.reading import Unreadable, read
-from .zenoh_config import DEFAULT_ENDPOINT, build_config, zenoh_error_text
+from .sessions import OPEN_GRACE_S, NotOpened, open_interruptibly
+from .zenoh_config import DEFAULT_ENDPOINT, build_config
 
 log = logging.getLogger("tracker_homing.cli")
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -84,8 +85,6 @@ CANCEL_TIMEOUT_S = 0.3
 """How long a ``cancel`` sent on Ctrl-C or on a timeout waits for its reply [s]."""
 CANCELLED_GRACE_S = 0.25
 """After that cancel, how long the interrupted command waits for its own (cancelled) reply [s]."""
-OPEN_GRACE_S = 0.5
-"""How much longer than its connect timeout :func:`open_session` waits for zenoh [s]."""
 _POLL_S = 0.05
 _UNKNOWN_TRACKER = "unknown_tracker"
 _ZENOH_TIMEOUT = b"Timeout"
@@ -188,54 +187,20 @@ def open_session(
     where: str = DEFAULT_ENDPOINT,
     grace_s: float = OPEN_GRACE_S,
 ) -> zenoh.Session:
-    """Open a Zenoh session without blocking the caller beyond ``timeout_s`` or ``stop``.
-
-    Opening runs in a thread (zenoh blocks there while it looks for its router), so a signal
-    is answered at once. ``config`` should carry the same connect timeout, so that zenoh
-    gives up first (``grace_s`` later this gives up anyway). Unreachable when it
-    fails or does not open in time (``timeout_s`` None: as long as it takes), Interrupted
-    when ``stop`` is set first. A session that opens after the caller gave up is closed.
-    A process that gave up on an open must end with ``os._exit`` (as ``tracker-homing``
-    does): the thread left inside ``zenoh.open`` aborts a normal interpreter exit.
+    """Open a Zenoh session without blocking the caller beyond ``timeout_s`` or ``stop``
+    (:func:`~.sessions.open_interruptibly`): Unreachable when it fails or does not open in
+    time (``timeout_s`` None: as long as it takes), Interrupted when ``stop`` is set first.
     """
-    lock = threading.Lock()
-    opened: list[zenoh.Session] = []
-    failed: list[str] = []
-    abandoned = False
-    done = threading.Event()
-
-    def opener() -> None:
-        try:
-            session = zenoh.open(config)
-        except Exception as exc:  # any failure is reported to the waiting caller
-            failed.append(zenoh_error_text(exc))
-            done.set()
-            return
-        with lock:
-            if abandoned:
-                session.close()
-                return
-            opened.append(session)
-        done.set()
-
     wait = "as long as it takes" if timeout_s is None else f"up to {_secs(timeout_s)} s"
     log.debug("opening a Zenoh session to %s (%s)", where, wait)
-    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
-    deadline = None if timeout_s is None else time.monotonic() + timeout_s + grace_s
-    while not done.wait(_POLL_S):
-        timed_out = deadline is not None and time.monotonic() >= deadline
-        if timed_out or (stop is not None and stop.is_set()):
-            with lock:
-                if opened:  # it opened at the last moment
-                    return opened[0]
-                abandoned = True  # the process must end with os._exit (see cli.main)
-            if timed_out:
-                raise Unreachable(unreachable_message(where, timeout_s or 0.0))
-            raise Interrupted(f"interrupted while connecting to Zenoh at {where}")
-    if failed:
-        log.debug("zenoh: %s", failed[0])
-        raise Unreachable(unreachable_message(where, timeout_s or 0.0))
-    return opened[0]
+    try:
+        return open_interruptibly(config, timeout_s=timeout_s, stop=stop, grace_s=grace_s)
+    except NotOpened as exc:
+        if exc.kind == "stopped":
+            raise Interrupted(f"interrupted while connecting to Zenoh at {where}") from None
+        if exc.detail:
+            log.debug("zenoh: %s", exc.detail)
+        raise Unreachable(unreachable_message(where, timeout_s or 0.0)) from None
 
 
 # ---------------------------------------------------------------------- replies

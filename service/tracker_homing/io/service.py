@@ -56,16 +56,10 @@ from .mavlink_udp import (
     parse_tracker_map,
 )
 from .reference_feed import ReferenceFeed
+from .sessions import JSON, NotOpened, ZenohReply, answering, open_interruptibly, reply
 from .settings import ServiceSettings
 from .signals import stop_on_signals
-from .tracker_server import (
-    JSON,
-    CommandOrigin,
-    TrackerServer,
-    ZenohReply,
-    answering,
-    reply,
-)
+from .tracker_server import CommandOrigin, TrackerServer
 from .zenoh_config import service_config, set_service_runtime, zenoh_error_text
 
 if TYPE_CHECKING:
@@ -782,31 +776,17 @@ def _serve(settings: ServiceSettings, stop: threading.Event) -> int:
     config = _session_config(settings)
     _log_session(config, runtime)
     warn_if_ros2_open(settings, config)
-    opened: list[zenoh.Session] = []
-    failures: list[Exception] = []
-
-    def open_session() -> None:
-        try:
-            opened.append(zenoh.open(config))
-        except Exception as exc:
-            failures.append(exc)
-        finally:
-            ready.set()
-
-    # zenoh.open blocks in client mode until a router answers; keep signals responsive.
-    ready = threading.Event()
-    threading.Thread(target=open_session, name="open", daemon=True).start()
-    while not ready.wait(0.1) and not stop.is_set():
-        pass
-    if failures:
-        raise CommandFailed(
-            f"cannot open the Zenoh session: {zenoh_error_text(failures[0])}", ExitCode.USAGE
-        )
-    if not opened:
+    try:  # zenoh.open blocks in client mode until a router answers: signals stay answered
+        opened = open_interruptibly(config, timeout_s=None, stop=stop)
+    except NotOpened as exc:
+        if exc.kind == "failed":
+            raise CommandFailed(
+                f"cannot open the Zenoh session: {exc.detail}", ExitCode.USAGE
+            ) from None
         log.info("stopped before the Zenoh session opened")
         logging.shutdown()
         os._exit(ExitCode.OK)  # the opening thread is blocked inside zenoh; do not wait for it
-    with opened[0] as session:
+    with opened as session:
         info = ServiceInfo(
             zid=str(session.info.zid()),
             host=socket.gethostname(),

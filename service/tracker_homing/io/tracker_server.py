@@ -35,7 +35,7 @@ from ..contract.payloads import (
     Status,
 )
 from ..core.export import ExportRequest, export_homing
-from ..core.homing import OutputPose, failure
+from ..core.homing import OutputPose
 from ..core.requests import PutKind, Request
 from ..core.samples import TOO_LARGE, Sample, parse_raw
 from ..core.tracker import Effects, LoadFailure, Replier, TrackerCore
@@ -47,8 +47,8 @@ from .calibration_store import (
 )
 from .mavlink_udp import MavlinkSender
 from .reference_feed import ReferenceFeed
+from .sessions import JSON, reply_document
 
-JSON = zenoh.Encoding.APPLICATION_JSON
 _log = logging.getLogger("tracker_homing")
 
 
@@ -57,18 +57,6 @@ class PoseListener(Protocol):
 
     def on_pose(self, tracker: str, pose: OutputPose, homed: bool) -> None:
         """One output pose of ``tracker``; called outside the tracker's lock, in order."""
-
-
-class ZenohReply:
-    """A held Zenoh query as a :class:`Replier`."""
-
-    __slots__ = ("query",)
-
-    def __init__(self, query: zenoh.Query) -> None:
-        self.query = query
-
-    def send(self, tracker: str, result: CommandResult) -> None:
-        reply(self.query, tracker, result)
 
 
 @dataclass(frozen=True)
@@ -489,63 +477,3 @@ class TrackerServer:
                 replier.send(self.tracker, result)
             except Exception:
                 self.log.exception("reply of %s failed", result.command)
-
-
-def answering(
-    handler: Callable[[zenoh.Query], None],
-    *,
-    tracker: str | None = None,
-    command: str = "query",
-    refusals: tuple[type[Exception], ...] = (),
-) -> Callable[[zenoh.Query], None]:
-    """A queryable callback that always answers (a raising callback would leave silence).
-
-    An exception of ``refusals`` from ``handler`` is answered as ``bad_request`` with its text;
-    any other is logged and answered as ``internal``; both as a :class:`CommandFailure` of
-    ``command``, with ``tracker``.
-    """
-
-    where = {} if tracker is None else {"tracker": tracker}  # the log shows "-" without one
-
-    def callback(query: zenoh.Query) -> None:
-        try:
-            handler(query)
-        except Exception as exc:
-            if isinstance(exc, refusals):
-                result = failure(command, "bad_request", str(exc))
-            else:
-                _log.exception("query %s failed", query.selector, extra=where)
-                text = f"internal error: {type(exc).__name__}: {exc}"
-                result = failure(command, "internal", text)
-            try:
-                reply(query, tracker, result)
-            except Exception:
-                _log.exception("the error reply to %s failed", query.selector, extra=where)
-
-    return callback
-
-
-def reply_document(tracker: str | None, result: CommandResult) -> dict[str, object]:
-    """The reply of a command as a get receives it: ``result`` with ``tracker``."""
-    return {"tracker": tracker, **result.model_dump(mode="json")}
-
-
-def reply(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:
-    """Replies ``result`` (ok: ``reply``, failure: ``reply_err``) with ``tracker``, then drops.
-
-    A result that cannot be encoded is answered ``internal`` instead: the query always ends
-    with a reply, never with silence until the client's timeout.
-    """
-    try:
-        try:
-            payload = orjson.dumps(reply_document(tracker, result))
-        except (TypeError, ValueError) as exc:  # orjson.JSONEncodeError is a TypeError
-            _log.exception("the %s reply could not be encoded", result.command)
-            result = failure(result.command, "internal", f"the reply could not be encoded: {exc}")
-            payload = orjson.dumps(reply_document(tracker, result))
-        if result.ok:
-            query.reply(query.key_expr, payload, encoding=JSON)
-        else:
-            query.reply_err(payload, encoding=JSON)
-    finally:
-        query.drop()
