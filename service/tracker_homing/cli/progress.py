@@ -25,7 +25,7 @@ from ..contract.payloads import HomedPose
 from ..core.averaging import average
 from ..core.rotations import Quat, Vec3
 from ..core.samples import Sample, parse_raw
-from ..io.client import ClientError, TrackerClient
+from ..io.client import ClientError, TrackerClient, UnreadableReply
 
 REFRESH_S = 0.2
 """How often the live line is redrawn [s]."""
@@ -136,9 +136,11 @@ class AveragingProgress:
     def _line(self, client: TrackerClient, before: Spread | None) -> tuple[str, Spread | None]:
         try:
             reply = client.status(timeout_s=1.0)
+            status = reply.value if reply.ok else None
+        except UnreadableReply as exc:  # another version of the contract: say it
+            return str(exc), before
         except ClientError:
             return "waiting for the service's status ...", before
-        status = reply.value if reply.ok else None
         pending = None if status is None else status.pending
         if status is None or pending is None:
             return "waiting for the window to start ...", None
