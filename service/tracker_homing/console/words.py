@@ -18,8 +18,9 @@ from ..contract.payloads import (
     ReferenceStatus,
     Status,
     TeachHomedResult,
+    TeachPointResult,
     VerifyResult,
-    _Window,
+    ZeroResult,
 )
 from ..core.rotations import matrix_to_zyx_deg
 from .poses import Pose
@@ -148,7 +149,7 @@ def _uncertainty(uncertainty: FrameUncertainty) -> str:
     )
 
 
-def _window(window: _Window) -> str:
+def _window(window: TeachPointResult | TeachHomedResult | ZeroResult) -> str:
     return f"{window.samples} samples, spread {window.spread_mm:.2f} mm / {window.spread_deg:.3f}°"
 
 
@@ -185,7 +186,7 @@ def describe_outcome(result: Result) -> str:
             f"|P1P2| {_mm(quality.p1_p2_m)}, |P1P3| {_mm(quality.p1_p3_m)}, "
             f"angle {quality.angle_deg:.1f}°"
         )
-    if isinstance(result, _Window):
+    if isinstance(result, TeachPointResult | TeachHomedResult | ZeroResult):
         details.append(_window(result))
     if isinstance(result, TeachHomedResult) and result.uncertainty is not None:
         details.append(f"1σ uncertainty: {_uncertainty(result.uncertainty)}")

@@ -9,7 +9,9 @@ models and their schemas.
 Models of what the service *sends* (homed pose, status, replies) are closed
 (``extra="forbid"``, i.e. ``additionalProperties: false``) so that a field added to
 the service without its model is caught by the tests. The raw sample, which others
-send, is open: unknown fields are ignored.
+send, is open: unknown fields are ignored. The readers of what the service sends (client,
+CLI, console) validate with these same models but ignore unknown fields
+(:mod:`tracker_homing.contract.reading`), so an older reader accepts a newer service.
 
 Command replies are discriminated unions: on ``command`` (teach, zero, reset, load)
 and, for ``teach``, on ``point`` (1 or 2: a point stored; 3: homing done, with the
