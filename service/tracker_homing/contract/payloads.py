@@ -1,15 +1,17 @@
 """Pydantic models of the JSON payloads on the wire (contract §5).
 
 They are the contract and the source of the JSON Schemas in ``schemas/`` (see
-:mod:`tracker_homing.schemas`). The hot path does not validate through them: raw
-samples are checked by :mod:`tracker_homing.samples` and poses, status documents
-and replies are serialised directly; tests validate real payloads against these
-models and their schemas.
+:mod:`tracker_homing.contract.json_schemas`). The hot path does not validate through them: raw
+samples are read by :mod:`tracker_homing.wire.raw_json`, and poses
+(:mod:`tracker_homing.wire.pose_json`), status documents and replies are serialised directly;
+tests validate real payloads against these models and their schemas.
 
 Models of what the service *sends* (homed pose, status, replies) are closed
 (``extra="forbid"``, i.e. ``additionalProperties: false``) so that a field added to
 the service without its model is caught by the tests. The raw sample, which others
-send, is open: unknown fields are ignored.
+send, is open: unknown fields are ignored. The readers of what the service sends (client,
+CLI, console) validate with these same models but ignore unknown fields
+(:mod:`tracker_homing.contract.reading`), so an older reader accepts a newer service.
 
 Command replies are discriminated unions: on ``command`` (teach, zero, reset, load)
 and, for ``teach``, on ``point`` (1 or 2: a point stored; 3: homing done, with the
@@ -513,6 +515,12 @@ CommandReply = Annotated[
 ]
 """The ok reply to ``get`` on ``cmd/<name>``: one of eight shapes (exactly one matches)."""
 
+TeachReply = Annotated[
+    Annotated[TeachPointReply, Tag("teach-point")] | Annotated[TeachHomedReply, Tag("teach-homed")],
+    Discriminator(_result_tag),
+]
+"""The ok reply to ``cmd/teach``: a point stored (1, 2) or homing done (3)."""
+
 RecordedResult = Annotated[
     Annotated[RecordedTeachPoint, Tag("teach-point")]
     | Annotated[RecordedTeachHomed, Tag("teach-homed")]
@@ -642,13 +650,14 @@ class PutCounters(BaseModel):
     )
 
 
-_STATUS_OPTIONAL = ("mavlink_unrouted", "mavlink_out")
+STATUS_OPTIONAL_FIELDS = ("mavlink_unrouted", "mavlink_out")
+"""The status fields present only where the service has that MAVLink input or output."""
 
 
 def _status_schema(schema: dict[str, Any]) -> None:
     """The MAVLink fields are present only when the service has that MAVLink input/output."""
-    schema["required"] = [name for name in schema["required"] if name not in _STATUS_OPTIONAL]
-    for name in _STATUS_OPTIONAL:
+    schema["required"] = [name for name in schema["required"] if name not in STATUS_OPTIONAL_FIELDS]
+    for name in STATUS_OPTIONAL_FIELDS:
         prop = schema["properties"][name]
         (value,) = [s for s in prop.pop("anyOf") if s.get("type") != "null"]
         prop.pop("default", None)

@@ -35,7 +35,7 @@ from ..wire import ros2_messages as ros
 from .settings import ServiceSettings, parse_ros2_inputs
 from .tracker_server import CommandOrigin, TrackerServer
 
-log = logging.LoggerAdapter(logging.getLogger("tracker_homing"), {"tracker": "-"})
+log = logging.getLogger("tracker_homing")
 
 NODE = ros.NodeName("tracker_homing")
 POSE_QOS = ros.Qos(depth=10)

@@ -20,18 +20,24 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol, cast
+from typing import Literal, Protocol
 
 import orjson
 import zenoh
 
 from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
-from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
+from ..contract.payloads import (
+    STATUS_OPTIONAL_FIELDS,
+    CommandFailure,
+    CommandResult,
+    MavlinkOutStats,
+    Status,
+)
 from ..core.commands import PutKind, Request
-from ..core.homing import OutputPose, failure
+from ..core.homing import OutputPose
 from ..core.samples import TOO_LARGE, Sample
-from ..core.tracker import Effects, LoadFailure, TrackerCore
+from ..core.tracker import Effects, LoadFailure, Replier, TrackerCore
 from ..wire.export import ExportRequest, export_homing
 from ..wire.pose_json import encode_pose
 from ..wire.raw_json import parse_raw
@@ -43,16 +49,9 @@ from .calibration_store import (
 )
 from .mavlink_udp import MavlinkSender
 from .reference_feed import ReferenceFeed
+from .sessions import JSON, reply_document
 
-JSON = zenoh.Encoding.APPLICATION_JSON
 _log = logging.getLogger("tracker_homing")
-
-
-class Replier(Protocol):
-    """Where a command's result goes: a held Zenoh query, a ROS 2 service call, ..."""
-
-    def send(self, tracker: str, result: CommandResult) -> None:
-        """Delivers ``result`` (called once, from the tracker's reply thread)."""
 
 
 class PoseListener(Protocol):
@@ -60,18 +59,6 @@ class PoseListener(Protocol):
 
     def on_pose(self, tracker: str, pose: OutputPose, homed: bool) -> None:
         """One output pose of ``tracker``; called outside the tracker's lock, in order."""
-
-
-class ZenohReply:
-    """A held Zenoh query as a :class:`Replier`."""
-
-    __slots__ = ("query",)
-
-    def __init__(self, query: zenoh.Query) -> None:
-        self.query = query
-
-    def send(self, tracker: str, result: CommandResult) -> None:
-        reply(self.query, tracker, result)
 
 
 @dataclass(frozen=True)
@@ -156,7 +143,6 @@ def _source_of(sample: zenoh.Sample) -> str | None:
 
 _CLOSE_WAIT_S = 2.0  # close waits this long at most for a homed put in progress
 _LOG_EVERY_S = 60.0  # a failure on the sample path is logged once per this period
-_MAVLINK_FIELDS = ("mavlink_unrouted", "mavlink_out")  # in status only where MAVLink is used
 
 
 class TrackerServer:
@@ -179,9 +165,7 @@ class TrackerServer:
         self.keys = TrackerKeys(core.prefix, core.tracker)
         self.path = path
         self.max_payload_bytes = max_payload_bytes
-        self.log = logging.LoggerAdapter(
-            logging.getLogger("tracker_homing"), {"tracker": self.tracker}
-        )
+        self.log = logging.LoggerAdapter(_log, {"tracker": self.tracker})
         self._homed_congestion = homed_congestion
         self._mavlink_out = mavlink_out
         self._pose_listener = pose_listener
@@ -420,7 +404,7 @@ class TrackerServer:
     def _status_json(self, doc: Status, mavlink_unrouted: dict[str, int] | None) -> bytes:
         out = None if self._mavlink_out is None else MavlinkOutStats(**self._mavlink_out.stats())
         doc = doc.model_copy(update={"mavlink_unrouted": mavlink_unrouted, "mavlink_out": out})
-        absent = {name for name in _MAVLINK_FIELDS if getattr(doc, name) is None}
+        absent = {name for name in STATUS_OPTIONAL_FIELDS if getattr(doc, name) is None}
         return doc.model_dump_json(exclude=absent).encode()
 
     # --- effects ------------------------------------------------------------------------
@@ -438,7 +422,7 @@ class TrackerServer:
                 self._on_calibration_changed(self.core)
         for holder, result in effects.replies:
             if holder is not None:  # the core hands back what command() was given
-                self._replies.put((cast(Replier, holder), result))
+                self._replies.put((holder, result))
 
     def _save(self, calibration: Calibration, effects: Effects) -> Effects:
         """Writes the proposal's file and resolves the proposal whatever happens."""
@@ -496,63 +480,3 @@ class TrackerServer:
                 replier.send(self.tracker, result)
             except Exception:
                 self.log.exception("reply of %s failed", result.command)
-
-
-def answering(
-    handler: Callable[[zenoh.Query], None],
-    *,
-    tracker: str | None = None,
-    command: str = "query",
-    refusals: tuple[type[Exception], ...] = (),
-) -> Callable[[zenoh.Query], None]:
-    """A queryable callback that always answers (a raising callback would leave silence).
-
-    An exception of ``refusals`` from ``handler`` is answered as ``bad_request`` with its text;
-    any other is logged and answered as ``internal``; both as a :class:`CommandFailure` of
-    ``command``, with ``tracker``.
-    """
-
-    where = {"tracker": tracker or "-"}
-
-    def callback(query: zenoh.Query) -> None:
-        try:
-            handler(query)
-        except Exception as exc:
-            if isinstance(exc, refusals):
-                result = failure(command, "bad_request", str(exc))
-            else:
-                _log.exception("query %s failed", query.selector, extra=where)
-                text = f"internal error: {type(exc).__name__}: {exc}"
-                result = failure(command, "internal", text)
-            try:
-                reply(query, tracker, result)
-            except Exception:
-                _log.exception("the error reply to %s failed", query.selector, extra=where)
-
-    return callback
-
-
-def reply_document(tracker: str | None, result: CommandResult) -> dict[str, object]:
-    """The reply of a command as a get receives it: ``result`` with ``tracker``."""
-    return {"tracker": tracker, **result.model_dump(mode="json")}
-
-
-def reply(query: zenoh.Query, tracker: str | None, result: CommandResult) -> None:
-    """Replies ``result`` (ok: ``reply``, failure: ``reply_err``) with ``tracker``, then drops.
-
-    A result that cannot be encoded is answered ``internal`` instead: the query always ends
-    with a reply, never with silence until the client's timeout.
-    """
-    try:
-        try:
-            payload = orjson.dumps(reply_document(tracker, result))
-        except (TypeError, ValueError) as exc:  # orjson.JSONEncodeError is a TypeError
-            _log.exception("the %s reply could not be encoded", result.command)
-            result = failure(result.command, "internal", f"the reply could not be encoded: {exc}")
-            payload = orjson.dumps(reply_document(tracker, result))
-        if result.ok:
-            query.reply(query.key_expr, payload, encoding=JSON)
-        else:
-            query.reply_err(payload, encoding=JSON)
-    finally:
-        query.drop()
