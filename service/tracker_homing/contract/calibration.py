@@ -5,7 +5,8 @@ records the key prefix the file belongs to and both spread figures of each windo
 peak, which the ``moved`` rule checks, and the RMS); version 3 records, in the homing, the
 parameters its points were taught under, which may differ from those in force when the file
 was saved (a zero taken after a restart with other parameters). Version 1 and 2 files are
-read and upgraded (:func:`upgrade_document`).
+read and upgraded (:func:`upgrade_document`). A file of any version may carry the ``tool`` a
+pivot calibration found (contract §10); a file without one has no tool.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .keys import TRACKER_ID_PATTERN
 from .params import HomingParams
-from .payloads import FrameQuality, FrameUncertainty, Matrix3, Quaternion, Vector3
+from .payloads import FrameQuality, FrameUncertainty, Matrix3, Quaternion, ToolOffset, Vector3
 
 CALIBRATION_FORMAT: Final = "tracker-homing/calibration"
 CALIBRATION_VERSION: Final = 3
@@ -92,12 +93,17 @@ class ZeroOffset(BaseModel):
 
 
 class CalibrationState(BaseModel):
-    """Homing and zeroing in force; either may be absent."""
+    """Homing, zeroing and the tool tip in force; each may be absent."""
 
     model_config = _MODEL
 
     homing: Homing | None = None
     zero: ZeroOffset | None = None
+    tool: ToolOffset | None = Field(
+        None,
+        description="the tool tip (pivot calibration): every position is the tip's; null: "
+        "positions are the tracker origin's",
+    )
 
 
 class Calibration(CalibrationState):

@@ -13,6 +13,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 MAX_WINDOW: Final = 100_000
 """Most samples one teach, zero or verify window may average (``avg_samples``, ``?samples=``)."""
+MAX_PIVOT_WINDOW: Final = 20_000
+"""Most samples one pivot window may hold (``pivot_samples``, ``?samples=``): its solution and
+its rotation range are computed under the tracker's lock."""
 
 
 class HomingParams(BaseModel):
@@ -63,4 +66,22 @@ class HomingParams(BaseModel):
         ge=0.01,
         le=180.0,
         description="a reference tracker turned more than this since homing: F_b moved [deg]",
+    )
+    pivot_samples: int = Field(
+        500,
+        ge=10,
+        le=MAX_PIVOT_WINDOW,
+        description="samples collected per pivot calibration of the tool tip",
+    )
+    pivot_min_rotation_deg: float = Field(
+        20.0,
+        ge=1.0,
+        le=180.0,
+        description="a pivot window whose orientations span less than this is refused [deg]",
+    )
+    pivot_max_rms_mm: float = Field(
+        1.0,
+        ge=0.01,
+        le=100.0,
+        description="a pivot solution with a larger RMS residual is refused [mm]",
     )

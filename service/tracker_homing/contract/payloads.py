@@ -69,6 +69,8 @@ ErrorCode = Literal[
     "too_close",
     "collinear",
     "moved",
+    "too_little_rotation",
+    "pivot_residual",
     "timeout",
     "cancelled",
     "shutting_down",
@@ -348,6 +350,36 @@ class VerifyResult(_Ok, _Window, _Flags):
     within_tolerance: bool
 
 
+class ToolOffset(BaseModel):
+    """The tool tip found by a pivot calibration (contract §10): every position the service
+    reports, teaches, zeroes or verifies is the tip's, ``p_tip_b = p_b + R_b,tr t_tr``."""
+
+    model_config = _CLOSED
+
+    tip_offset_m: Vector3 = Field(description="t_tr: the tip in the tracker frame F_tr [m]")
+    pivot_b: Vector3 = Field(description="the divot the tip rested in, in F_b [m]")
+    rms_mm: float = Field(ge=0.0, description="RMS of |R_i t_tr + p_i − p_pivot| [mm]")
+    rotation_range_deg: float = Field(
+        ge=0.0, le=180.0, description="largest angle between two orientations of the window"
+    )
+    samples: int = Field(ge=1, description="samples of the pivot window")
+
+
+class PivotResult(_Ok, ToolOffset):
+    """``pivot`` found the tool tip (and saved it): from now on every position is the tip's."""
+
+    command: Literal["pivot"]
+
+
+class ToolResult(_Ok):
+    """``tool``: the tool tip in force (null: none, positions are the tracker origin's), or
+    that it was cleared."""
+
+    command: Literal["tool"]
+    tool: ToolOffset | None = Field(description="the tool in force after the command")
+    cleared: bool = Field(description="true when this command removed the tool")
+
+
 ExportFormat = Literal["matrix", "xyz-quat", "kuka", "abb", "fanuc", "urdf", "tf2", "json"]
 """The conventions ``cmd/export`` writes the taught frame in (contract §10)."""
 
@@ -412,6 +444,14 @@ class VerifyReply(VerifyResult, _Replied):
 
 class ExportReply(ExportResult, _Replied):
     """Ok reply: the taught frame exported."""
+
+
+class PivotReply(PivotResult, _Replied):
+    """Ok reply: the tool tip found by a pivot calibration."""
+
+
+class ToolReply(ToolResult, _Replied):
+    """Ok reply: the tool tip in force, or cleared."""
 
 
 class CommandError(CommandFailure):
@@ -485,6 +525,14 @@ class RecordedVerify(VerifyResult, _At):
     """``status.verify``: the last verify that completed."""
 
 
+class RecordedPivot(PivotResult, _At):
+    """``status.last_result`` after a pivot calibration."""
+
+
+class RecordedTool(ToolResult, _At):
+    """``status.last_result`` after the tool was cleared."""
+
+
 class RecordedFailure(CommandFailure, _At):
     """``status.last_error``: the last command that failed."""
 
@@ -508,10 +556,12 @@ CommandReply = Annotated[
     | Annotated[LoadReply, Tag("load")]
     | Annotated[CancelReply, Tag("cancel")]
     | Annotated[VerifyReply, Tag("verify")]
-    | Annotated[ExportReply, Tag("export")],
+    | Annotated[ExportReply, Tag("export")]
+    | Annotated[PivotReply, Tag("pivot")]
+    | Annotated[ToolReply, Tag("tool")],
     Discriminator(_result_tag),
 ]
-"""The ok reply to ``get`` on ``cmd/<name>``: one of eight shapes (exactly one matches)."""
+"""The ok reply to ``get`` on ``cmd/<name>``: one of ten shapes (exactly one matches)."""
 
 RecordedResult = Annotated[
     Annotated[RecordedTeachPoint, Tag("teach-point")]
@@ -519,7 +569,9 @@ RecordedResult = Annotated[
     | Annotated[RecordedZero, Tag("zero")]
     | Annotated[RecordedReset, Tag("reset")]
     | Annotated[RecordedLoad, Tag("load")]
-    | Annotated[RecordedCancel, Tag("cancel")],
+    | Annotated[RecordedCancel, Tag("cancel")]
+    | Annotated[RecordedPivot, Tag("pivot")]
+    | Annotated[RecordedTool, Tag("tool")],
     Discriminator(_result_tag),
 ]
 """``status.last_result``: an ok reply without ``tracker``, with ``at`` (verify: ``verify``)."""
@@ -533,6 +585,8 @@ CommandResult = (
     | CancelResult
     | VerifyResult
     | ExportResult
+    | PivotResult
+    | ToolResult
     | CommandFailure
 )
 """What a command produces: one ok result or a failure (the reply without ``tracker``)."""
@@ -546,7 +600,7 @@ class PendingCommand(BaseModel):
 
     model_config = _CLOSED
 
-    command: Literal["teach", "zero", "verify"]
+    command: Literal["teach", "zero", "verify", "pivot"]
     point: int | None = Field(
         ge=1, le=3, description="the point a teach or verify averages; null for zero (or expected)"
     )

@@ -24,23 +24,27 @@ import numpy as np
 
 from ..contract.calibration import CalibrationState, Homing, Window, ZeroOffset
 from ..contract.calibration import ReferencePose as StoredReference
-from ..contract.params import MAX_WINDOW, HomingParams
+from ..contract.params import MAX_PIVOT_WINDOW, MAX_WINDOW, HomingParams
 from ..contract.payloads import (
     CancelResult,
     CommandFailure,
     CommandResult,
     ErrorCode,
     LoadResult,
+    PivotResult,
     Quaternion,
     ResetResult,
     TeachHomedResult,
     TeachPointResult,
+    ToolOffset,
+    ToolResult,
     Vector3,
     VerifyResult,
     ZeroResult,
 )
 from .averaging import WindowMean, average
 from .geometry import FrameRejected, PoseTransform, check_distance, frame_from_points, frame_quality
+from .pivot import MAX_TIP_OFFSET_M, solve_pivot, tip_position
 from .reference import (
     BaseChange,
     ReferencePose,
@@ -63,7 +67,7 @@ from .samples import Sample
 from .uncertainty import frame_uncertainty
 from .validation import MAX_ABS_ZERO_OFFSET_M, check_state
 
-AveragingCommand = Literal["teach", "zero", "verify"]
+AveragingCommand = Literal["teach", "zero", "verify", "pivot"]
 
 
 class Phase(Enum):
@@ -85,10 +89,11 @@ def failure(command: str, code: ErrorCode, message: str) -> CommandFailure:
 
 @dataclass(frozen=True)
 class Proposal:
-    """A completed homing or zeroing that takes effect once saved."""
+    """A completed homing, zeroing, pivot calibration or tool clearing that takes effect once
+    saved."""
 
     state: CalibrationState
-    result: TeachHomedResult | ZeroResult
+    result: TeachHomedResult | ZeroResult | PivotResult | ToolResult
 
 
 @dataclass(frozen=True)
@@ -240,6 +245,8 @@ class TrackerHoming:
         self._state = CalibrationState()
         self._change: BaseChange | None = None
         self._transform = PoseTransform()
+        self._tip: Vec3 | None = None
+        """t_tr of the tool in force [m] (every position is the tip's), or None."""
         self._sequence: list[Window] = []
         self._sequence_reference: StoredReference | None = None
         """The reference tracker's pose at P1 of the sequence being taught (contract §9)."""
@@ -305,7 +312,13 @@ class TrackerHoming:
         if self._proposal is not None:
             raise ProposalPending("accept() or refuse() the pending proposal before feeding")
         self._accepted += 1
-        position, quat = self._transform.apply(sample.position, sample.orientation)
+        tip = self._tip
+        p_b = (
+            sample.position
+            if tip is None
+            else tip_position(sample.position, sample.orientation, tip)
+        )
+        position, quat = self._transform.apply(p_b, sample.orientation)
         quat = quat_normalize(quat)
         rotmat = quat_to_matrix(quat)
         finished: CommandResult | Proposal | None = None
@@ -313,8 +326,8 @@ class TrackerHoming:
         if avg is not None:
             if now > avg.deadline:
                 finished = self._timeout(avg)
-            else:
-                avg.positions.append(sample.position)
+            else:  # a pivot solves for the tip: it collects the tracker origin
+                avg.positions.append(sample.position if avg.command == "pivot" else p_b)
                 avg.quats.append(sample.orientation)
                 if len(avg.positions) >= avg.target:
                     finished = self._complete(avg)
@@ -390,7 +403,7 @@ class TrackerHoming:
         self._enter("reset")
         ended = self._end_averaging("cancelled", "was cancelled by reset")
         self._clear_sequence()
-        self._set_state(CalibrationState())
+        self._set_state(CalibrationState(tool=self._state.tool))  # reset keeps the tool
         return ended, ResetResult(
             ok=True,
             command="reset",
@@ -430,7 +443,7 @@ class TrackerHoming:
         if problem is not None:
             return failure("load", "invalid_file", f"the calibration is inconsistent: {problem}")
         self._clear_sequence()
-        self._set_state(CalibrationState(homing=state.homing, zero=state.zero))
+        self._set_state(CalibrationState(homing=state.homing, zero=state.zero, tool=state.tool))
         return LoadResult(ok=True, command="load", message="calibration loaded", **self._flags())
 
     @property
@@ -447,10 +460,12 @@ class TrackerHoming:
         self._change = change
         self._transform = _transform_for(self._state, change)
 
-    def accept(self, proposal: Proposal) -> TeachHomedResult | ZeroResult:
+    def accept(
+        self, proposal: Proposal
+    ) -> TeachHomedResult | ZeroResult | PivotResult | ToolResult:
         """Applies a proposal once it has been saved."""
         self._resolve(proposal)
-        if proposal.result.command == "teach":
+        if proposal.result.command != "zero":  # a new frame, or points taught with another tip
             self._clear_sequence()
         self._set_state(proposal.state)
         return proposal.result
@@ -459,6 +474,128 @@ class TrackerHoming:
         """Drops a proposal that could not be saved; the state stays as it was."""
         self._resolve(proposal)
         return failure(proposal.result.command, code, message)
+
+    # --- the tool tip (contract §10) -----------------------------------------------------
+
+    @property
+    def tool(self) -> ToolOffset | None:
+        """The tool tip in force, or None (positions are the tracker origin's)."""
+        return self._state.tool
+
+    def start_pivot(
+        self, now: float, samples: int | None = None, timeout_s: float | None = None
+    ) -> CommandFailure | None:
+        """Starts collecting a pivot window (the tip rests in a divot, the tracker turns
+        about it); None when started, else the refusal."""
+        target = self.params.pivot_samples if samples is None else samples
+        if not 10 <= target <= MAX_PIVOT_WINDOW:
+            return failure(
+                "pivot", "bad_request", f"samples must be 10 … {MAX_PIVOT_WINDOW}, not {target}"
+            )
+        return self._start("pivot", now, target, timeout_s)
+
+    def tool_result(self) -> ToolResult:
+        """``cmd/tool`` (get): the tool in force."""
+        self._enter("tool")
+        tool = self._state.tool
+        if tool is None:
+            message = "no tool: positions are the tracker origin's"
+        else:
+            t = tool.tip_offset_m
+            message = (
+                f"tool tip at ({t.x * 1000:.2f}, {t.y * 1000:.2f}, {t.z * 1000:.2f}) mm in the "
+                f"tracker frame (pivot RMS {tool.rms_mm:.3f} mm)"
+            )
+        return ToolResult(ok=True, command="tool", message=message, tool=tool, cleared=False)
+
+    def clear_tool(self) -> Proposal | ToolResult | CommandFailure:
+        """``cmd/tool`` with ``{"clear": true}``: a proposal without the tool (saved, then
+        accepted), the no-op result when there is none, or ``busy`` while a window averages."""
+        busy = self._enter("tool", idle=True)
+        if busy is not None:
+            return busy
+        if self._state.tool is None:
+            return ToolResult(
+                ok=True, command="tool", message="no tool to clear", tool=None, cleared=False
+            )
+        state = self._state.model_copy(update={"tool": None})
+        result = ToolResult(
+            ok=True,
+            command="tool",
+            message="tool cleared: positions are the tracker origin's again"
+            + self._retake_advice(),
+            tool=None,
+            cleared=True,
+        )
+        self._proposal = Proposal(state, result)
+        return self._proposal
+
+    def _pivoted(self, avg: _Averaging) -> Proposal | CommandFailure:
+        """The tool tip of a full pivot window, refused with too little rotation, a large
+        residual or an implausible tip."""
+        quats = np.array(avg.quats)
+        quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+        rotations = np.array([quat_to_matrix(tuple(q)) for q in quats])
+        solution = solve_pivot(np.array(avg.positions), rotations)
+        limits = self.params
+        if solution.rotation_range_deg < limits.pivot_min_rotation_deg:
+            return failure(
+                "pivot",
+                "too_little_rotation",
+                f"the tracker turned through {solution.rotation_range_deg:.1f} deg during the "
+                f"pivot; it needs at least {limits.pivot_min_rotation_deg:g} deg: keep the tip in "
+                "the divot and tilt the tracker further, in more than one direction",
+            )
+        if solution.rms_mm > limits.pivot_max_rms_mm:
+            return failure(
+                "pivot",
+                "pivot_residual",
+                f"the pivot residual is {solution.rms_mm:.2f} mm RMS (limit "
+                f"{limits.pivot_max_rms_mm:g} mm): the tip slid in the divot or the tracking was "
+                "noisy; hold the tip still in the divot and try again",
+            )
+        tip_m = float(np.linalg.norm(solution.tip_offset_tr))
+        if tip_m > MAX_TIP_OFFSET_M:
+            return failure(
+                "pivot",
+                "pivot_residual",
+                f"the tip found is {tip_m:.2f} m from the tracker, more than "
+                f"{MAX_TIP_OFFSET_M:g} m: the window does not pin a tip down; try again",
+            )
+        tool = ToolOffset(
+            tip_offset_m=Vector3.of(solution.tip_offset_tr),
+            pivot_b=Vector3.of(solution.pivot_b),
+            rms_mm=solution.rms_mm,
+            rotation_range_deg=min(180.0, solution.rotation_range_deg),
+            samples=len(avg.positions),
+        )
+        t = tool.tip_offset_m
+        result = PivotResult(
+            ok=True,
+            command="pivot",
+            message=f"tool tip at ({t.x * 1000:.2f}, {t.y * 1000:.2f}, {t.z * 1000:.2f}) mm in "
+            f"the tracker frame, {tool.rms_mm:.3f} mm RMS over "
+            f"{tool.rotation_range_deg:.1f} deg of rotation; every position is now the tip's"
+            + self._retake_advice(),
+            **tool.model_dump(),
+        )
+        self._proposal = Proposal(self._state.model_copy(update={"tool": tool}), result)
+        return self._proposal
+
+    def _retake_advice(self) -> str:
+        """What a change of tool leaves behind: a homing or zero taken with the other tip."""
+        taken = [
+            name
+            for name, there in (
+                ("homing", self.home_done),
+                ("zero", self.zero_done),
+                ("points taught so far", bool(self._sequence)),
+            )
+            if there
+        ]
+        if not taken:
+            return ""
+        return f"; the {' and '.join(taken)} were taken with the other tip: take them again"
 
     # --- internals ---------------------------------------------------------------------
 
@@ -529,6 +666,8 @@ class TrackerHoming:
             )
 
     def _judge_window(self, avg: _Averaging) -> CommandResult | Proposal:
+        if avg.command == "pivot":  # the tracker turns on purpose: no spread rule
+            return self._pivoted(avg)
         mean = average(avg.positions, avg.quats)
         window = mean.window
         limits = self.params
@@ -666,7 +805,9 @@ class TrackerHoming:
             zero_done=zero is not None,
             teach_point_order=3,
         )
-        self._proposal = Proposal(CalibrationState(homing=homing, zero=zero), result)
+        self._proposal = Proposal(
+            CalibrationState(homing=homing, zero=zero, tool=self._state.tool), result
+        )
         return self._proposal
 
     def _zeroed(self, mean: WindowMean) -> Proposal | CommandFailure:
@@ -703,7 +844,9 @@ class TrackerHoming:
             zero_done=True,
             teach_point_order=self.teach_point_order,
         )
-        self._proposal = Proposal(CalibrationState(homing=homing, zero=zero), result)
+        self._proposal = Proposal(
+            CalibrationState(homing=homing, zero=zero, tool=self._state.tool), result
+        )
         return self._proposal
 
     def _verified(self, target: VerifyTarget, mean: WindowMean) -> VerifyResult:
@@ -755,6 +898,8 @@ class TrackerHoming:
             self._change = None  # a correction belongs to the homing it was measured for
         self._state = state
         self._transform = _transform_for(state, self._change)
+        tool = state.tool
+        self._tip = None if tool is None else tool.tip_offset_m.as_tuple()
 
     def _flags(self) -> _Flags:
         return {

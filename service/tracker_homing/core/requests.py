@@ -23,7 +23,7 @@ from ..contract.keys import COMMANDS
 from ..contract.payloads import CommandFailure
 from .homing import VerifyTarget, failure
 
-CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify"]
+CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify", "pivot", "tool"]
 PutKind = Literal["executed", "falling_edge", "invalid", "not_put"]
 """What a sample on ``cmd/<name>`` did: ``not_put`` is any other sample kind (a DELETE)."""
 
@@ -31,6 +31,7 @@ _PARAMETERS: dict[str, frozenset[str]] = {
     "teach": frozenset({"samples", "timeout"}),
     "zero": frozenset({"samples", "timeout"}),
     "verify": frozenset({"samples", "timeout", "point"}),
+    "pivot": frozenset({"samples", "timeout"}),
 }
 _MAX_REQUEST_PAYLOAD = 4096
 _WHOLE_NUMBER = re.compile(r"[+-]?[0-9]{1,18}")
@@ -50,6 +51,8 @@ class Request:
     samples: int | None = None
     timeout_s: float | None = None
     verify: VerifyTarget | None = None
+    clear_tool: bool = False
+    """``tool`` only: remove the tool (a put of ``{"clear": true}``); false: read it."""
 
 
 def query_parameters(text: str) -> dict[str, str]:
@@ -91,6 +94,13 @@ def parse_get(
         )
     samples = None if samples_text is None else int(samples_text)
     timeout = None if timeout_text is None else float(timeout_text)
+    if name == "tool" and payload and payload.strip():
+        return failure(
+            "tool",
+            "bad_request",
+            'a get on cmd/tool only reads the tool; clear it with a put of {"clear": true} '
+            "(a change, which read rights cannot make)",
+        )
     if name != "verify":
         return Request(name, samples, timeout)
     target = _verify_target(parameters.get("point"), payload)
@@ -119,6 +129,8 @@ def parse_put(name: CommandName, payload: bytes) -> Request | PutKind:
 
     A verify put may carry ``{"point": N}`` or ``{"expected": {...}}`` instead of a trigger.
     """
+    if name == "tool":  # only {"clear": true}: a trigger would read the tool to nobody
+        return Request(name, clear_tool=True) if _is_clear(payload) else "invalid"
     if name == "verify" and payload.lstrip().startswith(b"{"):
         target = _verify_target(None, payload)
         return "invalid" if isinstance(target, CommandFailure) else Request(name, verify=target)
@@ -128,6 +140,17 @@ def parse_put(name: CommandName, payload: bytes) -> Request | PutKind:
     if name == "verify":
         return Request(name, verify=VerifyTarget())
     return Request(name)
+
+
+def _is_clear(payload: bytes) -> bool:
+    """True for the payload ``{"clear": true}``."""
+    if len(payload) > _MAX_REQUEST_PAYLOAD:
+        return False
+    try:
+        doc = orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        return False
+    return type(doc) is dict and doc == {"clear": True} and doc["clear"] is True
 
 
 def _verify_target(point_text: str | None, payload: bytes | None) -> VerifyTarget | CommandFailure:

@@ -228,9 +228,11 @@ class TrackerCore:
             )
             return effects
         homing = self.homing
-        if request.name in ("teach", "zero", "verify"):
+        if request.name in ("teach", "zero", "verify", "pivot"):
             if request.name == "teach":
                 refusal = homing.start_teach(now, request.samples, request.timeout_s)
+            elif request.name == "pivot":
+                refusal = homing.start_pivot(now, request.samples, request.timeout_s)
             elif request.name == "zero":
                 refusal = homing.start_zero(now, request.samples, request.timeout_s)
             else:
@@ -259,9 +261,33 @@ class TrackerCore:
             if ended is not None:
                 self._finish(ended, self._take_holder(), wall, effects)
             self._finish(cancelled, holder, wall, effects)
+        elif request.name == "tool":
+            self._tool(request.clear_tool, holder, wall, effects, source)
         else:
             raise ValueError(f"{request.name} is not run by command(); load() reads a file")
         return effects
+
+    def _tool(
+        self,
+        clear: bool,
+        holder: Holder | None,
+        wall: float,
+        effects: Effects,
+        source: Literal["query", "put"] | None,
+    ) -> None:
+        """``cmd/tool``: the tool in force (a read, never recorded), or its clearing, saved
+        like a homing before it takes effect."""
+        if not clear:
+            effects.replies.append((holder, self.homing.tool_result()))
+            return
+        outcome = self.homing.clear_tool()
+        if not isinstance(outcome, Proposal):
+            self._finish(outcome, holder, wall, effects)
+            return
+        self._proposal = outcome
+        self._holder = holder
+        self._source = source or ("put" if holder is None else "query")
+        effects.save = self._calibration_of(outcome, wall)
 
     def load(
         self, loaded: Calibration | LoadFailure, holder: Holder | None, wall: float
@@ -572,6 +598,7 @@ class TrackerCore:
             parameters=self.params,
             homing=state.homing,
             zero=state.zero,
+            tool=state.tool,
         )
 
     # --- internals -------------------------------------------------------------------
@@ -584,6 +611,7 @@ class TrackerCore:
             parameters=self.params,
             homing=proposal.state.homing,
             zero=proposal.state.zero,
+            tool=proposal.state.tool,
         )
 
     def _require_no_proposal(self) -> None:

@@ -19,8 +19,9 @@ import numpy as np
 
 from ..contract.calibration import CalibrationState, Homing, Window, ZeroOffset
 from ..contract.params import MAX_WINDOW, HomingParams
-from ..contract.payloads import Quaternion, Vector3
+from ..contract.payloads import Quaternion, ToolOffset, Vector3
 from .geometry import FrameRejected, frame_from_points, frame_quality
+from .pivot import MAX_TIP_OFFSET_M
 from .rotations import FloatArray, rotation_error
 from .samples import MAX_ABS_POSITION_M
 from .uncertainty import frame_uncertainty
@@ -50,6 +51,8 @@ def _problems(state: CalibrationState, params: HomingParams) -> Iterator[str]:
         yield from _homing_problems(homing, homing.parameters)
     if zero is not None:
         yield from _zero_problems(zero, homing, params)
+    if state.tool is not None:
+        yield from _tool_problems(state.tool)
 
 
 def _homing_problems(homing: Homing, params: HomingParams) -> Iterator[str]:
@@ -154,6 +157,17 @@ def _spread_problems(name: str, window: Window | ZeroOffset, params: HomingParam
         or window.rms_deg > window.spread_deg + tolerance
     ):
         yield f"{name} has an RMS spread larger than its peak spread"
+
+
+def _tool_problems(tool: ToolOffset) -> Iterator[str]:
+    """A tip within MAX_TIP_OFFSET_M of the tracker (what a pivot accepts), a pivot point
+    within the bounds of a tip position."""
+    yield from _position_problems("tool.tip_offset_m", tool.tip_offset_m, MAX_TIP_OFFSET_M)
+    tip = _array(tool.tip_offset_m)
+    if np.all(np.isfinite(tip)) and float(np.linalg.norm(tip)) > MAX_TIP_OFFSET_M:
+        yield f"tool.tip_offset_m is more than {MAX_TIP_OFFSET_M:g} m from the tracker"
+    bound = MAX_ABS_POSITION_M + MAX_TIP_OFFSET_M
+    yield from _position_problems("tool.pivot_b", tool.pivot_b, bound)
 
 
 def _position_problems(name: str, p: Vector3, bound: float) -> Iterator[str]:

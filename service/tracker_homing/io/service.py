@@ -283,7 +283,7 @@ class HomingService:
                     rest[-1][:80],
                     "bad_request",
                     f"unknown command {rest[-1][:80]!r}; use teach, zero, reset, load, cancel, "
-                    "verify or export",
+                    "verify, pivot, tool or export",
                 ),
             )
             return

@@ -9,8 +9,11 @@ tracker would report, raw samples in F_b (contract §5)::
     R_b,tr = R_bc R_c,tr Exp([n_r]x)       n_r ~ N(0, noise_deg^2) per axis [deg → rad]
 
 The orientation noise is a rotation vector applied in the tracker frame; each
-quaternion is sent as q or -q at random. ``seq`` counts up from 0 and ``stamp``
-is the wall time [s]. The ground truth never leaves the simulator except through
+quaternion is sent as q or -q at random. A tracker that carries a tool (``tip_offset_m``,
+t_tr in F_tr) is told where the tool's TIP is: it reports its own origin,
+``p_b = p_tip_b − R_b,tr t_tr`` (plus the noise), and :meth:`SimulatedTracker.wobble` turns it
+about a tip held still, as a person does for a pivot calibration. ``seq`` counts up from 0
+and ``stamp`` is the wall time [s]. The ground truth never leaves the simulator except through
 :attr:`SimulatedTracker.truth` and the ``sim/truth`` queryable, so a test can
 check that the service recovers it.
 
@@ -394,6 +397,7 @@ class SimulatedTracker:
         random_signs: bool = True,
         congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.BLOCK,
         extra_sinks: Sequence[SampleSink] = (),
+        tip_offset_m: Vec3 | None = None,
     ) -> None:
         if not rate_hz > 0.0 or not math.isfinite(rate_hz):
             raise ValueError("rate_hz must be positive")
@@ -420,10 +424,13 @@ class SimulatedTracker:
         self._congestion_control = congestion_control
         self._extra_sinks = list(extra_sinks)
         self._sinks: list[SampleSink] = []
+        self.tip_offset_m: Vec3 | None = None if tip_offset_m is None else _as_vec3(tip_offset_m)
+        """t_tr of the tool the tracker carries [m], or None: the commanded pose is the tip's."""
+        self._wobble: _WobbleScript | None = None
 
         # Commanded pose in F_c and its noise-free image in F_b (swapped as one tuple).
         self._commanded: tuple[Vec3, Quat] = ((0.0, 0.0, 0.0), IDENTITY_QUAT)
-        self._target_b: tuple[Vec3, Quat] = self._truth.to_base(*self._commanded)
+        self._target_b: tuple[Vec3, Quat] = self._origin_b(self._truth, *self._commanded)
         self._pending_jump: tuple[int, Vec3] | None = None  # (at samples_sent, offset in F_c)
 
         self._emit_lock = threading.Lock()  # one sample at a time: seq, noise, sinks
@@ -525,7 +532,20 @@ class SimulatedTracker:
         q = as_quat(rotation_c)
         with self._emit_lock:
             self._pending_jump = None
+            self._wobble = None
             self._set_commanded(p, q)
+
+    def wobble(self, tilt_deg: float = 30.0, period_s: float = 2.0) -> None:
+        """Turn about the commanded position (the tip, with a tool) as in a pivot calibration:
+        the orientation tilts by ``tilt_deg`` from the commanded one, the direction of the tilt
+        going round once every ``period_s`` [s] of samples, until :meth:`move_to`."""
+        if not (0.0 < tilt_deg <= 90.0 and 0.0 < period_s <= 3600.0):
+            raise ValueError("the wobble needs 0 < tilt_deg <= 90 and 0 < period_s <= 3600")
+        with self._emit_lock:
+            p, q = self._commanded
+            self._wobble = _WobbleScript(
+                p, q, math.radians(tilt_deg), period_s * self.rate_hz, self._seq
+            )
 
     def jump(self, offset_c: Sequence[float] = (0.01, 0.0, 0.0), after_samples: int = 0) -> None:
         """Move the commanded position by ``offset_c`` [m, F_c] after ``after_samples`` samples.
@@ -581,13 +601,25 @@ class SimulatedTracker:
         """
         with self._emit_lock:
             self._truth = truth
-            self._target_b = truth.to_base(*self._commanded)
+            self._target_b = self._origin_b(truth, *self._commanded)
             return self._seq
 
     # ------------------------------------------------------------------ internals
     def _set_commanded(self, p: Vec3, q: Quat) -> None:
         self._commanded = (p, q)
-        self._target_b = self._truth.to_base(p, q)
+        self._target_b = self._origin_b(self._truth, p, q)
+
+    def _origin_b(self, truth: SimTruth, p_c: Vec3, q_c: Quat) -> tuple[Vec3, Quat]:
+        """The noise-free pose in F_b of the tracker origin when the tip is at ``p_c``."""
+        p_b, q_b = truth.to_base(p_c, q_c)
+        t = self.tip_offset_m
+        if t is None:
+            return p_b, q_b
+        r = quat_to_matrix(q_b)
+        return (
+            tuple(p_b[i] - (r[i][0] * t[0] + r[i][1] * t[1] + r[i][2] * t[2]) for i in range(3)),  # type: ignore[return-value]
+            q_b,
+        )
 
     def _apply_offset(self, offset: Vec3) -> None:
         (x, y, z), q = self._commanded
@@ -600,6 +632,10 @@ class SimulatedTracker:
 
     def _next_sample(self) -> SimSample:
         """Caller holds ``_emit_lock``."""
+        if self._wobble is not None:
+            p, q = self._wobble.at(self._seq)
+            self._commanded = (p, q)
+            self._target_b = self._origin_b(self._truth, p, q)
         if self._pending_jump is not None and self._seq >= self._pending_jump[0]:
             offset = self._pending_jump[1]
             self._pending_jump = None
@@ -662,12 +698,36 @@ class SimulatedTracker:
                     next_t = time.monotonic()
 
 
+@dataclass(frozen=True, slots=True)
+class _WobbleScript:
+    """A turn about a fixed point: R_c,tr(k) = R · Exp(tilt · (cos φ_k, sin φ_k, 0)), with
+    φ_k = 2π (k − k_0) / period_samples, the position held (the tip, with a tool)."""
+
+    position: Vec3
+    orientation: Quat
+    tilt_rad: float
+    period_samples: float
+    first_seq: int = 0
+
+    def at(self, seq: int) -> tuple[Vec3, Quat]:
+        phase = 2.0 * math.pi * (seq - self.first_seq) / self.period_samples
+        half = 0.5 * self.tilt_rad
+        tilt = (
+            math.cos(half),
+            math.sin(half) * math.cos(phase),
+            math.sin(half) * math.sin(phase),
+            0.0,
+        )
+        return self.position, quat_normalize(quat_multiply(self.orientation, tilt))
+
+
 class SimulatedCell:
     """Several simulated trackers sharing one hidden base frame, as in one ``sim`` process.
 
     The base frame comes from ``seed`` (or ``truth``) exactly as a lone
     :class:`SimulatedTracker`'s would; tracker ``i`` draws its noise from ``seed + i``.
-    ``extra_sinks`` maps tracker ids to their extra sinks. Thread-safe like the trackers.
+    ``extra_sinks`` maps tracker ids to their extra sinks; ``tip_offset_m`` is the tool every
+    tracker carries (None: none). Thread-safe like the trackers.
     """
 
     def __init__(
@@ -684,6 +744,7 @@ class SimulatedCell:
         rotmat: bool = False,
         congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.BLOCK,
         extra_sinks: Mapping[str, Sequence[SampleSink]] | None = None,
+        tip_offset_m: Vec3 | None = None,
     ) -> None:
         if not tracker_ids or len(set(tracker_ids)) != len(tracker_ids):
             raise ValueError("a simulated cell needs distinct tracker ids")
@@ -702,6 +763,7 @@ class SimulatedCell:
                 rotmat=rotmat,
                 congestion_control=congestion_control,
                 extra_sinks=(extra_sinks or {}).get(tracker_id, ()),
+                tip_offset_m=tip_offset_m,
             )
             for i, tracker_id in enumerate(tracker_ids)
         }
