@@ -1,5 +1,5 @@
 """The one-shot client commands: teach, zero, verify, cancel, reset, load, status,
-calibration, export, and ``sim goto`` / ``sim base``.
+calibration, export, pivot, tool, and ``sim goto`` / ``sim base`` / ``sim pivot``.
 
 Each prints the reply JSON on stdout (``status`` on a terminal: a summary, and ``export``:
 the exported text, unless ``--json``) and exits with
@@ -58,8 +58,11 @@ HANDLERS: dict[str, Handler] = {
     "status": lambda c, a, t: c.status(timeout_s=t),
     "calibration": lambda c, a, t: c.calibration(timeout_s=t),
     "export": lambda c, a, t: c.export(a.format, a.inverse, timeout_s=t),
+    "pivot": lambda c, a, t: c.pivot(samples=a.samples, timeout_s=t),
+    "tool": lambda c, a, t: c.clear_tool(timeout_s=t) if a.clear else c.tool(timeout_s=t),
     "goto": lambda c, a, t: c.sim_goto((a.x, a.y, a.z), a.rpy_deg, timeout_s=t),
     "base": lambda c, a, t: c.sim_base(a.translate_mm, a.rotate_deg, timeout_s=t),
+    "sim pivot": lambda c, a, t: c.sim_pivot(a.tilt_deg, a.period_s, timeout_s=t),
 }
 """The request of each command (``goto`` and ``base`` are ``sim goto`` and ``sim base``)."""
 

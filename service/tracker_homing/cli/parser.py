@@ -138,6 +138,31 @@ def _add_export(commands: argparse._SubParsersAction[Any], timeout_s: float) -> 
     export.add_argument("--json", action="store_true", help="the whole reply as JSON")
 
 
+def _add_tool(commands: argparse._SubParsersAction[Any]) -> None:
+    from ..contract.params import MAX_PIVOT_WINDOW
+    from ..io.client import DEFAULT_AVERAGING_TIMEOUT_S, DEFAULT_TIMEOUT_S
+
+    pivot = _add_client(
+        commands,
+        "pivot",
+        "calibrate the tool tip: rest it in a divot and turn the tracker about it (held until "
+        "the window is collected)",
+        DEFAULT_AVERAGING_TIMEOUT_S,
+    )
+    pivot.add_argument(
+        "--samples",
+        type=number(int, ge=10, le=MAX_PIVOT_WINDOW),
+        metavar="N",
+        help="samples to collect (default: the service's pivot_samples)",
+    )
+    tool = _add_client(
+        commands, "tool", "print the tool tip in force, or remove it (--clear)", DEFAULT_TIMEOUT_S
+    )
+    tool.add_argument(
+        "--clear", action="store_true", help="remove the tool: positions are the tracker's again"
+    )
+
+
 def _add_sim(commands: argparse._SubParsersAction[Any]) -> None:
     from ..io.client import DEFAULT_TIMEOUT_S
     from .sim import add_sim_arguments
@@ -150,7 +175,7 @@ def _add_sim(commands: argparse._SubParsersAction[Any]) -> None:
     )
     add_sim_arguments(sim)
     sim.set_defaults(run=_sim)
-    controls = sim.add_subparsers(dest="sim_control", metavar="{goto,base}")
+    controls = sim.add_subparsers(dest="sim_control", metavar="{goto,base,pivot}")
     goto = _add_client(
         controls, "goto", "move a simulated tracker to a pose in F_c", DEFAULT_TIMEOUT_S
     )
@@ -185,6 +210,27 @@ def _add_sim(commands: argparse._SubParsersAction[Any]) -> None:
         default=(0.0, 0.0, 0.0),
         metavar=("ROLL", "PITCH", "YAW"),
         help="rotation of F_b about its origin, R = Rz(yaw) Ry(pitch) Rx(roll) (default 0 0 0)",
+    )
+    wobble = _add_client(
+        controls,
+        "pivot",
+        "turn a simulated tracker about its tool tip (where it is), as for a pivot calibration",
+        DEFAULT_TIMEOUT_S,
+    )
+    wobble.set_defaults(client_command="sim pivot")
+    wobble.add_argument(
+        "--tilt-deg",
+        type=number(gt=0.0, le=90.0),
+        default=30.0,
+        metavar="DEG",
+        help="tilt from the orientation it has now (default 30)",
+    )
+    wobble.add_argument(
+        "--period-s",
+        type=number(gt=0.0, le=3600.0),
+        default=2.0,
+        metavar="S",
+        help="one round of the tilt's direction (default 2)",
     )
 
 
@@ -234,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "status":
             sub.add_argument("--json", action="store_true", help="JSON even on a terminal")
     _add_export(commands, DEFAULT_TIMEOUT_S)
+    _add_tool(commands)
     watch = commands.add_parser("watch", help="show the live homed pose")
     add_tracker_options(watch)
     add_connection_options(watch, DEFAULT_TIMEOUT_S, "wait this long for Zenoh at the start")

@@ -6,7 +6,9 @@ SIGINT/SIGTERM (or ``--duration``) and serves, for every tracker ``{id}`` it sim
 
 - ``{prefix}/{id}/sim/goto``: move that tracker to a pose in F_c;
 - ``{prefix}/{id}/sim/base``: move the shared F_b (every tracker of this process);
-- ``{prefix}/{id}/sim/truth``: the hidden ``r_bc``/``p_bc`` now in force.
+- ``{prefix}/{id}/sim/truth``: the hidden ``r_bc``/``p_bc`` now in force;
+- ``{prefix}/{id}/sim/pivot``: turn that tracker about where it is (its tool's tip, with
+  ``--tip-offset-mm``) until the next ``goto``: a wobble for a pivot calibration.
 
 With ``--mavlink-out`` the samples go out as MAVLink ``VISION_POSITION_ESTIMATE`` instead
 of Zenoh raw (unless ``--zenoh-raw``).
@@ -39,6 +41,7 @@ from ..sim.simulator import (
     SimulatedCell,
     SimulatedTracker,
     parse_base_json,
+    parse_pivot_json,
     parse_pose_json,
 )
 from .arguments import (
@@ -126,6 +129,15 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         metavar=("ID", "X", "Y", "Z"),
         help="initial position of tracker ID in F_c [m] (repeatable)",
     )
+    parser.add_argument(
+        "--tip-offset-mm",
+        type=number(ge=-2000.0, le=2000.0),
+        nargs=3,
+        default=None,
+        metavar=("X", "Y", "Z"),
+        help="every tracker carries a tool with its tip here, in the tracker frame [mm]: the "
+        "commanded pose (--position, sim goto, sim pivot) is the tip's (default: no tool)",
+    )
     add_duration_option(parser)
     mavlink = parser.add_argument_group("MAVLink output (instead of Zenoh raw; one --tracker)")
     mavlink.add_argument(
@@ -197,6 +209,14 @@ def initial_positions(
             raise CommandFailed(f"--position-of {tracker}: {exc}", ExitCode.USAGE) from None
         positions[tracker] = (px, py, pz)
     return positions
+
+
+def tip_offset_m(namespace: argparse.Namespace) -> tuple[float, float, float] | None:
+    """``--tip-offset-mm`` in metres, or None without it."""
+    if namespace.tip_offset_mm is None:
+        return None
+    x, y, z = (float(v) / 1000.0 for v in namespace.tip_offset_mm)
+    return (x, y, z)
 
 
 def publishes_zenoh_raw(namespace: argparse.Namespace) -> bool:
@@ -294,7 +314,24 @@ def _declare_for(
         doc = {"ok": True, "tracker": tracker, **sim.truth.to_json()}
         _reply_json(query, {**doc, "base_offset": cell.base.offset.to_json()})
 
-    handlers = {"goto": goto, "base": base, "truth": truth}
+    def pivot(query: zenoh.Query) -> None:
+        doc = parse_pivot_json(query.payload.to_bytes() if query.payload is not None else b"{}")
+        sim.wobble(doc["tilt_deg"], doc["period_s"])
+        position, _q = sim.commanded
+        tip = sim.tip_offset_m
+        _reply_json(
+            query,
+            {
+                "ok": True,
+                "tracker": tracker,
+                **doc,
+                "position": vector_json(position),
+                "tip_offset_m": None if tip is None else vector_json(tip),
+                "seq": sim.samples_sent,
+            },
+        )
+
+    handlers = {"goto": goto, "base": base, "truth": truth, "pivot": pivot}
     return [
         session.declare_queryable(
             TrackerKeys(sim.prefix, tracker).sim(control),
@@ -343,6 +380,7 @@ def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = 
             seed=namespace.seed,
             rotmat=namespace.rotmat,
             extra_sinks={trackers[0]: extra},
+            tip_offset_m=tip_offset_m(namespace),
         )
         for tracker, sim in cell.trackers.items():
             sim.move_to(positions[tracker])
@@ -356,7 +394,7 @@ def run_sim(namespace: argparse.Namespace, stop_event: threading.Event | None = 
                 ]
                 log.info(
                     "sim: tracker %s publishing %s at %g Hz (noise %g mm, %g deg, seed %d); "
-                    "control on %s/%s/sim/{goto,base,truth}",
+                    "control on %s/%s/sim/{goto,base,truth,pivot}",
                     sim.tracker_id,
                     " and ".join(targets) or "nowhere",
                     sim.rate_hz,

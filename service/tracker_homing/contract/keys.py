@@ -17,7 +17,7 @@ _PREFIX = re.compile(r"[A-Za-z0-9_-]{1,64}(/[A-Za-z0-9_-]{1,64}){0,7}")
 COMMANDS = ("teach", "zero", "reset", "load", "cancel", "verify", "pivot", "tool")
 EXPORT = "export"
 """``cmd/export``: a get that reads the taught frame; it changes nothing, so it is no command."""
-SIM_CONTROLS = ("goto", "base", "truth")
+SIM_CONTROLS = ("goto", "base", "truth", "pivot")
 
 
 def check_tracker_id(tracker_id: str) -> str:
@@ -89,7 +89,8 @@ class TrackerKeys:
         return f"{self.base}/cmd/{name}"
 
     def sim(self, control: str) -> str:
-        """``{prefix}/{id}/sim/{control}``: the simulator's ``goto``, ``base`` or ``truth``."""
+        """``{prefix}/{id}/sim/{control}``: the simulator's ``goto``, ``base``, ``truth`` or
+        ``pivot``."""
         if control not in SIM_CONTROLS:
             raise ValueError(f"unknown simulator control {control!r}")
         return f"{self.base}/sim/{control}"

@@ -493,6 +493,40 @@ class TrackerClient:
         except ClientError:
             return None
 
+    # --- the tool tip (contract §10) -----------------------------------------------------
+    def pivot(
+        self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S
+    ) -> Reply:
+        """Pivot calibration of the tool tip (held until its window is collected and solved)."""
+        return self.averaging("pivot", timeout_s=timeout_s, samples=samples)
+
+    def tool(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """The tool tip in force (a read)."""
+        return self.request(self.keys.cmd("tool"), "tool", timeout_s=timeout_s)
+
+    def clear_tool(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """Removes the tool: a put of ``{"clear": true}`` on ``cmd/tool`` (a change, which a get
+        cannot make, so that read rights never clear it: contract §11). A put has no reply: the
+        outcome is the tool result or failure the service records in ``status`` next."""
+        what = self._what("tool clear")
+        deadline = time.monotonic() + timeout_s
+        before = self.status(timeout_s=timeout_s)
+        if not before.ok or not isinstance(before.doc, dict):
+            return before
+        self.session.put(self.keys.cmd("tool"), b'{"clear": true}', encoding=JSON)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                raise NoReply(f"no outcome of {what} in status within {_secs(timeout_s)} s")
+            if self.stop is None:
+                time.sleep(_POLL_S)
+            elif self.stop.wait(_POLL_S):
+                raise Interrupted(f"interrupted while waiting for the outcome of {what}")
+            now = self.status(timeout_s=left)
+            outcome = _tool_outcome(before.doc, now.doc, self.tracker) if now.ok else None
+            if outcome is not None:
+                return outcome
+
     # --- the simulator ------------------------------------------------------------------
     def sim_goto(
         self,
@@ -528,10 +562,31 @@ class TrackerClient:
         key = TrackerKeys(self.prefix, self.tracker).sim("base")
         return self.request(key, "sim base", payload=payload, timeout_s=timeout_s)
 
+    def sim_pivot(
+        self, tilt_deg: float, period_s: float, timeout_s: float = DEFAULT_TIMEOUT_S
+    ) -> Reply:
+        """Make the simulated tracker turn about its commanded position (its tool's tip) by
+        ``tilt_deg``, the tilt going round once per ``period_s``, until the next ``sim goto``."""
+        payload = {"tilt_deg": float(tilt_deg), "period_s": float(period_s)}
+        key = TrackerKeys(self.prefix, self.tracker).sim("pivot")
+        return self.request(key, "sim pivot", payload=payload, timeout_s=timeout_s)
+
     def sim_truth(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
         """The simulator's hidden F_c-in-F_b transform (``r_bc``, ``p_bc``) now in force."""
         key = TrackerKeys(self.prefix, self.tracker).sim("truth")
         return self.request(key, "sim truth", timeout_s=timeout_s)
+
+
+def _tool_outcome(before: dict[str, Any], now: Any, tracker: str) -> Reply | None:
+    """The reply-like outcome of a tool command recorded in ``now`` (a status) since
+    ``before``: its ``last_result`` (ok) or ``last_error``, without ``at``; None: not yet."""
+    if not isinstance(now, dict):
+        return None
+    for field_name, ok in (("last_result", True), ("last_error", False)):
+        doc = now.get(field_name)
+        if isinstance(doc, dict) and doc.get("command") == "tool" and doc != before.get(field_name):
+            return Reply(ok, {"tracker": tracker, **{k: v for k, v in doc.items() if k != "at"}})
+    return None
 
 
 def _cancel_outcome(cancel: Reply | None) -> str:

@@ -82,6 +82,7 @@ __all__ = [
     "SimulatedTracker",
     "ZenohSink",
     "parse_base_json",
+    "parse_pivot_json",
     "parse_pose_json",
 ]
 
@@ -861,3 +862,19 @@ def parse_base_json(payload: bytes) -> BaseOffset:
     if max(abs(v) for v in translate) > MAX_BASE_SHIFT_MM:
         raise ValueError(f"translate_mm must be within ±{MAX_BASE_SHIFT_MM:g} mm per axis")
     return BaseOffset(translate_mm=translate, rotate_deg=rotate)
+
+
+def parse_pivot_json(payload: bytes) -> dict[str, float]:
+    """A ``sim/pivot`` request ``{"tilt_deg": D, "period_s": S}`` (both optional: 30°, 2 s);
+    ValueError for anything else."""
+    doc = _json_object(payload, '{"tilt_deg": D, "period_s": S}') if payload.strip() else {}
+    if not set(doc) <= {"tilt_deg", "period_s"}:
+        raise ValueError('sim/pivot takes {"tilt_deg": D, "period_s": S}')
+    out = {"tilt_deg": doc.get("tilt_deg", 30.0), "period_s": doc.get("period_s", 2.0)}
+    for name, value in out.items():
+        if type(value) not in (int, float) or not math.isfinite(value):
+            raise ValueError(f"sim/pivot: {name} must be a number")
+    tilt, period = float(out["tilt_deg"]), float(out["period_s"])
+    if not (0.0 < tilt <= 90.0 and 0.0 < period <= 3600.0):
+        raise ValueError("sim/pivot needs 0 < tilt_deg <= 90 and 0 < period_s <= 3600")
+    return {"tilt_deg": tilt, "period_s": period}
