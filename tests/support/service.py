@@ -222,7 +222,7 @@ class Cell:
     """A served cell: the service subprocess, the test's session on ``connect``, simulators.
 
     One :class:`SimulatedTracker` per tracker (publishing at ``rate_hz`` on the test's
-    session, seeds ``seed``, ``seed + 1``, ...) and collectors on each tracker's ``homed``
+    session, seeds ``seed``, ``seed + 1``, ..., carrying the tool ``tip_offset_m``) and collectors on each tracker's ``homed``
     and ``status``. Create it with :func:`served` or :func:`open_cell`.
     """
 
@@ -238,6 +238,7 @@ class Cell:
         noise_mm: float = 0.3,
         noise_deg: float = 0.05,
         seed: int = 1,
+        tip_offset_m: Vec3 | None = None,
     ) -> None:
         self.service = service
         self.session = session
@@ -255,6 +256,7 @@ class Cell:
                 noise_mm=noise_mm,
                 noise_deg=noise_deg,
                 seed=seed + i,
+                tip_offset_m=tip_offset_m,
             )
             for i, t in enumerate(trackers)
         }
