@@ -401,6 +401,29 @@ def test_a_viewer_may_export_but_not_teach(secure_ep: str, tmp_path: Path) -> No
         assert get_replies(viewer, "tracker/vive1/cmd/teach") == []
 
 
+def test_a_viewer_may_read_the_tool_but_not_pivot_or_clear_it(
+    secure_ep: str, tmp_path: Path
+) -> None:
+    """cmd/tool (get) is a read (contract §11); pivot and clearing the tool (a put) are changes."""
+    with (
+        _secure_service(tmp_path, secure_ep),
+        open_role("viewer", secure_ep) as viewer,
+        open_role("operator", secure_ep) as operator,
+    ):
+        _status(viewer)  # the service answers
+        [(ok, payload)] = get_until_replied(viewer, "tracker/vive1/cmd/tool")
+        assert ok and json.loads(payload)["tool"] is None, payload
+        assert get_replies(viewer, "tracker/vive1/cmd/pivot") == []
+        viewer.put("tracker/vive1/cmd/tool", b'{"clear": true}')
+        status = _status(viewer)  # barrier: answered after the service would have run the put
+        assert status["puts"] == {"executed": 0, "falling_edge": 0, "invalid": 0, "not_put": 0}
+        # positive control: the operator's put clears (there is no tool: an ok no-op)
+        operator.put("tracker/vive1/cmd/tool", b'{"clear": true}')
+        assert wait_until(lambda: _status(operator)["puts"]["executed"] == 1), "operator's put"
+        result = _status(operator)["last_result"]
+        assert result["command"] == "tool" and result["cleared"] is False, result
+
+
 @contextmanager
 def _stopped_after(process: LoggedProcess) -> Iterator[LoggedProcess]:
     """``process``, stopped when the block ends while it still runs (a failed test)."""
