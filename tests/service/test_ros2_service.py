@@ -260,6 +260,22 @@ def test_trigger_calls_teach_and_answer_with_the_clients_sequence_and_gid(cell: 
     assert response.message == cell.status()["last_error"]["message"]
 
 
+def test_a_pivot_trigger_runs_a_pivot(cell: Cell) -> None:
+    """/tracker_homing/ID/pivot is cmd/pivot: a tracker held still is refused with the angle
+    it needs, and the response carries that sentence."""
+    ((ok, payload, _),) = call(
+        cell.session,
+        "/tracker_homing/vive1/pivot",
+        REQUEST,
+        ros.encode_attachment(7, 0, bytes(16)),
+    )
+    response = decode(payload, "std_srvs/srv/Trigger_Response")
+    assert ok and response.success is False
+    assert "at least 20 deg" in response.message
+    last_error = cell.status()["last_error"]
+    assert last_error["command"] == "pivot" and last_error["error"] == "too_little_rotation"
+
+
 def test_calls_that_are_not_trigger_calls_run_nothing(cell: Cell) -> None:
     gid, teach = bytes(16), "/tracker_homing/vive1/teach"
     attachment = ros.encode_attachment(1, 0, gid)

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from support.service import TEACH_POINTS, TEACH_ROTATIONS, Cell, served
+from support.service import TEACH_POINTS, Cell, served
 
 TIP_M = (0.015, -0.02, 0.16)
 PIVOT_N = 400

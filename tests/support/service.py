@@ -222,8 +222,9 @@ class Cell:
     """A served cell: the service subprocess, the test's session on ``connect``, simulators.
 
     One :class:`SimulatedTracker` per tracker (publishing at ``rate_hz`` on the test's
-    session, seeds ``seed``, ``seed + 1``, ..., carrying the tool ``tip_offset_m``) and collectors on each tracker's ``homed``
-    and ``status``. Create it with :func:`served` or :func:`open_cell`.
+    session, seeds ``seed``, ``seed + 1``, ..., carrying the tool ``tip_offset_m``) and
+    collectors on each tracker's ``homed`` and ``status``. Create it with :func:`served` or
+    :func:`open_cell`.
     """
 
     def __init__(

@@ -40,7 +40,7 @@ QUERY_TIMEOUT_S = 5.0
 QUERY_GRACE_S = 0.5  # a query past its timeout is given up this much later
 HELD_MARGIN_S = 5.0  # a held command's reply may come this long after avg_timeout_s
 OUTCOMES_KEPT = 3
-AVERAGING_COMMANDS = ("teach", "zero", "verify")
+AVERAGING_COMMANDS = ("teach", "zero", "verify", "pivot")
 
 
 @dataclass(frozen=True)

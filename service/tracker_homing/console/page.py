@@ -301,6 +301,10 @@ class _Controls:
         self.load.on_click(lambda _e: view.click("load"))
         self.reset = gui.add_button("Reset", color="red", hint="forget homing and zero")
         self.reset.on_click(lambda _e: view.ask_reset())
+        self.pivot = gui.add_button(
+            "Pivot", color="violet", hint="find the tool tip: turn the tracker about it"
+        )
+        self.pivot.on_click(lambda _e: view.click("pivot"))
         self.verify = []
         for point in (1, 2, 3):
             button = gui.add_button(f"Verify P{point}", color="indigo", hint=f"held at P{point}")
@@ -605,7 +609,9 @@ class PageView:
         self.progress_text.set_visible(pending is not None)
         if pending is not None:
             _set_value(self.progress, min(100.0, 100.0 * pending.collected / pending.target))
-            what = "zero" if pending.point is None else f"{pending.command} P{pending.point}"
+            what = (
+                pending.command if pending.point is None else f"{pending.command} P{pending.point}"
+            )
             self.progress_text.show(f"{what}: {pending.collected} of {pending.target} samples")
         self._draw_controls(snap, status, live)
         rows = [(o.text, TONE_COLOURS.get(o.tone, BAD_COLOUR)) for o in snap.outcomes]
@@ -619,6 +625,7 @@ class PageView:
         enabled = {
             "teach": ready and not busy,
             "zero": ready and not busy,
+            "pivot": ready and not busy,
             "load": ready and not busy,
             "reset": ready,
             "cancel": live and pending is not None,
@@ -633,6 +640,7 @@ class PageView:
         for action, button in (
             ("teach", controls.teach),
             ("zero", controls.zero),
+            ("pivot", controls.pivot),
             ("load", controls.load),
             ("reset", controls.reset),
             ("cancel", controls.cancel),

@@ -21,6 +21,8 @@ REFUSALS = (
     "too_close",
     "collinear",
     "moved",
+    "too_little_rotation",
+    "pivot_residual",
     "reference_moved",
     "reference_lost",
     "bad_request",
@@ -184,6 +186,8 @@ def _averaging(pending: Pending) -> str:
         return f"Averaging{point}: hold the tracker still ({samples})."
     if pending.command == "verify":
         return f"Verifying{point}: hold the tracker still at{point} ({samples})."
+    if pending.command == "pivot":
+        return f"Pivot: keep the tip in the divot and turn the tracker about it ({samples})."
     return f"{pending.command.capitalize()}: averaging ({samples})."
 
 

@@ -45,7 +45,7 @@ HEARTBEAT_S = 0.5  # rmw_zenoh's sample miss detection heartbeat of transient-lo
 DIAGNOSTICS_PERIOD_S = 1.0
 _LOG_EVERY_S = 60.0
 _REQUESTS: dict[str, Request] = {
-    **{name: Request(name) for name in ("teach", "zero", "reset", "load", "cancel")},
+    **{name: Request(name) for name in ("teach", "zero", "reset", "load", "cancel", "pivot")},
     **{f"verify_p{n}": Request("verify", verify=VerifyTarget(point=n)) for n in (1, 2, 3)},
 }
 
