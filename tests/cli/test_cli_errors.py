@@ -96,6 +96,12 @@ USAGE_CASES: list[tuple[list[str], str]] = [
     (["feed", "openvr", "--rate", "0"], "--rate: must be > 0"),
     (["feed", "openvr", "--device", "LHR-1=a", "--device", "LHR-1=b"], "given twice"),
     (["watch", "--jitter", "1"], "--jitter: must be >= 2"),
+    (["pivot", "--samples", "5"], "--samples: must be >= 10 (got 5)"),
+    (["pivot", "--samples", "20001"], "--samples: must be <= 20000 (got 20001)"),
+    (["tool", "--clear", "yes"], "unrecognized arguments: yes"),
+    (["serve", "--pivot-max-rms-mm", "0"], "--pivot-max-rms-mm: must be >= 0.01 (got 0)"),
+    (["sim", "pivot", "--tilt-deg", "0"], "--tilt-deg: must be > 0 (got 0)"),
+    (["sim", "--tip-offset-mm", "0", "0", "2500"], "--tip-offset-mm: must be <= 2000 (got 2500)"),
 ]
 
 

@@ -145,3 +145,46 @@ def test_sim_controls_refuse_bad_payloads_and_unknown_trackers(
         "sim", "goto", "--tracker", "nobody", "--connect", endpoint, "0", "0", "0", "--timeout", "1"
     )
     assert code == 3 and "no reply to sim goto of tracker/nobody" in stderr
+
+
+TIP_MM = (12.0, -30.0, 150.0)
+
+
+def test_a_sim_with_a_tool_moves_its_tip_and_sim_pivot_turns_about_it(
+    zsession: SessionFactory,
+) -> None:
+    """--tip-offset-mm: the commanded point is the tip, p_b + R_b,tr t; sim pivot keeps that
+    point still while the orientation turns by its tilt."""
+    endpoint = tcp_endpoint(free_port())
+    sim = CliProcess(
+        *("sim", "--listen", endpoint, "--noise-mm", "0", "--noise-deg", "0", "--seed", "9"),
+        *("--rate", "400", "--position", "0.2", "0.1", "0.0"),
+        *("--tip-offset-mm", *map(str, TIP_MM)),
+    )
+    try:
+        sim.wait_stderr("tracker vive1 publishing tracker/vive1/raw")
+        session = zsession("client", connect=[endpoint])
+        r_bc, p_bc, _ = _truth(session, "vive1")
+        tip_b = p_bc + r_bc.apply([0.2, 0.1, 0.0])
+        tip_tr = np.array(TIP_MM) / 1000.0
+        # Still: the ORIGIN is the tip minus the rotated tip offset (R_b,tr = R_bc here).
+        _assert_at(_raw_after(session, "vive1", 0), tip_b - r_bc.apply(tip_tr), r_bc, "start")
+
+        code, stdout, stderr, _ = run(
+            *("sim", "pivot", "--connect", endpoint, "--tilt-deg", "25", "--period-s", "0.25")
+        )
+        assert code == 0, stderr
+        reply = json.loads(stdout)
+        assert reply["ok"] is True and reply["tilt_deg"] == 25.0 and reply["period_s"] == 0.25
+        docs = _raw_after(session, "vive1", reply["seq"] + 1, count=100)
+        angles = []
+        for doc in docs:
+            p, o = doc["position"], doc["orientation"]
+            r_b = Rotation.from_quat([o["x"], o["y"], o["z"], o["w"]])
+            tip = np.array([p["x"], p["y"], p["z"]]) + r_b.apply(tip_tr)
+            assert np.allclose(tip, tip_b, atol=1e-9), (tip, tip_b)
+            angles.append(np.degrees((r_bc.inv() * r_b).magnitude()))
+        assert np.allclose(angles, 25.0, atol=1e-6)  # tilted by 25° in every sample
+    finally:
+        sim.signal_and_time()
+        sim.kill()
