@@ -1,11 +1,11 @@
 """Every query gets a reply within its timeout, whatever its parameters and payload (issue 19).
 
 One real service, homed from a simulated tracker, answers hypothesis-drawn queries on
-``cmd/{teach,zero,verify,cancel,load,export}``, ``status`` and ``calibration``: parameters with
-huge numbers, digits of other scripts (``²``, ``٣``), negative zero, NaN spelled out,
-underscores; payloads with huge or odd numbers, wrong types, deep nesting. Each query gets
-exactly one reply within its timeout; a window the service legitimately started and still
-averages (``samples=5000``) answers ``cancelled`` to the ``cancel`` sent after it. No reply is
+``cmd/{teach,zero,verify,cancel,load,export,pivot,tool}``, ``status`` and ``calibration``:
+parameters with huge numbers, digits of other scripts (``²``, ``٣``), negative zero, NaN
+spelled out, underscores; payloads with huge or odd numbers, wrong types, deep nesting. Each
+query gets exactly one reply within its timeout; a window the service legitimately started and
+still averages (``samples=5000``) answers ``cancelled`` to the ``cancel`` sent after it. No reply is
 ``internal``, and the service logs no traceback.
 """
 
@@ -32,7 +32,18 @@ from support.service import Cell, run_cli, served
 QUERY_TIMEOUT_S = 10.0
 STARTED_S = 1.0
 """A query still unanswered after this long is checked for a window in progress."""
-COMMANDS = ["teach", "zero", "verify", "verify", "verify", "cancel", "load", "export"]
+COMMANDS = [
+    "teach",
+    "zero",
+    "verify",
+    "verify",
+    "verify",
+    "cancel",
+    "load",
+    "export",
+    "pivot",
+    "tool",
+]
 DOCUMENTS = ["status", "calibration"]
 
 ODD_VALUES = st.one_of(
@@ -128,7 +139,16 @@ def ask(session: zenoh.Session, selector: str, payload: bytes | None) -> Asked:
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     folder: Path = tmp_path_factory.mktemp("replies")
-    args = ["--avg-samples", "5", "--avg-timeout-s", "2", "--loss-timeout-s", "5"]
+    args = [
+        "--avg-samples",
+        "5",
+        "--pivot-samples",
+        "10",
+        "--avg-timeout-s",
+        "2",
+        "--loss-timeout-s",
+        "5",
+    ]
     with served(folder, args) as homed_cell:
         homed_cell.home()
         yield homed_cell

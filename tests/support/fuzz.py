@@ -277,6 +277,8 @@ COMMAND_ERRORS = {
     "too_close",
     "collinear",
     "moved",
+    "too_little_rotation",
+    "pivot_residual",
     "timeout",
     "cancelled",
     "no_file",
