@@ -55,7 +55,17 @@ PUBLISHED = {  # RIHS01 hashes published for ROS 2 Jazzy (and Kilted)
         "RIHS01_eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f"
     ),
 }
-SERVICES = ("teach", "zero", "reset", "load", "cancel", "verify_p1", "verify_p2", "verify_p3")
+SERVICES = (
+    "teach",
+    "zero",
+    "reset",
+    "load",
+    "cancel",
+    "pivot",
+    "verify_p1",
+    "verify_p2",
+    "verify_p3",
+)
 PUBLISHERS = {  # topic: (DDS type, QoS text)
     "/tracker_homing/vive1/pose": ("geometry_msgs::msg::dds_::PoseStamped_", "::,10:,:,:,,"),
     "/tf": ("tf2_msgs::msg::dds_::TFMessage_", "::,10:,:,:,,"),

@@ -333,7 +333,7 @@ def test_ros2_read_only_publishes_and_offers_no_services(tmp_path: Path) -> None
         kinds = collections.Counter(token.split("/")[5] for token in tokens(cell.session))
         assert kinds == {"NN": 1, "MP": 4}, kinds  # no service server token
         attachment = ros.encode_attachment(1, 0, bytes(16))
-        for service in ("teach", "reset", "load"):
+        for service in ("teach", "reset", "load", "pivot"):
             assert call(cell.session, f"/tracker_homing/vive1/{service}", REQUEST, attachment) == []
         status = cell.status()
         assert status["pending"] is None and status["last_result"] is None, status
