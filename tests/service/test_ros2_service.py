@@ -303,7 +303,7 @@ def test_tokens_go_when_the_service_stops(tmp_path: Path) -> None:
         cell.service.wait_for_log("ROS 2 node /tracker_homing")
         declared = tokens(cell.session)
         kinds = collections.Counter(token.split("/")[5] for token in declared)
-        assert kinds == {"NN": 1, "MP": 4, "SS": 8}, declared
+        assert kinds == {"NN": 1, "MP": 4, "SS": 9}, declared  # 9 Triggers, pivot among them
         cell.service.stop()
         deadline = time.monotonic() + 10.0  # the Zenoh lease
         while tokens(cell.session) and time.monotonic() < deadline:
