@@ -242,3 +242,44 @@ def test_any_query_gets_a_result_without_raising(
     if isinstance(finished, Proposal):
         return
     assert finished.ok or finished.error != "internal", finished
+
+
+# --- the tool tip (contract §10) ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("payload", TRIGGERS)
+def test_a_pivot_put_is_a_trigger_like_the_others(payload: bytes) -> None:
+    assert parse_put("pivot", payload) == Request("pivot")
+
+
+def test_a_pivot_get_takes_samples_and_timeout_only() -> None:
+    assert parse_get("pivot", {"samples": "50", "timeout": "30"}, None) == Request(
+        "pivot", 50, 30.0
+    )
+    refused = parse_get("pivot", {"point": "1"}, None)
+    assert isinstance(refused, CommandFailure) and refused.error == "bad_request"
+
+
+@pytest.mark.parametrize(
+    ("payload", "expected"),
+    [
+        (b'{"clear": true}', Request("tool", clear_tool=True)),
+        (b' {"clear" : true} ', Request("tool", clear_tool=True)),
+        (b"", "invalid"),  # a trigger would read the tool to nobody
+        (b"true", "invalid"),
+        (b'{"clear": 1}', "invalid"),
+        (b'{"clear": false}', "invalid"),
+        (b'{"clear": true, "x": 1}', "invalid"),
+        (b"{not json", "invalid"),
+    ],
+)
+def test_only_a_put_of_clear_true_clears_the_tool(payload: bytes, expected: object) -> None:
+    assert parse_put("tool", payload) == expected
+
+
+def test_a_tool_get_reads_and_refuses_a_payload() -> None:
+    assert parse_get("tool", {}, None) == Request("tool")
+    assert parse_get("tool", {}, b"  ") == Request("tool")
+    refused = parse_get("tool", {}, b'{"clear": true}')
+    assert isinstance(refused, CommandFailure) and refused.error == "bad_request"
+    assert "put" in refused.message
