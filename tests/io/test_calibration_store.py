@@ -28,7 +28,7 @@ import pytest
 
 from support.calibration import TRACKER, make_calibration, make_homing
 from support.mounts import unshare_prefix
-from tracker_homing.contract.payloads import Quaternion, Vector3
+from tracker_homing.contract.payloads import Quaternion, ToolOffset, Vector3
 from tracker_homing.io.calibration_store import (
     MAX_FILE_BYTES,
     CalibrationError,
@@ -118,6 +118,41 @@ def test_round_trip(homing: bool, zero: bool, tmp_path: Path) -> None:
     assert loaded == original
     assert loaded.saved_at == datetime(2025, 12, 14, 9, 30, 7, tzinfo=timezone.utc)
     assert os.listdir(tmp_path) == ["vive1.json"]
+
+
+TOOL = ToolOffset(
+    tip_offset_m=Vector3(x=0.01, y=-0.02, z=0.16),
+    pivot_b=Vector3(x=0.9, y=-0.4, z=1.3),
+    rms_mm=0.55,
+    rotation_range_deg=58.0,
+    samples=500,
+)
+
+
+def test_a_tool_round_trips_and_a_file_without_one_has_none(tmp_path: Path) -> None:
+    with_tool = make_calibration(7).model_copy(update={"tool": TOOL})
+    path = tmp_path / "vive1.json"
+    save_calibration(path, with_tool)
+    assert json.loads(path.read_text())["tool"]["tip_offset_m"] == {
+        "x": 0.01,
+        "y": -0.02,
+        "z": 0.16,
+    }
+    assert load_calibration(path, TRACKER) == with_tool
+    doc = valid_doc(7)
+    del doc["tool"]  # a file written before the tool existed
+    write_json(path, doc)
+    assert load_calibration(path, TRACKER).tool is None
+
+
+def test_a_tool_farther_than_two_metres_is_an_invalid_file(tmp_path: Path) -> None:
+    doc = valid_doc(7)
+    doc["tool"] = TOOL.model_dump(mode="json") | {"tip_offset_m": {"x": 0.0, "y": 0.0, "z": 2.5}}
+    path = tmp_path / "vive1.json"
+    write_json(path, doc)
+    with pytest.raises(CalibrationError) as info:
+        load_calibration(path, TRACKER)
+    assert info.value.code == "invalid_file" and "tool.tip_offset_m" in info.value.message
 
 
 def test_file_is_indented_utf8_json_with_a_final_newline(tmp_path: Path) -> None:
