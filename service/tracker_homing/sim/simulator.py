@@ -616,11 +616,11 @@ class SimulatedTracker:
         t = self.tip_offset_m
         if t is None:
             return p_b, q_b
-        r = quat_to_matrix(q_b)
-        return (
-            tuple(p_b[i] - (r[i][0] * t[0] + r[i][1] * t[1] + r[i][2] * t[2]) for i in range(3)),  # type: ignore[return-value]
-            q_b,
-        )
+        (r0, r1, r2) = quat_to_matrix(q_b)
+        x = p_b[0] - (r0[0] * t[0] + r0[1] * t[1] + r0[2] * t[2])
+        y = p_b[1] - (r1[0] * t[0] + r1[1] * t[1] + r1[2] * t[2])
+        z = p_b[2] - (r2[0] * t[0] + r2[1] * t[1] + r2[2] * t[2])
+        return (x, y, z), q_b
 
     def _apply_offset(self, offset: Vec3) -> None:
         (x, y, z), q = self._commanded
@@ -711,6 +711,7 @@ class _WobbleScript:
     first_seq: int = 0
 
     def at(self, seq: int) -> tuple[Vec3, Quat]:
+        """The pose in F_c commanded for sample ``seq``."""
         phase = 2.0 * math.pi * (seq - self.first_seq) / self.period_samples
         half = 0.5 * self.tilt_rad
         tilt = (
