@@ -511,7 +511,7 @@ def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_pa
         open_role("feed", secure_ep) as feed,
     ):
         line = service.wait_for_log("ROS 2 node /tracker_homing")
-        assert "8 Trigger services" in line, line
+        assert "9 Trigger services" in line, line
         assert not any("ROS 2 without access control" in x for x in service.lines)
         sub = viewer.declare_subscriber(pose_key, lambda s: poses.add("pose"))
         try:
@@ -524,6 +524,7 @@ def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_pa
             assert _status(viewer)["last_result"]["command"] == "reset"
             # a viewer's call is dropped by the router: no reply, nothing runs
             assert _trigger(viewer, "load") == []
+            assert _trigger(viewer, "pivot") == []
             status = _status(viewer)
             assert status["last_error"] is None and status["pending"] is None, status
             # positive control: the same call from an operator runs (and fails: no file yet)

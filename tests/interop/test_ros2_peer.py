@@ -572,7 +572,7 @@ def test_through_the_secure_acl_an_operator_calls_a_trigger_and_a_viewer_cannot(
         open_role("viewer", router) as viewer_session,
     ):
         line = service.wait_for_log("ROS 2 node /tracker_homing")
-        assert "8 Trigger services" in line, line
+        assert "9 Trigger services" in line, line
         sim = LoggedProcess(sim_cmd)
         peers: list[Peer] = []
         try:
