@@ -209,7 +209,8 @@ class TrackerCore:
         *,
         source: Literal["query", "put"] | None = None,
     ) -> Effects:
-        """Runs teach, zero, verify, reset or cancel (a refused request is answered as is).
+        """Runs teach, zero, verify, pivot, reset, cancel or tool (a refused request is answered
+        as is).
 
         ``source`` says whether a caller waits for the reply (default: a ``holder`` means a
         query, None a put); an adapter that wraps every command in a holder says it here.
