@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support.service import TEACH_POINTS, Cell, served
+from support.service import TEACH_POINTS, Cell, ServiceProcess, open_cell, served
 
 TIP_M = (0.015, -0.02, 0.16)
 PIVOT_N = 400
@@ -119,3 +119,28 @@ def test_the_tool_is_cleared_by_a_put_and_a_get_only_reads_it(cell: Cell, tmp_pa
     assert json.loads(next(tmp_path.rglob("vive1.json")).read_text())["tool"] is None
     code, shown, err = cell.cli("tool")
     assert code == 0 and shown["tool"] is None, err
+
+
+def test_the_tool_survives_a_restart(tmp_path: Path) -> None:
+    """The tool is in the file: a service started again on it serves the tip at once."""
+    args = ["--avg-samples", str(AVG_N), "--pivot-samples", str(PIVOT_N)]
+    kwargs = {"noise_mm": 0.0, "noise_deg": 0.0, "tip_offset_m": TIP_M}
+    with (
+        ServiceProcess(tmp_path, args) as first,
+        open_cell(first, first.endpoint, **kwargs) as cell,
+    ):
+        _wobble(cell, 30.0)
+        ok, pivot = cell.command("pivot", timeout_s=30.0)
+        assert ok, pivot
+    with (
+        ServiceProcess(tmp_path, args) as second,
+        open_cell(second, second.endpoint, **kwargs) as cell,
+    ):
+        ok, tool = cell.command("tool")
+        assert ok and tool["tool"]["tip_offset_m"] == pivot["tip_offset_m"], tool
+        first_seq = cell.move(DIVOT_C, (0.7071067811865476, 0.0, 0.7071067811865476, 0.0))
+        [pose] = cell.homed_after(1, first_seq)
+        truth = cell.sim.truth
+        divot_b = np.array(truth.p_bc) + np.array(truth.r_bc) @ DIVOT_C
+        assert pose["frame"] == "raw"  # no homing: the tip in F_b
+        assert float(np.linalg.norm(_vector(pose["position"]) - divot_b)) < 1e-6, pose
