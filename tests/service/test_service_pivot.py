@@ -12,6 +12,7 @@ import json
 import math
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -124,7 +125,7 @@ def test_the_tool_is_cleared_by_a_put_and_a_get_only_reads_it(cell: Cell, tmp_pa
 def test_the_tool_survives_a_restart(tmp_path: Path) -> None:
     """The tool is in the file: a service started again on it serves the tip at once."""
     args = ["--avg-samples", str(AVG_N), "--pivot-samples", str(PIVOT_N)]
-    kwargs = {"noise_mm": 0.0, "noise_deg": 0.0, "tip_offset_m": TIP_M}
+    kwargs: dict[str, Any] = {"noise_mm": 0.0, "noise_deg": 0.0, "tip_offset_m": TIP_M}
     with (
         ServiceProcess(tmp_path, args) as first,
         open_cell(first, first.endpoint, **kwargs) as cell,
