@@ -260,6 +260,22 @@ def test_trigger_calls_teach_and_answer_with_the_clients_sequence_and_gid(cell: 
     assert response.message == cell.status()["last_error"]["message"]
 
 
+def test_a_pivot_trigger_runs_a_pivot(cell: Cell) -> None:
+    """/tracker_homing/ID/pivot is cmd/pivot: a tracker held still is refused with the angle
+    it needs, and the response carries that sentence."""
+    ((ok, payload, _),) = call(
+        cell.session,
+        "/tracker_homing/vive1/pivot",
+        REQUEST,
+        ros.encode_attachment(7, 0, bytes(16)),
+    )
+    response = decode(payload, "std_srvs/srv/Trigger_Response")
+    assert ok and response.success is False
+    assert "at least 20 deg" in response.message
+    last_error = cell.status()["last_error"]
+    assert last_error["command"] == "pivot" and last_error["error"] == "too_little_rotation"
+
+
 def test_calls_that_are_not_trigger_calls_run_nothing(cell: Cell) -> None:
     gid, teach = bytes(16), "/tracker_homing/vive1/teach"
     attachment = ros.encode_attachment(1, 0, gid)
@@ -287,7 +303,7 @@ def test_tokens_go_when_the_service_stops(tmp_path: Path) -> None:
         cell.service.wait_for_log("ROS 2 node /tracker_homing")
         declared = tokens(cell.session)
         kinds = collections.Counter(token.split("/")[5] for token in declared)
-        assert kinds == {"NN": 1, "MP": 4, "SS": 8}, declared
+        assert kinds == {"NN": 1, "MP": 4, "SS": 9}, declared  # 9 Triggers, pivot among them
         cell.service.stop()
         deadline = time.monotonic() + 10.0  # the Zenoh lease
         while tokens(cell.session) and time.monotonic() < deadline:
@@ -317,7 +333,7 @@ def test_ros2_read_only_publishes_and_offers_no_services(tmp_path: Path) -> None
         kinds = collections.Counter(token.split("/")[5] for token in tokens(cell.session))
         assert kinds == {"NN": 1, "MP": 4}, kinds  # no service server token
         attachment = ros.encode_attachment(1, 0, bytes(16))
-        for service in ("teach", "reset", "load"):
+        for service in ("teach", "reset", "load", "pivot"):
             assert call(cell.session, f"/tracker_homing/vive1/{service}", REQUEST, attachment) == []
         status = cell.status()
         assert status["pending"] is None and status["last_result"] is None, status

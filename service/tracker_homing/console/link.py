@@ -56,7 +56,7 @@ MAX_PAYLOAD_BYTES = 1 << 20
 QUERY_TIMEOUT_S = 5.0
 QUERY_GRACE_S = 0.5  # a query past its timeout is given up this much later
 OUTCOMES_KEPT = 3
-AVERAGING_COMMANDS = ("teach", "zero", "verify")
+AVERAGING_COMMANDS = ("teach", "zero", "verify", "pivot")
 
 
 @dataclass(frozen=True)

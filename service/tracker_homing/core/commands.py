@@ -7,7 +7,7 @@ from typing import Literal
 
 from .homing import VerifyTarget
 
-CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify"]
+CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify", "pivot", "tool"]
 PutKind = Literal["executed", "falling_edge", "invalid", "not_put"]
 """What a sample on ``cmd/<name>`` did: ``not_put`` is any other sample kind (a DELETE)."""
 
@@ -20,3 +20,5 @@ class Request:
     samples: int | None = None
     timeout_s: float | None = None
     verify: VerifyTarget | None = None
+    clear_tool: bool = False
+    """``tool`` only: remove the tool (a put of ``{"clear": true}``); false: read it."""

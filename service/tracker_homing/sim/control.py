@@ -1,5 +1,6 @@
-"""The simulator's control over Zenoh: ``sim/goto``, ``sim/base`` and ``sim/truth`` of every
-tracker of a :class:`~.simulator.SimulatedCell` (``tracker-homing sim`` and the tests).
+"""The simulator's control over Zenoh: ``sim/goto``, ``sim/base``, ``sim/pivot`` and
+``sim/truth`` of every tracker of a :class:`~.simulator.SimulatedCell` (``tracker-homing sim``
+and the tests).
 
 Each queryable goes through :func:`~tracker_homing.io.sessions.answering`: a malformed
 payload is answered ``bad_request``, anything else that fails ``internal``, never silence.
@@ -12,7 +13,13 @@ import zenoh
 from ..contract.keys import TrackerKeys
 from ..contract.payloads import quaternion_json, vector_json
 from ..io.sessions import answering, reply_json
-from .simulator import SimulatedCell, SimulatedTracker, parse_base_json, parse_pose_json
+from .simulator import (
+    SimulatedCell,
+    SimulatedTracker,
+    parse_base_json,
+    parse_pivot_json,
+    parse_pose_json,
+)
 
 
 def _payload(query: zenoh.Query, control: str) -> bytes:
@@ -24,7 +31,8 @@ def _payload(query: zenoh.Query, control: str) -> bytes:
 def declare_sim_queryables(
     session: zenoh.Session, cell: SimulatedCell
 ) -> list[zenoh.Queryable[None]]:
-    """Declare ``sim/goto``, ``sim/base`` and ``sim/truth`` for every tracker of ``cell``."""
+    """Declare ``sim/goto``, ``sim/base``, ``sim/pivot`` and ``sim/truth`` for every tracker of
+    ``cell``."""
     queryables: list[zenoh.Queryable[None]] = []
     for sim in cell.trackers.values():
         queryables += _declare_for(session, cell, sim)
@@ -59,7 +67,24 @@ def _declare_for(
         doc = {"ok": True, "tracker": tracker, **sim.truth.to_json()}
         reply_json(query, {**doc, "base_offset": cell.base.offset.to_json()})
 
-    handlers = {"goto": goto, "base": base, "truth": truth}
+    def pivot(query: zenoh.Query) -> None:
+        doc = parse_pivot_json(query.payload.to_bytes() if query.payload is not None else b"{}")
+        sim.wobble(doc["tilt_deg"], doc["period_s"])
+        position, _q = sim.commanded
+        tip = sim.tip_offset_m
+        reply_json(
+            query,
+            {
+                "ok": True,
+                "tracker": tracker,
+                **doc,
+                "position": vector_json(position),
+                "tip_offset_m": None if tip is None else vector_json(tip),
+                "seq": sim.samples_sent,
+            },
+        )
+
+    handlers = {"goto": goto, "base": base, "truth": truth, "pivot": pivot}
     return [
         session.declare_queryable(
             TrackerKeys(sim.prefix, tracker).sim(control),
