@@ -705,6 +705,10 @@ class Status(BaseModel):
     calibration_path: str = Field(description="the calibration file, absolute")
     service: ServiceInfo
     version: str = Field(description="the service's package version")
+    kernel: Literal["native", "python"] = Field(
+        description="what computes the per-sample path (parse, checks, transform, homed JSON): "
+        "the native extension tracker_homing_native, or the pure-Python reference"
+    )
     mavlink_unrouted: dict[str, Annotated[int, Field(ge=0)]] | None = Field(
         None,
         description="only with a MAVLink input: messages not routed to a tracker, by reason",

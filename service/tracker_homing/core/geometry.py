@@ -16,6 +16,7 @@ from ..contract.payloads import FrameQuality
 from .rotations import (
     IDENTITY_QUAT,
     FloatArray,
+    Mat3,
     Quat,
     Vec3,
     matrix_to_quat,
@@ -94,10 +95,15 @@ class PoseTransform:
         origin = np.zeros(3) if p1 is None else p1
         offset = np.zeros(3) if p0 is None else p0
         t = a @ origin + offset
-        self._a = tuple(tuple(float(v) for v in row) for row in a)
+        rows = [(float(row[0]), float(row[1]), float(row[2])) for row in a]
+        self._a: Mat3 = (rows[0], rows[1], rows[2])
         self._t = (float(t[0]), float(t[1]), float(t[2]))
         self._q_left: Quat = IDENTITY_QUAT if r_bc is None else matrix_to_quat(a)
         self._q_right: Quat = IDENTITY_QUAT if r0 is None else quat_conjugate(matrix_to_quat(r0))
+
+    def parts(self) -> tuple[Mat3, Vec3, Quat, Quat]:
+        """``(A, t, q_a, q0*)``: ``p_out = A p_b − t``, ``q_out = q_a ⊗ q_b,tr ⊗ q0*``."""
+        return self._a, self._t, self._q_left, self._q_right
 
     def apply(self, p: Vec3, q: Quat) -> tuple[Vec3, Quat]:
         """Output position [m] and quaternion (not yet sign-normalised) of a raw pose."""

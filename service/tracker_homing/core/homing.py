@@ -18,7 +18,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
-from typing import Literal, TypedDict
+from typing import Literal, NamedTuple, TypedDict
 
 import numpy as np
 
@@ -171,6 +171,17 @@ class OutputPose:
         self.teach_point_order = teach_point_order
         self.waiting_for_avg = waiting_for_avg
         self.frame_valid = frame_valid
+
+
+class OutputState(NamedTuple):
+    """The transform and the flags of the output poses while no window averages (equal
+    tuples: equal poses for equal samples)."""
+
+    transform: PoseTransform
+    home_done: bool
+    zero_done: bool
+    teach_point_order: int
+    frame_valid: bool
 
 
 ReferenceProvider = Callable[[], StoredReference | str]
@@ -335,6 +346,28 @@ class TrackerHoming:
             self.frame_valid,
         )
         return pose, finished
+
+    def output_state(self) -> OutputState | None:
+        """What the output pose of the next sample depends on, when it depends on nothing else:
+        None while a window averages or a proposal waits (then every sample goes to
+        :meth:`feed`)."""
+        if self._averaging is not None or self._proposal is not None:
+            return None
+        state = self._state
+        return OutputState(
+            self._transform,
+            state.homing is not None,
+            state.zero is not None,
+            self.teach_point_order,
+            self.frame_valid,
+        )
+
+    def count_homed_elsewhere(self) -> None:
+        """Counts one sample whose output pose was computed from :meth:`output_state` outside
+        (the native kernel), in place of :meth:`feed`."""
+        if self._averaging is not None or self._proposal is not None:
+            raise RuntimeError("a sample homed elsewhere while a window or proposal is open")
+        self._accepted += 1
 
     def tick(self, now: float) -> CommandFailure | None:
         """Fails the averaging in progress once its deadline has passed."""

@@ -49,6 +49,7 @@ from .samples import Sample
 from .tracking import TrackingMonitor
 
 LogLevel = Literal["info", "warning", "error"]
+Kernel = Literal["native", "python"]
 Holder = object
 """What a reply goes to: the adapter's held query (None for a put: no reply)."""
 
@@ -105,8 +106,11 @@ class TrackerCore:
         service: ServiceInfo,
         version: str,
         reference: ReferenceConfig | None = None,
+        kernel: Kernel = "python",
     ) -> None:
         self.prefix = prefix
+        self.kernel: Kernel = kernel
+        """What computes the per-sample path, said in the status (the adapter chooses it)."""
         self.tracker = tracker
         self.params = params
         self.calibration_path = calibration_path
@@ -146,23 +150,9 @@ class TrackerCore:
         ``source``: what the adapter knows of the sender (a Zenoh source id), or None; it
         tells two feeds apart. A sample without a stamp gets ``wall`` (its receive time).
         """
-        effects: Effects | None = None
-        change = self.feed.observe(sample.seq, sample.stamp, source, now)
-        if change is not None:
-            effects = Effects()
-            self._feed_changed(change, wall, effects)
+        effects = self._observe(sample.seq, sample.stamp, source, now, wall)
         if sample.stamp is None:
             sample.stamp = wall
-        tracking = self.tracking
-        if tracking.state == "ok":
-            tracking.last_sample_at = now
-        else:
-            gap = tracking.sample(now)
-            effects = effects or Effects()
-            if gap is not None:
-                effects.logs.append(
-                    ("info", f"tracking regained after {gap:.3f} s without samples")
-                )
         pose, finished = self.homing.feed(sample, now)
         payload = encode_pose(self.tracker, pose)
         if finished is not None:
@@ -173,6 +163,37 @@ class TrackerCore:
             else:
                 self._finish(finished, self._take_holder(), wall, effects)
         return pose, payload, effects
+
+    def homed_elsewhere(
+        self, seq: int | None, stamp: float | None, now: float, wall: float, source: str | None
+    ) -> Effects | None:
+        """Takes one accepted sample whose output pose and ``homed`` JSON the native kernel
+        computed from :meth:`TrackerHoming.output_state` (no window averaging): the same
+        bookkeeping as :meth:`sample`. ``seq`` and ``stamp`` [s] as sent (None: none)."""
+        effects = self._observe(seq, stamp, source, now, wall)
+        self.homing.count_homed_elsewhere()
+        return effects
+
+    def _observe(
+        self, seq: int | None, stamp: float | None, source: str | None, now: float, wall: float
+    ) -> Effects | None:
+        """The feed watch and the tracking monitor take one accepted sample."""
+        effects: Effects | None = None
+        change = self.feed.observe(seq, stamp, source, now)
+        if change is not None:
+            effects = Effects()
+            self._feed_changed(change, wall, effects)
+        tracking = self.tracking
+        if tracking.state == "ok":
+            tracking.last_sample_at = now
+        else:
+            gap = tracking.sample(now)
+            effects = effects or Effects()
+            if gap is not None:
+                effects.logs.append(
+                    ("info", f"tracking regained after {gap:.3f} s without samples")
+                )
+        return effects
 
     def reject(self, reason: str) -> None:
         """Counts a sample dropped by reason (not JSON, bad quaternion, a bad datagram, ...)."""
@@ -528,6 +549,7 @@ class TrackerCore:
             calibration_path=self.calibration_path,
             service=self.service,
             version=self.version,
+            kernel=self.kernel,
         )
 
     def _taught_parameters(self) -> HomingParams | None:

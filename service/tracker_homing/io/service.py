@@ -56,6 +56,7 @@ from .mavlink_udp import (
     parse_tracker_map,
 )
 from .reference_feed import ReferenceFeed
+from .sample_kernel import KERNEL, KERNEL_ORIGIN
 from .settings import ServiceSettings
 from .signals import stop_on_signals
 from .tracker_server import JSON, CommandOrigin, TrackerServer, ZenohReply, answering, reply
@@ -125,6 +126,7 @@ class HomingService:
 
             self._ros2 = Ros2Node(session, settings)
         ros2 = self._ros2
+        log.info("sample kernel: %s (%s)", KERNEL, KERNEL_ORIGIN, extra={"tracker": "-"})
         if not Path(settings.calibration_path).is_absolute():
             log.info(
                 "calibration path %s is relative to the working folder %s "
@@ -146,6 +148,7 @@ class HomingService:
                 reference=None
                 if feed is None or ref is None or tracker == ref
                 else ReferenceConfig(ref, settings.reference_mode, feed.read),
+                kernel=KERNEL,
             )
             server = TrackerServer(
                 core,

@@ -41,6 +41,7 @@ from .calibration_store import (
 )
 from .mavlink_udp import MavlinkSender
 from .reference_feed import ReferenceFeed
+from .sample_kernel import KERNEL, HomedSample, native_homing, output_pose
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 _log = logging.getLogger("tracker_homing")
@@ -191,7 +192,8 @@ class TrackerServer:
         """Notified when a publishing turn ends (close waits for it before undeclaring)."""
         """Held from building a status under ``_lock`` until it is put: statuses leave in the
         order they were built."""
-        self._outbox: list[tuple[bytes, OutputPose]] = []
+        self._native = native_homing(self.tracker) if KERNEL == "native" else None
+        self._outbox: list[tuple[bytes, OutputPose | None]] = []
         self._publishing = False
         self._replies: queue.SimpleQueue[tuple[Replier, CommandResult] | None] = queue.SimpleQueue()
         self._reply_thread: threading.Thread | None = None
@@ -263,6 +265,8 @@ class TrackerServer:
             payload = sample.payload
             if len(payload) > self.max_payload_bytes:  # refused before it is copied
                 self.ingest(TOO_LARGE)
+            elif self._native is not None:
+                self._ingest_native(payload.to_bytes(), _source_of(sample))
             else:
                 parsed = parse_raw(payload.to_bytes(), self.max_payload_bytes)
                 self.ingest(parsed, _source_of(sample))
@@ -279,19 +283,84 @@ class TrackerServer:
             if isinstance(parsed, str):
                 self.core.reject(parsed)
                 return
-            if self._reference_feed is not None:  # this tracker is the cell's reference
-                self._reference_feed.add(parsed)
-            pose, payload, effects = self.core.sample(parsed, now, wall, source)
-            self._last_seq = pose.seq
-            turn = not self._publishing
-            if turn:  # nothing queued: this thread publishes, then drains what others queue
-                self._publishing = True
+            pose, payload, effects = self._feed_core(parsed, now, wall, source)
+            turn = self._queue(payload, pose, pose, effects)
+        self._published(turn, payload, pose, effects)
+
+    def _ingest_native(self, raw: bytes, source: str | None) -> None:
+        """The native kernel's sample path: while no window averages, one native call gives
+        the homed JSON, and the core does only its bookkeeping; else the natively parsed
+        sample goes to the Python core."""
+        assert self._native is not None
+        now, wall = time.monotonic(), time.time()
+        core = self.core
+        with self._lock:
+            if self._closed:
+                return
+            output = core.homing.output_state()
+            if output is None:
+                fields = self._native.parse(raw, self.max_payload_bytes)
+                if isinstance(fields, str):
+                    core.reject(fields)
+                    return
+                parsed = Sample(*fields)
+                pose, payload, effects = self._feed_core(parsed, now, wall, source)
+                turn = self._queue(payload, pose, pose, effects)
             else:
-                self._outbox.append((payload, pose))
-            if self._mavlink_out is not None and pose.home_done:  # UDP: never blocks long
-                self._mavlink_out.offer(pose.position, pose.orientation, pose.stamp)
-            if effects is not None:  # after the pose: a new frame starts with the next one
-                self._apply(effects)
+                homed = self._native.home(
+                    raw, self.max_payload_bytes, output, core.homing.accepted + 1, wall
+                )
+                if isinstance(homed, str):
+                    core.reject(homed)
+                    return
+                if self._reference_feed is not None:
+                    self._reference_feed.add(
+                        Sample(
+                            homed.raw_position,
+                            homed.raw_orientation,
+                            homed.raw_stamp,
+                            homed.raw_seq,
+                        )
+                    )
+                effects = core.homed_elsewhere(homed.raw_seq, homed.raw_stamp, now, wall, source)
+                payload = homed.json
+                pose = None if self._pose_listener is None else output_pose(homed, output)
+                turn = self._queue(payload, homed, pose, effects)
+        self._published(turn, payload, pose, effects)
+
+    def _feed_core(
+        self, parsed: Sample, now: float, wall: float, source: str | None
+    ) -> tuple[OutputPose, bytes, Effects | None]:
+        """The Python core takes one accepted sample (under the lock)."""
+        if self._reference_feed is not None:  # this tracker is the cell's reference
+            self._reference_feed.add(parsed)
+        return self.core.sample(parsed, now, wall, source)
+
+    def _queue(
+        self,
+        payload: bytes,
+        out: OutputPose | HomedSample,
+        pose: OutputPose | None,
+        effects: Effects | None,
+    ) -> bool:
+        """Under the lock, after the core took a sample: takes the publishing turn or queues
+        the pose, offers it to MAVLink, applies the effects. True: this thread publishes."""
+        self._last_seq = out.seq
+        turn = not self._publishing
+        if turn:  # nothing queued: this thread publishes, then drains what others queue
+            self._publishing = True
+        else:
+            self._outbox.append((payload, pose))
+        if self._mavlink_out is not None and out.home_done:  # UDP: never blocks long
+            self._mavlink_out.offer(out.position, out.orientation, out.stamp)
+        if effects is not None:  # after the pose: a new frame starts with the next one
+            self._apply(effects)
+        return turn
+
+    def _published(
+        self, turn: bool, payload: bytes, pose: OutputPose | None, effects: Effects | None
+    ) -> None:
+        """Outside the lock: publishes when this thread has the turn, then the status."""
         if turn:
             try:
                 self._publish(payload, pose)
@@ -305,11 +374,12 @@ class TrackerServer:
         with self._lock:
             self.core.reject(reason)
 
-    def _publish(self, payload: bytes, pose: OutputPose) -> None:
-        """Puts one pose on ``homed`` and hands it to the listener (by the publishing thread)."""
+    def _publish(self, payload: bytes, pose: OutputPose | None) -> None:
+        """Puts one pose on ``homed`` and hands it to the listener (by the publishing thread;
+        ``pose`` is None only when there is no listener)."""
         if self._homed is not None:
             self._homed.put(payload)
-        if self._pose_listener is not None:
+        if self._pose_listener is not None and pose is not None:
             self._pose_listener.on_pose(self.tracker, pose, pose.home_done)
 
     def _drain_outbox(self) -> None:
