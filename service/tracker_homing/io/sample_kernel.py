@@ -106,7 +106,8 @@ def _load() -> tuple[Kernel, _NativeModule | None, str]:
         module = importlib.import_module(KERNEL_MODULE)
     except ImportError as exc:
         if choice == "native":
-            raise ImportError(f"{KERNEL_ENV}=native but {KERNEL_MODULE} does not import: {exc}")
+            message = f"{KERNEL_ENV}=native but {KERNEL_MODULE} does not import: {exc}"
+            raise ImportError(message) from exc
         return "python", None, f"{KERNEL_MODULE} is not installed (pip install ./native)"
     return "native", cast(_NativeModule, module), f"{KERNEL_MODULE} from {module.__file__}"
 
