@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+import sys
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -17,6 +18,30 @@ from support.sessions import Mode, RouterProcess, SessionFactory, open_session
 # setting): one exported in the shell that runs the tests must not reach their processes.
 for _name in [name for name in os.environ if name.upper().startswith("TRACKER_HOMING_")]:
     del os.environ[_name]
+
+KERNEL_ENV = "TRACKER_HOMING_KERNEL"  # io.sample_kernel's, not imported before it is set
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--kernel",
+        choices=("auto", "native", "python"),
+        default="auto",
+        help="the per-sample kernel of the service and of this process (io.sample_kernel): "
+        "native requires tracker_homing_native (make native), python forces the reference",
+    )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if "tracker_homing.io.sample_kernel" in sys.modules:
+        raise pytest.UsageError("io.sample_kernel was imported before --kernel was applied")
+    os.environ[KERNEL_ENV] = config.getoption("--kernel")
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    from tracker_homing.io.sample_kernel import KERNEL, KERNEL_ORIGIN
+
+    return f"sample kernel: {KERNEL} ({KERNEL_ORIGIN})"
 
 
 @pytest.fixture
