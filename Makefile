@@ -12,9 +12,21 @@ BIN     := $(VENV)/bin
 RUNTIME := $(VENV)/.runtime
 STAMP   := $(VENV)/.installed
 ZENOH_CLI := $(CACHE)/zenoh-cli-$(ZENOH_CLI_VERSION)
+NATIVE  := $(VENV)/.native
+# cargo >= 1.85 (rustup's, also when ~/.cargo/bin is not on PATH): the native kernel is built.
+CARGO   ?= $(or $(shell command -v cargo 2>/dev/null),$(wildcard $(HOME)/.cargo/bin/cargo))
+CARGO_OK := $(shell v=$$($(CARGO) --version 2>/dev/null | cut -d' ' -f2); \
+	[ -n "$$v" ] && printf '1.85.0\n%s\n' "$$v" | sort -V -C && echo yes)
+# The service tests that the second kernel runs too (the first run takes the native one when
+# it is built): those of the sample path, its listeners (MAVLink, ROS 2), reference and fuzz.
+KERNEL_TESTS ?= tests/service/test_service_kernel.py tests/service/test_service_homing.py \
+	tests/service/test_service_bad_input.py tests/service/test_service_feed.py \
+	tests/service/test_service_trust.py tests/service/test_service_multi.py \
+	tests/service/test_mavlink_service.py tests/service/test_ros2_service.py \
+	tests/io/test_tracker_server.py tests/robust/test_robust_fuzz.py
 
 .PHONY: demo console worked-session test lint typecheck pytest test-ui screenshots bench \
-	bench-core soak schemas lock test-docker test-interop clean
+	bench-core soak schemas lock test-docker test-interop native clean
 
 # Two stamps: the runtime dependencies (enough for `make demo`), and the test extras on top
 # (everything else). Each is redone when it is missing or older than pyproject.toml, so
@@ -49,9 +61,22 @@ console: $(VENV)/.console
 worked-session: $(STAMP)
 	PYTHONPATH=tests $(BIN)/python -m support.worked_session README.md
 
-# Two stages, each with a line saying how long it took (.ci/stage).
+# The native kernel (native/, Rust with PyO3) into the venv, built by maturin through pip;
+# cargo's output goes to $(CACHE)/cargo-target-native. Optional: without it the service
+# runs the pure-Python kernel (docs/native-kernel.md).
+$(NATIVE): $(STAMP) native/Cargo.toml native/Cargo.lock native/pyproject.toml $(wildcard native/src/*.rs)
+	PATH="$(dir $(CARGO)):$$PATH" CARGO_TARGET_DIR=$(CACHE)/cargo-target-native \
+		CARGO_BUILD_JOBS=$${CARGO_BUILD_JOBS:-2} $(BIN)/python -m pip install --quiet ./native
+	touch $(NATIVE)
+
+native: $(NATIVE)
+
+# Stages, each with a line saying how long it took (.ci/stage); the native kernel is built
+# when cargo >= 1.85 is there, and the tests then run with each kernel.
 test: $(STAMP)
 	@.ci/stage lint $(MAKE) --no-print-directory lint typecheck
+	@$(if $(CARGO_OK),.ci/stage native $(MAKE) --no-print-directory native,\
+		echo "native kernel not built (no cargo >= 1.85): the tests run the Python kernel")
 	@.ci/stage tests $(MAKE) --no-print-directory pytest
 
 lint: $(STAMP)
@@ -64,6 +89,7 @@ typecheck: $(STAMP)
 
 pytest: $(STAMP)
 	$(BIN)/pytest --ignore=tests/ui --ignore=tests/interop
+	$(if $(wildcard $(NATIVE)),$(BIN)/pytest --kernel=python $(KERNEL_TESTS))
 
 # The operator console in headless Chromium (Debian's chromium + chromium-driver).
 test-ui: $(STAMP)
@@ -112,4 +138,4 @@ $(ZENOH_CLI)/.installed:
 	touch $@
 
 clean:
-	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) build dist .pytest_cache .mypy_cache .ruff_cache native/target
