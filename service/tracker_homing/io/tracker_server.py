@@ -294,6 +294,7 @@ class TrackerServer:
         assert self._native is not None
         now, wall = time.monotonic(), time.time()
         core = self.core
+        pose: OutputPose | None
         with self._lock:
             if self._closed:
                 return
