@@ -68,12 +68,15 @@ READY_TIMEOUT_S = 30.0
 SUSTAINED_RATE_HZ = 1000.0
 SUSTAINED_TRACKERS = 10
 RSS_FLAT_MB = 10.0
-THROUGHPUT_RATIO = 0.5
-MEDIAN_ADDED_US = 50.0
+THROUGHPUT_RATIO = 0.8  # issue 23's targets, for the native kernel
+MEDIAN_ADDED_US = 30.0
 P99_ADDED_US = 200.0
 SCRIPT = Path(__file__).resolve()
 ROS2_HUB = "service --ros2"
 SPLIT_HUB = "service, timed"  # serve in the bench's process, with clocks around its parts
+PYTHON_HUB = "service, python kernel"  # "service" is the native kernel when it is installed
+NATIVE_INSTALLED = importlib.util.find_spec("tracker_homing_native") is not None
+KERNEL_ENV = "TRACKER_HOMING_KERNEL"
 ROS2_KEYS = ("0/tracker_homing/*/pose/**", "0/tf/**")  # the data keys of pose and /tf
 Int64Array = npt.NDArray[np.int64]
 
@@ -203,7 +206,10 @@ def role_relay(args: argparse.Namespace) -> int:
 
 SPLIT_PARTS = ("callback", "parse", "sample", "encode", "publish")
 SPLIT_EVERY = 16  # one callback in this many is timed
-SPLIT_NESTED = {"callback": 4, "sample": 1}  # timed calls inside each timed part
+SPLIT_NESTED = {  # timed calls inside each timed part, by kernel
+    "python": {"callback": 4, "sample": 1},
+    "native": {"callback": 3},
+}
 
 
 def role_split_service(args: argparse.Namespace) -> int:
@@ -212,7 +218,10 @@ def role_split_service(args: argparse.Namespace) -> int:
     One callback in SPLIT_EVERY is timed with ``perf_counter_ns`` (the vDSO clock: no system
     call, whose kernel entry would slow the code after it) around ``TrackerServer._on_raw``
     (the callback), ``parse_raw``, ``TrackerCore.sample`` (which calls ``encode_pose``),
-    ``encode_pose`` and ``TrackerServer._publish`` (the put). Each part's figure has the
+    ``encode_pose`` and ``TrackerServer._publish`` (the put); with the native kernel
+    (``TRACKER_HOMING_KERNEL``), ``NativeHoming.home`` (as "parse": parse, checks,
+    transform and JSON) and ``TrackerCore.homed_elsewhere`` (as "sample": the bookkeeping)
+    in their place. Each part's figure has the
     clock's own cost taken off: one read per part, two more per timed part inside it
     (measured at start, back to back). It is wall time on the thread that holds the GIL: CPU
     time but for preemption, and for the put also the waits of congestion control BLOCK.
@@ -220,9 +229,11 @@ def role_split_service(args: argparse.Namespace) -> int:
     to ``--out`` when SIGTERM stops it.
     """
     from tracker_homing.core import tracker as core_tracker
+    from tracker_homing.io import sample_kernel, tracker_server
     from tracker_homing.io import service as io_service
-    from tracker_homing.io import tracker_server
     from tracker_homing.io.settings import ServiceSettings
+
+    nested = SPLIT_NESTED[sample_kernel.KERNEL]
 
     clock = time.perf_counter_ns
 
@@ -237,7 +248,7 @@ def role_split_service(args: argparse.Namespace) -> int:
     this_thread = threading.local()  # is the callback on this thread timed?
 
     def timed(part: str, fn: Callable[..., Any]) -> Callable[..., Any]:
-        own_cost = read_ns * (1 + 2 * SPLIT_NESTED.get(part, 0))
+        own_cost = read_ns * (1 + 2 * nested.get(part, 0))
 
         def wrapper(*args: Any) -> Any:
             if part == "callback":
@@ -264,6 +275,13 @@ def role_split_service(args: argparse.Namespace) -> int:
         (core_tracker, "encode_pose", "encode"),
         (tracker_server.TrackerServer, "_publish", "publish"),
     )
+    if sample_kernel.KERNEL == "native":
+        patches = (
+            (tracker_server.TrackerServer, "_on_raw", "callback"),
+            (sample_kernel.NativeHoming, "home", "parse"),
+            (core_tracker.TrackerCore, "homed_elsewhere", "sample"),
+            (tracker_server.TrackerServer, "_publish", "publish"),
+        )
     for owner, name, part in patches:
         setattr(owner, name, timed(part, getattr(owner, name)))
     settings = ServiceSettings(
@@ -531,10 +549,20 @@ def cpu_by_threads(
     return groups
 
 
+def hub_kernel(name: str, kernel: str | None = None) -> str:
+    """The per-sample kernel a service hub runs: python for PYTHON_HUB, else ``kernel`` or
+    the native one when it is installed."""
+    if name == PYTHON_HUB:
+        return "python"
+    return kernel or ("native" if NATIVE_INSTALLED else "python")
+
+
 @contextlib.contextmanager
-def start_hub(name: str, trackers: int, folder: Path, *, direct: bool = False) -> Iterator[Hub]:
+def start_hub(
+    name: str, trackers: int, folder: Path, *, direct: bool = False, kernel: str | None = None
+) -> Iterator[Hub]:
     """Starts the relay (``direct`` callbacks or not) or the service (``service --ros2``
-    with the ROS 2 node), waits until it serves, stops it afterwards."""
+    with the ROS 2 node; :func:`hub_kernel`), waits until it serves, stops it afterwards."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     if name == "relay":
         cmd = role_command("relay", "--listen", endpoint, "--trackers", str(trackers))
@@ -552,7 +580,10 @@ def start_hub(name: str, trackers: int, folder: Path, *, direct: bool = False) -
             for tracker in tracker_ids(trackers):
                 cmd += ["--tracker", tracker]
         cmd += ["--calibration-path", str(folder / "{id}.json")]
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        env = {**os.environ, KERNEL_ENV: hub_kernel(name, kernel)}
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env
+        )
         assert proc.stderr is not None
         wait_line(proc.stderr, "serving ", READY_TIMEOUT_S, "service")
     try:
@@ -876,17 +907,37 @@ def versions() -> str:
     )
 
 
-def row(label: str, relay: str, service: str, delta: str = "") -> str:
-    return f"{label:<34}{relay:>17}{service:>17}{delta:>19}"
+def row(label: str, relay: str, service: str, delta: str = "", python: str = "") -> str:
+    return f"{label:<34}{relay:>17}{service:>17}{delta:>19}{python:>17}"
 
 
 def report_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> str:
-    """Relay and service side by side, with ratios and added latency."""
-    lines = [row("", "relay", "service", "service vs relay")]
+    """Relay and service side by side, with ratios and added latency; the Python kernel's
+    figures in a last column when the service ran the native one."""
+    native = NATIVE_INSTALLED
+    lines = [
+        row(
+            "",
+            "relay",
+            "service" + (" native" if native else ""),
+            "service vs relay",
+            "python kernel" if any(hub == PYTHON_HUB for _, hub in results) else "",
+        )
+    ]
     for case in cases:
         relay, service = results[case.label, "relay"], results[case.label, "service"]
+        python = results.get((case.label, PYTHON_HUB))
+
         lines.append(case.label)
-        lines.append(row("  sent/received/lost", counts(relay), counts(service)))
+        lines.append(
+            row(
+                "  sent/received/lost",
+                counts(relay),
+                counts(service),
+                "",
+                "" if python is None else counts(python),
+            )
+        )
         if case.rate_hz == 0:
             ratio = service.rate / relay.rate if relay.rate else 0.0
             lines.append(
@@ -895,6 +946,9 @@ def report_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> s
                     f"{relay.rate:,.0f}",
                     f"{service.rate:,.0f}",
                     f"x {ratio:.2f}",
+                    ""
+                    if python is None
+                    else f"{python.rate:,.0f} x {python.rate / (relay.rate or 1):.2f}",
                 )
             )
             lines.append(
@@ -902,13 +956,23 @@ def report_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> s
                     "  publisher put rate [samples/s]",
                     f"{relay.send_rate:,.0f}",
                     f"{service.send_rate:,.0f}",
+                    "",
+                    "" if python is None else f"{python.send_rate:,.0f}",
                 )
             )
         queueing = " (queueing)" if case.rate_hz == 0 else ""
         for name, q in (("median", 50.0), ("p99", 99.0), ("max", 100.0)):
             r, s = relay.percentile(q), service.percentile(q)
             lines.append(
-                row(f"  latency {name}{queueing} [us]", f"{r:,.0f}", f"{s:,.0f}", f"{s - r:+,.0f}")
+                row(
+                    f"  latency {name}{queueing} [us]",
+                    f"{r:,.0f}",
+                    f"{s:,.0f}",
+                    f"{s - r:+,.0f}",
+                    ""
+                    if python is None
+                    else f"{python.percentile(q):,.0f} {python.percentile(q) - r:+,.0f}",
+                )
             )
         lines.append(
             row(
@@ -916,6 +980,7 @@ def report_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> s
                 f"{relay.cpu_us_per_sample:.1f}",
                 f"{service.cpu_us_per_sample:.1f}",
                 f"{service.cpu_us_per_sample - relay.cpu_us_per_sample:+.1f}",
+                "" if python is None else f"{python.cpu_us_per_sample:.1f}",
             )
         )
         lines.append(
@@ -924,6 +989,9 @@ def report_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> s
                 f"{relay.busiest_us_per_sample:.1f} {relay.busiest_share:.0%}",
                 f"{service.busiest_us_per_sample:.1f} {service.busiest_share:.0%}",
                 f"({relay.busiest_thread}, {service.busiest_thread})",
+                ""
+                if python is None
+                else f"{python.busiest_us_per_sample:.1f} {python.busiest_share:.0%}",
             )
         )
         lines.append(
@@ -931,6 +999,10 @@ def report_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> s
                 "  hub RSS before -> after [MB]",
                 f"{relay.rss_before_mb:.1f} -> {relay.rss_after_mb:.1f}",
                 f"{service.rss_before_mb:.1f} -> {service.rss_after_mb:.1f}",
+                "",
+                ""
+                if python is None
+                else f"{python.rss_before_mb:.1f} -> {python.rss_after_mb:.1f}",
             )
         )
     return "\n".join(lines)
@@ -970,44 +1042,67 @@ def ros2_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> str
 def cpu_split(
     results: dict[tuple[str, str], Result],
     cases: list[Case],
-    splits: dict[str, tuple[Result, dict[str, float]]],
+    splits: dict[tuple[str, str], tuple[Result, dict[str, float]]],
 ) -> list[str]:
-    """Where the service's time goes in each flood: the raw callback split into core,
-    encode, put and other, timed inside the live service (:func:`role_split_service`), and
-    each thread's CPU from /proc/PID/task/*/schedstat in the same run. The relay's CPU is
-    from its own run of the case."""
+    """Where the service's time goes in each flood, for each kernel: the raw callback split
+    into its parts, timed inside the live service (:func:`role_split_service`), and each
+    thread's CPU from /proc/PID/task/*/schedstat in the same run. The relay's CPU is from
+    its own run of the case."""
     labels = [case.label.split(",")[1].strip() for case in cases]
-    rows: dict[str, list[float]] = {}
+    rows: dict[tuple[str, str], list[float]] = {}
+    kernels = sorted({kernel for _, kernel in splits}, reverse=True)  # python, then native
+    for kernel in kernels:
+        for case in cases:
+            flood, ns = splits[case.label, kernel]
+            us = {part: ns[part] / 1000.0 / max(ns["timed"], 1) for part in SPLIT_PARTS}
+            threads = flood.cpu_us_by_threads
+            untimed = results.get((case.label, PYTHON_HUB if kernel == "python" else "service"))
+            if kernel == "python" and not NATIVE_INSTALLED:
+                untimed = results[case.label, "service"]
+            if kernel == "native":
+                core = (
+                    ("  native home (parse .. homed JSON)", us["parse"]),
+                    ("  core bookkeeping (homed_elsewhere)", us["sample"]),
+                )
+            else:
+                core = (
+                    (
+                        "  core (parse_raw, TrackerCore.sample)",
+                        us["parse"] + us["sample"] - us["encode"],
+                    ),
+                    ("  encode (encode_pose)", us["encode"]),
+                )
+            parts = (
+                (f"{kernel} kernel: raw callback (wall, rx thread)", us["callback"]),
+                *core,
+                ("  put (Publisher.put, and BLOCK waits)", us["publish"]),
+                (
+                    "  other (lock, outbox, clocks)",
+                    us["callback"] - us["parse"] - us["sample"] - us["publish"],
+                ),
+                ("  CPU: Zenoh rx threads (with callback)", threads.get("Zenoh rx", 0.0)),
+                ("  CPU: Zenoh tx threads (sending)", threads.get("Zenoh tx", 0.0)),
+                ("  CPU: other threads", threads.get("other", 0.0)),
+                ("  CPU: the service, all", flood.cpu_us_per_sample),
+                (
+                    "  CPU: the service, untimed run",
+                    float("nan") if untimed is None else untimed.cpu_us_per_sample,
+                ),
+            )
+            for name, value in parts:
+                rows.setdefault((kernel, name), []).append(value)
     for case in cases:
-        flood, ns = splits[case.label]
-        us = {part: ns[part] / 1000.0 / max(ns["timed"], 1) for part in SPLIT_PARTS}
-        threads = flood.cpu_us_by_threads
-        parts = (
-            ("raw callback (wall time, rx thread)", us["callback"]),
-            ("  core (parse_raw, TrackerCore.sample)", us["parse"] + us["sample"] - us["encode"]),
-            ("  encode (encode_pose)", us["encode"]),
-            ("  put (Publisher.put, and BLOCK waits)", us["publish"]),
-            (
-                "  other (lock, outbox, clocks)",
-                us["callback"] - us["parse"] - us["sample"] - us["publish"],
-            ),
-            ("CPU: Zenoh rx threads (with callback)", threads.get("Zenoh rx", 0.0)),
-            ("CPU: Zenoh tx threads (sending)", threads.get("Zenoh tx", 0.0)),
-            ("CPU: other threads", threads.get("other", 0.0)),
-            ("CPU: the service, all", flood.cpu_us_per_sample),
-            ("CPU: the service, untimed run", results[case.label, "service"].cpu_us_per_sample),
-            ("CPU: the relay, all", results[case.label, "relay"].cpu_us_per_sample),
+        rows.setdefault(("", "CPU: the relay, all"), []).append(
+            results[case.label, "relay"].cpu_us_per_sample
         )
-        for name, value in parts:
-            rows.setdefault(name, []).append(value)
     lines = [
         "where the service's time goes in the floods [us per sample], from an extra run of",
         f"each: one raw callback in {SPLIT_EVERY} timed inside the live service (wall time on",
         "Zenoh's rx thread, the clock's own cost taken off), and each thread's CPU (/proc):",
-        f"  {'':<40}" + "".join(f"{label:>14}" for label in labels),
+        f"  {'':<46}" + "".join(f"{label:>14}" for label in labels),
     ]
-    for name, values in rows.items():
-        lines.append(f"  {name:<40}" + "".join(f"{v:>14.1f}" for v in values))
+    for (_kernel, name), values in rows.items():
+        lines.append(f"  {name:<46}" + "".join(f"{v:>14.1f}" for v in values))
     lines.append("  One thread at a time runs Python (the GIL): the raw callback's Python work")
     lines.append("  bounds the service's throughput; the bare relay does none of it.")
     return lines
@@ -1078,6 +1173,12 @@ def main_bench(args: argparse.Namespace) -> int:
     print(f"  machine: {cpu_model()}, {os.cpu_count()} cores, {platform.platform()}")
     print(f"  python:  {platform.python_implementation()} {platform.python_version()}")
     print(f"  libs:    {versions()}")
+    if NATIVE_INSTALLED:
+        print("  kernels: service = the native kernel (tracker_homing_native); the Python kernel")
+        print(f"           (TRACKER_HOMING_KERNEL=python) in the last column, {PYTHON_HUB!r}")
+    else:
+        print("  kernels: the Python kernel only (tracker_homing_native is not installed:")
+        print("           make native)")
     print("  setup:   publisher -> hub -> receiver: 3 processes sharing the cores, tcp/127.0.0.1,")
     print("           congestion control BLOCK on every publisher (relay, service, publisher);")
     print("           hub = a bare Python relay (republishes each raw payload unchanged) or")
@@ -1095,11 +1196,13 @@ def main_bench(args: argparse.Namespace) -> int:
     results: dict[tuple[str, str], Result] = {}
     profile_lines: list[str] = []
     ros2_hubs = (ROS2_HUB,) if args.ros2_cases and importlib.util.find_spec("rosbags") else ()
+    python_hubs = (PYTHON_HUB,) if NATIVE_INSTALLED else ()
+    split_kernels = ("python", "native") if NATIVE_INSTALLED else ("python",)
     with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
         folder = Path(tmp)
         write_calibrations(folder, tracker_ids(SUSTAINED_TRACKERS))
         for case in [*throughput_cases, *latency_cases]:
-            for hub_name in ("relay", "service", *ros2_hubs):
+            for hub_name in ("relay", "service", *python_hubs, *ros2_hubs):
                 with start_hub(hub_name, case.trackers, folder, direct=case.relay_direct) as hub:
                     results[case.label, hub_name] = run_case(hub, case, folder)
                 done = results[case.label, hub_name]
@@ -1114,12 +1217,14 @@ def main_bench(args: argparse.Namespace) -> int:
             with start_hub(ROS2_HUB, SUSTAINED_TRACKERS, folder) as hub:
                 sustained_ros2 = run_case(hub, sustained_case, folder)
             print(f"  ran {sustained_case.label} {ROS2_HUB} {counts(sustained_ros2)}", flush=True)
-        splits: dict[str, tuple[Result, dict[str, float]]] = {}
+        splits: dict[tuple[str, str], tuple[Result, dict[str, float]]] = {}
         for case in throughput_cases:
-            with start_hub(SPLIT_HUB, case.trackers, folder) as hub:
-                flood = run_case(hub, case, folder)
-            splits[case.label] = (flood, json.loads((folder / "split.json").read_text()))
-            print(f"  ran {case.label:<34} {SPLIT_HUB:<14} {counts(flood)}", flush=True)
+            for kernel in split_kernels:
+                with start_hub(SPLIT_HUB, case.trackers, folder, kernel=kernel) as hub:
+                    flood = run_case(hub, case, folder)
+                split = json.loads((folder / "split.json").read_text())
+                splits[case.label, kernel] = (flood, split)
+                print(f"  ran {case.label:<34} {SPLIT_HUB}, {kernel} {counts(flood)}", flush=True)
         if args.py_spy:
             profile = throughput_cases[0]
             with start_hub("service", profile.trackers, folder) as hub:
