@@ -751,6 +751,7 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
     from tracker_homing.core.samples import Sample, parse_raw
     from tracker_homing.core.tracker import TrackerCore
     from tracker_homing.io.calibration_store import load_calibration
+    from tracker_homing.io.sample_kernel import native_homing
     from tracker_homing.io.tracker_server import TrackerServer
 
     path = folder / "t0.json"  # homed and zeroed (write_calibrations)
@@ -803,6 +804,20 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
         tracker = tracker_core(session)
         tracker.load_at_start(load_calibration(path, "t0", PREFIX), time.time())
         sample_cost = cost(lambda i: tracker.sample(parsed[i], 1.0, 1.0))
+        native_rows: list[tuple[str, float]] = []
+        output = tracker.homing.output_state()
+        native = native_homing("t0")
+        if native is not None and output is not None:
+            native_rows += [
+                (
+                    "native home() (parse, checks, transform, JSON)",
+                    cost(lambda i: native.home(payloads[i], 65_536, output, 1, 1.0)),
+                ),
+                (
+                    "TrackerCore.homed_elsewhere (tracking etc.)",
+                    cost(lambda i: tracker.homed_elsewhere(i, 1.0, 1.0, 1.0, None)),
+                ),
+            ]
         subscriber = peer.declare_subscriber(f"{PREFIX}/t0/homed", zenoh.handlers.RingChannel(1))
         publisher = session.declare_publisher(
             f"{PREFIX}/t0/homed",
@@ -821,6 +836,13 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
         server.start(session)
         try:
             ingest = cost(lambda i: server.ingest(parse_raw(payloads[i])))
+            if native is not None:
+                native_rows.append(
+                    (
+                        "TrackerServer, native kernel's path, all",
+                        cost(lambda i: server._ingest_native(payloads[i], None)),
+                    )
+                )
         finally:
             server.close()
             subscriber.undeclare()
@@ -831,6 +853,7 @@ def stage_costs(folder: Path, samples: int) -> list[tuple[str, float]]:
         ("encode_pose (orjson.dumps)", encode),
         ("Publisher.put to a subscribed peer (BLOCK)", put),
         ("TrackerServer.ingest(parse_raw(...)), all", ingest),
+        *native_rows,
     ]
     if importlib.util.find_spec("rosbags") is not None:
         rows += ros2_stage_costs(poses, cost)
