@@ -931,7 +931,7 @@ def versions() -> str:
 
 
 def row(label: str, relay: str, service: str, delta: str = "", python: str = "") -> str:
-    return f"{label:<34}{relay:>17}{service:>17}{delta:>19}{python:>17}"
+    return f"{label:<34}{relay:>17}{service:>17}{delta:>19}  {python:>17}".rstrip()
 
 
 def report_table(results: dict[tuple[str, str], Result], cases: list[Case]) -> str:
