@@ -83,6 +83,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check service tests bench deploy
 	$(BIN)/ruff format --check service tests bench deploy
 	$(BIN)/lint-imports
+	$(if $(CARGO_OK),cd native && PATH="$(dir $(CARGO)):$$PATH" $(CARGO) fmt --check)
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

@@ -68,7 +68,11 @@ impl<'a> Value<'a> {
 /// Parses one JSON document.
 pub fn parse(payload: &[u8]) -> Result<Value<'_>, JsonError> {
     let text = std::str::from_utf8(payload).map_err(|_| JsonError::NotJson)?;
-    let mut reader = Reader { text, bytes: payload, pos: 0 };
+    let mut reader = Reader {
+        text,
+        bytes: payload,
+        pos: 0,
+    };
     reader.skip_ws();
     if reader.pos == payload.len() {
         return Err(JsonError::NotJson);

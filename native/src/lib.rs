@@ -18,7 +18,9 @@ mod rotations;
 mod sample;
 
 use pose_json::{encode_pose, json_string, Flags, PoseFields};
-use rotations::{matrix_to_zyx_deg, quat_multiply, quat_normalize, quat_to_matrix, Mat3, Quat, Vec3};
+use rotations::{
+    matrix_to_zyx_deg, quat_multiply, quat_normalize, quat_to_matrix, Mat3, Quat, Vec3,
+};
 
 type Py3 = (f64, f64, f64);
 type Py4 = (f64, f64, f64, f64);
@@ -108,7 +110,9 @@ fn parse(py: Python<'_>, payload: &[u8], max_bytes: usize) -> PyResult<Py<PyAny>
             .into_pyobject(py)?
             .into_any()
             .unbind()),
-        Err(reason) => Ok(pyo3::types::PyString::intern(py, reason).into_any().unbind()),
+        Err(reason) => Ok(pyo3::types::PyString::intern(py, reason)
+            .into_any()
+            .unbind()),
     }
 }
 
@@ -126,7 +130,11 @@ fn home(
 ) -> PyResult<Py<PyAny>> {
     let s = match sample::parse_raw(payload, max_bytes) {
         Ok(s) => s,
-        Err(reason) => return Ok(pyo3::types::PyString::intern(py, reason).into_any().unbind()),
+        Err(reason) => {
+            return Ok(pyo3::types::PyString::intern(py, reason)
+                .into_any()
+                .unbind())
+        }
     };
     let [[a00, a01, a02], [a10, a11, a12], [a20, a21, a22]] = state.a;
     let [x, y, z] = s.position;

@@ -106,8 +106,16 @@ pub fn matrix_to_zyx_deg(r: &Mat3) -> Vec3 {
     };
     let (gamma_deg, alpha_deg) = (gamma * rad_to_deg, alpha * rad_to_deg);
     [
-        if gamma_deg <= -180.0 { 180.0 } else { gamma_deg },
+        if gamma_deg <= -180.0 {
+            180.0
+        } else {
+            gamma_deg
+        },
         beta * rad_to_deg,
-        if alpha_deg <= -180.0 { 180.0 } else { alpha_deg },
+        if alpha_deg <= -180.0 {
+            180.0
+        } else {
+            alpha_deg
+        },
     ]
 }

@@ -63,13 +63,17 @@ fn quaternion(obj: &Value) -> Result<Quat, &'static str> {
 }
 
 fn rotmat(obj: &Value) -> Result<Mat3, &'static str> {
-    let Value::Array(rows) = obj else { return Err(BAD_ORIENTATION) };
+    let Value::Array(rows) = obj else {
+        return Err(BAD_ORIENTATION);
+    };
     if rows.len() != 3 {
         return Err(BAD_ORIENTATION);
     }
     let mut m = [[0.0; 3]; 3];
     for (out, row) in m.iter_mut().zip(rows) {
-        let Value::Array(values) = row else { return Err(BAD_ORIENTATION) };
+        let Value::Array(values) = row else {
+            return Err(BAD_ORIENTATION);
+        };
         if values.len() != 3 {
             return Err(BAD_ORIENTATION);
         }
@@ -122,8 +126,13 @@ fn check_pose(
         return Err(BAD_POSITION);
     }
     if let Some(s) = stamp {
+        #[allow(clippy::neg_cmp_op_on_partial_ord)] // Python's `not abs(stamp) < MAX`: NaN too
         if !(s.abs() < MAX_ABS_STAMP_S) {
-            return Err(if s.is_finite() { STAMP_NOT_SECONDS } else { NON_FINITE });
+            return Err(if s.is_finite() {
+                STAMP_NOT_SECONDS
+            } else {
+                NON_FINITE
+            });
         }
     }
     let orientation = match orientation {
@@ -151,7 +160,12 @@ fn check_pose(
             matrix_to_quat(&m)
         }
     };
-    Ok(Sample { position, orientation, stamp, seq })
+    Ok(Sample {
+        position,
+        orientation,
+        stamp,
+        seq,
+    })
 }
 
 /// A validated sample, or the reason it was dropped (one of the Python reader's).
