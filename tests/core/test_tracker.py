@@ -260,3 +260,34 @@ def test_a_sample_without_a_stamp_gets_its_receive_time() -> None:
     sample.stamp = None
     pose, payload, _effects = core.sample(sample, 1.0, WALL)
     assert pose.stamp == WALL and b'"stamp":1798200000.0' in payload
+
+
+def test_a_sample_homed_elsewhere_is_counted_and_watched_as_one_fed_here() -> None:
+    """The native kernel's bookkeeping (homed_elsewhere) against sample(): the same counters,
+    tracking, feed watch (seq going back twice: a second feed) and kernel in the status."""
+    here, elsewhere, clock = (
+        make_core(),
+        TrackerCore(
+            "tracker",
+            "vive1",
+            HomingParams(avg_samples=N),
+            loss_timeout_s=0.5,
+            calibration_path="calibration/tracker/vive1.json",
+            service=SERVICE,
+            version="test",
+            kernel="native",
+        ),
+        Clock(),
+    )
+    samples = still(WORLD, P1_C, R_P1)
+    for seq, sample in zip((1, 2, 1, 3, 1), samples, strict=False):
+        sample.seq = seq
+        now = clock.step()
+        here.sample(sample, now, WALL, "a")
+        elsewhere.homed_elsewhere(seq, sample.stamp, now, WALL, "a")
+    a, b = here.status(clock.now), elsewhere.status(clock.now)
+    assert b.samples == a.samples and b.samples.accepted == 5
+    assert b.samples.out_of_order == 2 and b.duplicate_feed and a.duplicate_feed
+    assert (b.tracking, b.last_error) == (a.tracking, a.last_error) != ("ok", None)
+    assert (a.kernel, b.kernel) == ("python", "native")
+    assert elsewhere.homing.accepted == 5
