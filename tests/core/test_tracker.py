@@ -20,7 +20,7 @@ from tracker_homing.contract.payloads import CommandFailure, ServiceInfo
 from tracker_homing.core.homing import ProposalPending
 from tracker_homing.core.requests import Request
 from tracker_homing.core.samples import Sample
-from tracker_homing.core.tracker import Effects, LoadFailure, TrackerCore
+from tracker_homing.core.tracker import Effects, Kernel, LoadFailure, TrackerCore
 
 SERVICE = ServiceInfo(
     zid="0", host="test", pid=1, started_at=datetime(2026, 1, 1, tzinfo=timezone.utc)
@@ -29,7 +29,7 @@ WALL = 1_798_200_000.0  # UNIX seconds of the events (2026-12-25)
 HOLDER = object()  # stands for the adapter's held query
 
 
-def make_core(**params: object) -> TrackerCore:
+def make_core(kernel: Kernel = "python", **params: object) -> TrackerCore:
     return TrackerCore(
         "tracker",
         "vive1",
@@ -38,6 +38,7 @@ def make_core(**params: object) -> TrackerCore:
         calibration_path="calibration/tracker/vive1.json",
         service=SERVICE,
         version="test",
+        kernel=kernel,
     )
 
 
@@ -265,20 +266,7 @@ def test_a_sample_without_a_stamp_gets_its_receive_time() -> None:
 def test_a_sample_homed_elsewhere_is_counted_and_watched_as_one_fed_here() -> None:
     """The native kernel's bookkeeping (homed_elsewhere) against sample(): the same counters,
     tracking, feed watch (seq going back twice: a second feed) and kernel in the status."""
-    here, elsewhere, clock = (
-        make_core(),
-        TrackerCore(
-            "tracker",
-            "vive1",
-            HomingParams(avg_samples=N),
-            loss_timeout_s=0.5,
-            calibration_path="calibration/tracker/vive1.json",
-            service=SERVICE,
-            version="test",
-            kernel="native",
-        ),
-        Clock(),
-    )
+    here, elsewhere, clock = make_core(), make_core("native"), Clock()
     samples = still(WORLD, P1_C, R_P1)
     for seq, sample in zip((1, 2, 1, 3, 1), samples, strict=False):
         sample.seq = seq
