@@ -20,7 +20,7 @@ from tracker_homing.contract.payloads import CommandFailure, CommandResult, Serv
 from tracker_homing.core.commands import Request
 from tracker_homing.core.homing import ProposalPending
 from tracker_homing.core.samples import Sample
-from tracker_homing.core.tracker import Effects, LoadFailure, TrackerCore
+from tracker_homing.core.tracker import Effects, Kernel, LoadFailure, TrackerCore
 
 SERVICE = ServiceInfo(
     zid="0", host="test", pid=1, started_at=datetime(2026, 1, 1, tzinfo=timezone.utc)
@@ -38,7 +38,7 @@ class _HeldQuery:
 HOLDER = _HeldQuery()
 
 
-def make_core(**params: object) -> TrackerCore:
+def make_core(kernel: Kernel = "python", **params: object) -> TrackerCore:
     return TrackerCore(
         "tracker",
         "vive1",
@@ -47,6 +47,7 @@ def make_core(**params: object) -> TrackerCore:
         calibration_path="calibration/tracker/vive1.json",
         service=SERVICE,
         version="test",
+        kernel=kernel,
     )
 
 
@@ -269,3 +270,21 @@ def test_a_sample_without_a_stamp_gets_its_receive_time() -> None:
     sample.stamp = None
     pose, _effects = core.sample(sample, 1.0, WALL)
     assert pose.stamp == WALL
+
+
+def test_a_sample_homed_elsewhere_is_counted_and_watched_as_one_fed_here() -> None:
+    """The native kernel's bookkeeping (homed_elsewhere) against sample(): the same counters,
+    tracking, feed watch (seq going back twice: a second feed) and kernel in the status."""
+    here, elsewhere, clock = make_core(), make_core("native"), Clock()
+    samples = still(WORLD, P1_C, R_P1)
+    for seq, sample in zip((1, 2, 1, 3, 1), samples, strict=False):
+        sample.seq = seq
+        now = clock.step()
+        here.sample(sample, now, WALL, "a")
+        elsewhere.homed_elsewhere(seq, sample.stamp, now, WALL, "a")
+    a, b = here.status(clock.now), elsewhere.status(clock.now)
+    assert b.samples == a.samples and b.samples.accepted == 5
+    assert b.samples.out_of_order == 2 and b.duplicate_feed and a.duplicate_feed
+    assert (b.tracking, b.last_error) == (a.tracking, a.last_error) != ("ok", None)
+    assert (a.kernel, b.kernel) == ("python", "native")
+    assert elsewhere.homing.accepted == 5
