@@ -115,6 +115,7 @@ def status_document(tracker: str, **fields: Any) -> dict[str, Any]:
         "calibration_path": f"calibration/tracker/{tracker}.json",
         "service": {"zid": "0", "host": "mimic", "pid": 1, "started_at": "2026-12-15T09:00:00Z"},
         "version": "0.1.0",
+        "kernel": "python",
     }
     doc.update(fields)
     return doc
