@@ -7,6 +7,7 @@ plugin, and the service with the simulator behind it.
 
 from __future__ import annotations
 
+import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,6 +15,39 @@ import pytest
 
 from support.interop import RoutedCell, find_cargo
 from support.zenohd import ZENOHD_SCRIPT, ZENOHD_VERSION, Zenohd, find_zenohd_dir
+
+BUILD_RUST = Path(__file__).resolve().parent / "build_rust.sh"
+
+
+@pytest.fixture(scope="session")
+def rust_programs() -> dict[str, Path]:
+    """The Rust programs of this folder, built by ``build_rust.sh`` (once, into the cache):
+    name (``ros2_peer``, ``hiroz_peer``, ``mcap_reader``, ...) to binary."""
+    done = subprocess.run(
+        ["bash", str(BUILD_RUST)], capture_output=True, text=True, timeout=3600, check=False
+    )
+    if done.returncode != 0:
+        pytest.fail(f"build_rust.sh failed:\n{done.stderr[-3000:]}")
+    pairs = (line.split("=", 1) for line in done.stdout.strip().splitlines())
+    return {name: Path(path) for name, path in pairs}
+
+
+@pytest.fixture(scope="session")
+def ros2_peer(rust_programs: dict[str, Path]) -> Path:
+    """``ros2-peer`` (natnet_zenoh's ROS 2 layer)."""
+    return rust_programs["ros2_peer"]
+
+
+@pytest.fixture(scope="session")
+def hiroz_peer(rust_programs: dict[str, Path]) -> Path:
+    """``hiroz-peer`` (ZettaScale's hiroz 0.2.1)."""
+    return rust_programs["hiroz_peer"]
+
+
+@pytest.fixture(scope="session")
+def mcap_reader(rust_programs: dict[str, Path]) -> Path:
+    """``mcap-reader`` (the MCAP project's Rust crate ``mcap`` 0.26)."""
+    return rust_programs["mcap_reader"]
 
 
 @pytest.fixture(scope="session")
@@ -45,3 +79,11 @@ def routed_cell(zenohd: Zenohd, tmp_path_factory: pytest.TempPathFactory) -> Ite
     """The service (client mode) and the simulator on ``zenohd``, for one module's tests."""
     with RoutedCell(zenohd, tmp_path_factory.mktemp("calibration")) as cell:
         yield cell
+
+
+@pytest.fixture
+def router(zenohd_dir: Path) -> Iterator[str]:
+    """A zenohd with its default configuration on a free loopback port (no scouting), as
+    ``rmw_zenohd`` is on a ROS machine."""
+    with Zenohd(zenohd_dir, config=None) as zenohd:
+        yield zenohd.endpoint

@@ -26,19 +26,6 @@ SCHEMAS = HERE.parents[1] / "schemas"
 
 
 @pytest.fixture(scope="module")
-def mcap_reader() -> Path:
-    """``mcap-reader``, built by ``tests/interop/build_rust.sh`` (once, into the cache)."""
-    done = subprocess.run(
-        ["bash", str(HERE / "build_rust.sh")], capture_output=True, text=True, timeout=3600,
-        check=False,
-    )  # fmt: skip
-    if done.returncode != 0:
-        pytest.fail(f"build_rust.sh failed:\n{done.stderr[-3000:]}")
-    lines = done.stdout.strip().splitlines()
-    return Path(next(line.split("=", 1)[1] for line in lines if line.startswith("mcap_reader=")))
-
-
-@pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[bytes]]:
     folder = tmp_path_factory.mktemp("recorded")
     path = folder / "session.mcap"

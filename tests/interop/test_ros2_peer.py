@@ -13,48 +13,36 @@ Run by ``make test-interop`` (not ``make test``): it needs zenohd and ros2-peer,
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import json
 import math
-import os
 import signal
-import subprocess
-import threading
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from decimal import ROUND_HALF_EVEN, Decimal
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-import zenoh
 from scipy.spatial.transform import Rotation
 
 from support.deploy import SECURE_DIR, open_role, secure_router_overrides
 from support.deploy import router as router_process
 from support.processes import LoggedProcess
+from support.ros2_peers import (
+    PUBLISHED,
+    TEACH,
+    N,
+    Peer,
+    PoseFeed,
+    assert_taught_frame,
+    at_position,
+    homed_views,
+    ros_cell,
+)
 from support.service import CLI, ServiceProcess
-from support.sessions import Collector, Received, get_json, open_session
-from support.zenohd import Zenohd
+from support.sessions import Collector, get_json, open_session
 
-HERE = Path(__file__).resolve().parent
-PUBLISHED = {  # RIHS01 hashes published for ROS 2 Jazzy (and Kilted)
-    "geometry_msgs::msg::dds_::PoseStamped_": (
-        "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
-    ),
-    "tf2_msgs::msg::dds_::TFMessage_": (
-        "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087"
-    ),
-    "diagnostic_msgs::msg::dds_::DiagnosticArray_": (
-        "RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e"
-    ),
-    "std_srvs::srv::dds_::Trigger_": (
-        "RIHS01_eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f"
-    ),
-}
 SERVICES = ("teach", "zero", "reset", "load", "cancel", "verify_p1", "verify_p2", "verify_p3")
 PUBLISHERS = {  # topic: (DDS type, QoS text)
     "/tracker_homing/vive1/pose": ("geometry_msgs::msg::dds_::PoseStamped_", "::,10:,:,:,,"),
@@ -62,167 +50,7 @@ PUBLISHERS = {  # topic: (DDS type, QoS text)
     "/tf_static": ("tf2_msgs::msg::dds_::TFMessage_", ":1:,1:,:,:,,"),
     "/diagnostics": ("diagnostic_msgs::msg::dds_::DiagnosticArray_", "::,10:,:,:,,"),
 }
-TEACH = ((0.0, 0.0, 0.0), (0.3, 0.0, 0.0), (0.1, 0.25, 0.0))  # P1, P2, P3 in F_c [m]
-N = 20  # samples per window
 LEASE_S = 10.0  # Zenoh's default transport lease
-
-
-@pytest.fixture(scope="module")
-def ros2_peer() -> Path:
-    """``ros2-peer``, built by ``tests/interop/build_rust.sh`` (once, into the cache)."""
-    done = subprocess.run(
-        ["bash", str(HERE / "build_rust.sh")], capture_output=True, text=True, timeout=3600,
-        check=False,
-    )  # fmt: skip
-    if done.returncode != 0:
-        pytest.fail(f"build_rust.sh failed:\n{done.stderr[-3000:]}")
-    lines = done.stdout.strip().splitlines()
-    return Path(next(line.split("=", 1)[1] for line in lines if line.startswith("ros2_peer=")))
-
-
-@pytest.fixture
-def router(zenohd_dir: Path) -> Iterator[str]:
-    """A zenohd with its default configuration on a free loopback port (no scouting), as
-    ``rmw_zenohd`` is on a ROS machine."""
-    with Zenohd(zenohd_dir, config=None) as zenohd:
-        yield zenohd.endpoint
-
-
-class Peer:
-    """A running ``ros2-peer``: its JSON events (stdout, read by a thread), its commands."""
-
-    def __init__(
-        self, binary: Path, router: str, *args: str, env: dict[str, str] | None = None
-    ) -> None:
-        self.events: list[dict[str, Any]] = []
-        self._cond = threading.Condition()
-        self.proc = subprocess.Popen(
-            [str(binary), "--connect", router, *args],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, "RUST_LOG": "warn", **(env or {})},
-        )
-        threading.Thread(target=self._read, daemon=True).start()
-        self.ready = self.wait(lambda e: e["event"] == "ready", 30.0, "ready")
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            event = json.loads(line)
-            with self._cond:
-                self.events.append(event)
-                self._cond.notify_all()
-
-    def mark(self) -> int:
-        with self._cond:
-            return len(self.events)
-
-    def wait(
-        self,
-        predicate: Callable[[dict[str, Any]], bool],
-        timeout_s: float,
-        what: str,
-        start: int = 0,
-    ) -> dict[str, Any]:
-        """The first event from index ``start`` that ``predicate`` accepts."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                for event in self.events[start:]:
-                    if predicate(event):
-                        return event
-                start = len(self.events)
-                left = deadline - time.monotonic()
-                if left <= 0 or self.proc.poll() is not None:
-                    raise AssertionError(f"ros2-peer: no {what} in {timeout_s:g} s")
-                self._cond.wait(min(left, 0.2))
-
-    def of(self, kind: str, start: int = 0) -> list[dict[str, Any]]:
-        with self._cond:
-            return [e for e in self.events[start:] if e["event"] == kind]
-
-    def call(self, service: str, timeout_s: float = 20.0) -> dict[str, Any]:
-        """``call SERVICE``: the response or call_error event."""
-        start = self.mark()
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(f"call {service} {timeout_s:g}\n")
-        self.proc.stdin.flush()
-        return self.wait(
-            lambda e: e["event"] in ("response", "call_error") and e["service"] == service,
-            timeout_s + 10.0,
-            f"answer of {service}",
-            start,
-        )
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            assert self.proc.stdin is not None
-            with contextlib.suppress(OSError):
-                self.proc.stdin.write("quit\n")
-                self.proc.stdin.close()
-            try:
-                self.proc.wait(15.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-
-
-@dataclass
-class RosCell:
-    """Router, service (``--ros2``), simulator, the test's session and ``ros2-peer``."""
-
-    router: str
-    service: ServiceProcess
-    session: zenoh.Session
-    homed: Collector
-    peer: Peer
-    sim: LoggedProcess
-
-    @property
-    def zid(self) -> str:
-        ok, status = get_json(self.session, "tracker/vive1/status")[0]
-        assert ok, status
-        return str(status["service"]["zid"])
-
-    def goto(self, position: tuple[float, float, float]) -> int:
-        """Moves the simulator (F_c, m); returns the seq of its first sample there."""
-        payload = {"position": dict(zip("xyz", position, strict=True))}
-        ((ok, reply),) = get_json(self.session, "tracker/vive1/sim/goto", payload)
-        assert ok, reply
-        seq: int = reply["seq"]
-        self.homed.wait_for_match(lambda r: r.json()["seq"] > seq, 10.0, what="a moved sample")
-        return seq
-
-    def teach_over_zenoh(self) -> None:
-        for point in TEACH:
-            self.goto(point)
-            ((ok, reply),) = get_json(self.session, "tracker/vive1/cmd/teach", timeout_s=15.0)
-            assert ok, reply
-
-
-@contextlib.contextmanager
-def ros_cell(tmp_path: Path, router: str, peer_binary: Path, *peer_args: str) -> Iterator[RosCell]:
-    serve = ["--mode", "client", "--connect", router, "--ros2", "--avg-samples", str(N)]
-    sim_cmd = [*CLI, "sim", "--mode", "client", "--connect", router, "--rate", "200"]
-    with (
-        ServiceProcess(tmp_path, serve, listen=False) as service,
-        open_session("client", connect=[router]) as session,
-        Collector(session, "tracker/vive1/homed") as homed,
-    ):
-        service.wait_for_log("ROS 2 node /tracker_homing")
-        sim = LoggedProcess(sim_cmd)
-        peer = None
-        try:
-            sim.wait_for_log("sim: tracker vive1 publishing")
-            homed.wait_for(1, 15.0)
-            peer = Peer(peer_binary, router, *peer_args)
-            yield RosCell(router, service, session, homed, peer, sim)
-        finally:
-            if peer is not None:
-                peer.close()
-            sim.stop()
 
 
 def service_tokens(peer: Peer, zid: str, alive: bool, start: int = 0) -> list[dict[str, Any]]:
@@ -285,67 +113,19 @@ def test_every_token_parses_as_an_rmw_zenoh_entity_and_goes_with_the_service(
         assert gone == {t["key"] for t in tokens}
 
 
-def _stamp(event: dict[str, Any]) -> tuple[int, int]:
-    return event["stamp"]["sec"], event["stamp"]["nanosec"]
-
-
-def _ros_stamp(stamp: float) -> tuple[int, int]:
-    """The nearest (sec, nanosec) of a float stamp [s], in exact decimal arithmetic."""
-    ns = (Decimal(stamp) * 1_000_000_000).to_integral_value(ROUND_HALF_EVEN)
-    return int(ns // 1_000_000_000), int(ns % 1_000_000_000)
-
-
-def _near(a: tuple[int, int], b: tuple[int, int]) -> bool:
-    """Within 1 ns (the service rounds the float fraction, not the exact decimal)."""
-    return abs((a[0] - b[0]) * 1_000_000_000 + a[1] - b[1]) <= 1
-
-
 def test_pose_tf_and_tf_static_equal_the_homed_pose_and_the_taught_frame(
     tmp_path: Path, router: str, ros2_peer: Path
 ) -> None:
     args = ("--pose-topic", "/tracker_homing/vive1/pose", "--tf")
     with ros_cell(tmp_path, router, ros2_peer, *args) as cell:
-        raw = cell.peer.wait(lambda e: e["event"] == "pose", 15.0, "a raw pose")
-        assert raw["frame_id"] == "tracker_base"
-        cell.teach_over_zenoh()
-        seq = cell.goto((0.2, 0.1, 0.05))
-        start = cell.homed.count
-        cell.homed.wait_for(start + 100, 15.0)
-        homed = [r.json() for r in cell.homed.items()[start:]]
-        assert all(d["seq"] > seq and d["home_done"] for d in homed)
-        last = _ros_stamp(homed[-1]["stamp"])
-
-        def is_last(event: dict[str, Any]) -> bool:
-            tf = event["event"] == "tf" and not event["static"]
-            return tf and _near(_stamp(event["transforms"][0]), last)
-
-        cell.peer.wait(is_last, 10.0, "the last homed pose on /tf")
-        cell.peer.wait(
-            lambda e: e["event"] == "pose" and _near(_stamp(e), last), 10.0, "the last pose"
-        )
-        poses = {_stamp(e): e for e in cell.peer.of("pose")}
-        transforms = {
-            _stamp(t): t for e in cell.peer.of("tf") if not e["static"] for t in e["transforms"]
-        }
+        views = homed_views(cell)
         zid = cell.zid
         publishers = {
             t["entity"]["name"]: t["entity"]
             for t in service_tokens(cell.peer, zid, True)
             if t["entity"]["kind"] == "publisher"
         }
-        for doc in homed:
-            want = _ros_stamp(doc["stamp"])
-            (stamp,) = [s for s in poses if _near(s, want)]  # one pose per sample, stamp as sent
-            pose, transform = poses[stamp], transforms[stamp]
-            assert pose["frame_id"] == "cell"
-            assert (transform["parent"], transform["child"]) == ("cell", "vive1")
-            for xyz in ("x", "y", "z"):
-                assert abs(pose["position"][xyz] - doc["position"][xyz]) <= 1e-9
-                assert abs(transform["translation"][xyz] - doc["position"][xyz]) <= 1e-9
-            for got in (pose["orientation"], transform["rotation"]):
-                q = Rotation.from_quat([got[k] for k in "xyzw"])
-                expected = Rotation.from_quat([doc["orientation"][k] for k in "xyzw"])
-                assert (q * expected.inv()).magnitude() <= 1e-9
+        for pose, _ in views:
             assert (
                 pose["attachment"]["source_gid"] == publishers["/tracker_homing/vive1/pose"]["gid"]
             )
@@ -355,26 +135,15 @@ def test_pose_tf_and_tf_static_equal_the_homed_pose_and_the_taught_frame(
         calibration = get_json(cell.session, "tracker/vive1/calibration")[0][1]
         taught = [e for e in cell.peer.of("tf") if e["static"]]
         assert taught, "no /tf_static"
-        _assert_taught_frame(taught[-1], calibration)
+        assert_taught_frame(taught[-1], calibration)
 
         # a ROS 2 node that joins now still gets the taught frame (transient local)
         late = Peer(ros2_peer, cell.router, "--tf", "--node-name", "late_joiner")
         try:
             event = late.wait(lambda e: e["event"] == "tf" and e["static"], 15.0, "/tf_static")
-            _assert_taught_frame(event, calibration)
+            assert_taught_frame(event, calibration)
         finally:
             late.close()
-
-
-def _assert_taught_frame(event: dict[str, Any], calibration: dict[str, Any]) -> None:
-    (transform,) = event["transforms"]
-    assert (transform["parent"], transform["child"]) == ("tracker_base", "cell")
-    homing = calibration["homing"]
-    for xyz in "xyz":
-        assert abs(transform["translation"][xyz] - homing["p1"]["position"][xyz]) <= 1e-9
-    rotation = Rotation.from_quat([transform["rotation"][k] for k in "xyzw"])
-    taught = Rotation.from_matrix(np.array(homing["r_bc"]))
-    assert (rotation * taught.inv()).magnitude() <= 1e-9
 
 
 def test_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cancel(
@@ -429,47 +198,6 @@ def test_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cancel(
             cell.sim.proc.send_signal(signal.SIGCONT)
 
 
-class PoseFeed:
-    """``ros2-peer --publish-pose TOPIC`` as a mocap driver: a thread that publishes the body's
-    pose in a hidden base frame at 100 Hz (``pose`` commands), each with its header stamp."""
-
-    def __init__(self, peer: Peer, r_bc: Rotation, p_bc: np.ndarray) -> None:
-        self.peer, self.r_bc, self.p_bc = peer, r_bc, p_bc
-        self._position_c = np.zeros(3)
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self.stamps: list[tuple[int, int]] = []
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def move_to(self, position_c: tuple[float, float, float]) -> int:
-        """Moves the body; returns how many poses were published before."""
-        with self._lock:
-            self._position_c = np.array(position_c)
-            return len(self.stamps)
-
-    def _run(self) -> None:
-        q = self.r_bc.as_quat()  # x y z w
-        assert self.peer.proc.stdin is not None
-        while not self._stop.wait(0.01):
-            with self._lock:
-                p_b = self.p_bc + self.r_bc.apply(self._position_c)
-                now = time.time_ns()
-                stamp = (now // 10**9, now % 10**9)
-                self.stamps.append(stamp)
-                numbers = [*p_b, *q]
-            line = " ".join(repr(float(v)) for v in numbers) + f" {stamp[0]} {stamp[1]}"
-            try:
-                self.peer.proc.stdin.write(f"pose {line}\n")
-                self.peer.proc.stdin.flush()
-            except (OSError, ValueError):  # the peer has quit
-                return
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(5.0)
-
-
 def test_a_pose_stamped_from_a_ros2_node_feeds_and_homes_the_tracker(
     tmp_path: Path, router: str, ros2_peer: Path
 ) -> None:
@@ -492,8 +220,8 @@ def test_a_pose_stamped_from_a_ros2_node_feeds_and_homes_the_tracker(
             for position in TEACH:
                 feed.move_to(position)
                 mark = homed.mark()  # a pose at the new place has reached the service
-                at_position = functools.partial(_at, position_c=position, r_bc=r_bc, p_bc=p_bc)
-                homed.wait_for_match(at_position, 15.0, start=mark)
+                there = functools.partial(at_position, position_c=position, r_bc=r_bc, p_bc=p_bc)
+                homed.wait_for_match(there, 15.0, start=mark)
                 response = peer.call("/tracker_homing/vive1/teach")
                 assert response["success"] is True, response
             assert "homing done" in response["message"]
@@ -518,14 +246,6 @@ def test_a_pose_stamped_from_a_ros2_node_feeds_and_homes_the_tracker(
         finally:
             feed.stop()
             peer.close()
-
-
-def _at(received: Received, position_c: Any, r_bc: Rotation, p_bc: np.ndarray) -> bool:
-    """A raw (or homed) pose at ``position_c``: compared in F_b while raw."""
-    doc = received.json()
-    p = np.array([doc["position"][k] for k in "xyz"])
-    expected = p_bc + r_bc.apply(position_c) if doc["frame"] == "raw" else np.array(position_c)
-    return bool(np.linalg.norm(p - expected) < 1e-6)
 
 
 # --- ROS 2 behind the secure router: the roles apply -----------------------------------------
