@@ -35,14 +35,17 @@ from support.ros2_peers import (
     assert_taught_frame,
     at_position,
     homed_views,
+    near_stamp,
     ros_cell,
     ros_stamp,
+    stamp_of,
 )
 from support.service import ServiceProcess
 from support.sessions import Collector, get_json, open_session
 
 POSE_TOPIC = "/tracker_homing/vive1/pose"
 TEACH_SERVICE = "/tracker_homing/vive1/teach"
+ROSIDL_CALL = "call-rosidl"  # hiroz's client, the request with rosidl's placeholder byte
 
 
 def test_hiroz_sees_pose_tf_and_tf_static_equal_to_the_homed_pose_and_the_taught_frame(
@@ -75,14 +78,29 @@ def test_hiroz_sees_pose_tf_and_tf_static_equal_to_the_homed_pose_and_the_taught
             late.close()
 
 
+def test_hiroz_own_trigger_request_lacks_rosidl_s_placeholder_byte_and_is_refused(
+    tmp_path: Path, router: str, hiroz_peer: Path
+) -> None:
+    with ros_cell(tmp_path, router, hiroz_peer) as cell:
+        refused = cell.peer.call(TEACH_SERVICE, 10.0)
+        # hiroz's TriggerRequest is the CDR header alone; the service's error reply (not a
+        # Trigger request) is dropped by hiroz, whose call then ends without a response
+        assert refused["request_cdr"] == "00010000"
+        assert (refused["event"], refused["reason"]) == ("call_error", "no_response"), refused
+        ok, status = get_json(cell.session, "tracker/vive1/status")[0]
+        assert ok and status["last_result"] is None and status["last_error"] is None, status
+
+
 def test_hiroz_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cancel(
     tmp_path: Path, router: str, hiroz_peer: Path
 ) -> None:
+    call = functools.partial(Peer.call, verb=ROSIDL_CALL)
     with ros_cell(tmp_path, router, hiroz_peer, "--pose-topic", POSE_TOPIC) as cell:
         for point, position in enumerate(TEACH, 1):
             cell.goto(position)
-            response = cell.peer.call(TEACH_SERVICE, 10.0)
+            response = call(cell.peer, TEACH_SERVICE, 10.0)
             assert response["event"] == "response", response
+            assert response["request_cdr"] == "0001000000"
             assert response["success"] is True and f"P{point} stored" in response["message"]
             ok, status = get_json(cell.session, "tracker/vive1/status")[0]
             assert ok and response["message"] == status["last_result"]["message"]
@@ -95,7 +113,7 @@ def test_hiroz_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cance
         assert math.dist([homed["position"][k] for k in "xyz"], (0.1, 0.2, 0.3)) < 0.01
         stamp = ros_stamp(homed["stamp"])
         pose = cell.peer.wait(
-            lambda e: e["event"] == "pose" and (e["stamp"]["sec"], e["stamp"]["nanosec"]) == stamp,
+            lambda e: e["event"] == "pose" and near_stamp(stamp_of(e), stamp),
             10.0,
             "that homed pose",
             mark,
@@ -104,8 +122,8 @@ def test_hiroz_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cance
         assert_pose_equal(pose["position"], pose["orientation"], homed)
 
         # a refused point: P2 where P1 was taught (closer than min_point_distance_m)
-        assert cell.peer.call(TEACH_SERVICE, 10.0)["success"] is True  # P1 of a new homing
-        refused = cell.peer.call(TEACH_SERVICE, 10.0)
+        assert call(cell.peer, TEACH_SERVICE, 10.0)["success"] is True  # P1 of a new homing
+        refused = call(cell.peer, TEACH_SERVICE, 10.0)
         ok, status = get_json(cell.session, "tracker/vive1/status")[0]
         assert refused["event"] == "response" and refused["success"] is False, refused
         assert refused["message"] == status["last_error"]["message"]
@@ -114,12 +132,12 @@ def test_hiroz_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cance
         # cancel: a teach that cannot end (the simulator stopped), cancelled by a call
         cell.sim.proc.send_signal(signal.SIGSTOP)
         try:
-            cell.peer.send(f"call {TEACH_SERVICE} 10")
+            cell.peer.send(f"{ROSIDL_CALL} {TEACH_SERVICE} 10")
             deadline = time.monotonic() + 10.0
             while get_json(cell.session, "tracker/vive1/status")[0][1]["pending"] is None:
                 assert time.monotonic() < deadline, "the teach did not start"
                 time.sleep(0.05)
-            cancel = cell.peer.call("/tracker_homing/vive1/cancel", 10.0)
+            cancel = call(cell.peer, "/tracker_homing/vive1/cancel", 10.0)
             assert cancel["event"] == "response" and cancel["success"] is True, cancel
             ended = cell.peer.wait(
                 lambda e: e["event"] == "response" and e["service"] == TEACH_SERVICE
@@ -132,7 +150,7 @@ def test_hiroz_trigger_calls_home_the_tracker_refuse_with_the_sentence_and_cance
             cell.sim.proc.send_signal(signal.SIGCONT)
 
         # a service that does not exist: hiroz's graph has no server, the call says so
-        missing = cell.peer.call("/tracker_homing/nobody/teach", 1.0)
+        missing = call(cell.peer, "/tracker_homing/nobody/teach", 1.0)
         assert (missing["event"], missing["reason"]) == ("call_error", "not_available")
 
 
@@ -160,7 +178,7 @@ def test_a_pose_stamped_from_hiroz_feeds_and_homes_the_tracker(
                 mark = homed.mark()  # a pose at the new place has reached the service
                 there = functools.partial(at_position, position_c=position, r_bc=r_bc, p_bc=p_bc)
                 homed.wait_for_match(there, 15.0, start=mark)
-                response = peer.call(TEACH_SERVICE, 10.0)
+                response = peer.call(TEACH_SERVICE, 10.0, verb=ROSIDL_CALL)
                 assert response["success"] is True, response
             assert "homing done" in response["message"]
             ok, calibration = get_json(session, "tracker/vive1/calibration")[0]

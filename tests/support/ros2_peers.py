@@ -110,10 +110,10 @@ class Peer:
         self.proc.stdin.write(f"{line}\n")
         self.proc.stdin.flush()
 
-    def call(self, service: str, timeout_s: float = 20.0) -> dict[str, Any]:
-        """``call SERVICE``: the response or call_error event."""
+    def call(self, service: str, timeout_s: float = 20.0, verb: str = "call") -> dict[str, Any]:
+        """``call SERVICE`` (or ``verb SERVICE``): the response or call_error event."""
         start = self.mark()
-        self.send(f"call {service} {timeout_s:g}")
+        self.send(f"{verb} {service} {timeout_s:g}")
         return self.wait(
             lambda e: e["event"] in ("response", "call_error") and e["service"] == service,
             timeout_s + 10.0,

@@ -195,7 +195,10 @@ fn keep_last(depth: usize) -> QosProfile {
 fn subscribe<T, F>(node: &ZNode, topic: &str, qos: QosProfile, event: F) -> Result<(), Error>
 where
     T: ZMessage + WithTypeInfo,
-    T::Serdes: for<'a> hiroz::msg::ZDeserializer<Output = T, Input<'a> = &'a [u8]>,
+    T::Serdes: for<'a> hiroz::msg::ZDeserializer<Output = T, Input<'a> = &'a [u8]>
+        + Send
+        + Sync
+        + 'static,
     F: Fn(&T, Value) -> Value + Send + 'static,
 {
     let sub = node.create_sub::<T>(topic).with_qos(qos).build()?;
