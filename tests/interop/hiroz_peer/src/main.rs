@@ -27,12 +27,12 @@ use hiroz::node::ZNode;
 use hiroz::qos::{QosDurability, QosHistory, QosProfile};
 use hiroz::service::ZClient;
 use hiroz::{Builder, MessageTypeInfo, ServiceTypeInfo, WithTypeInfo};
+use hiroz_cdr::{CdrBuffer, CdrDeserialize, CdrReader, CdrSerialize, CdrSerializedSize, CdrWriter};
 use hiroz_msgs::builtin_interfaces::Time;
 use hiroz_msgs::geometry_msgs::{Point, Pose, PoseStamped, Quaternion};
 use hiroz_msgs::std_msgs::Header;
-use hiroz_cdr::{CdrBuffer, CdrDeserialize, CdrReader, CdrSerialize, CdrSerializedSize, CdrWriter};
-use hiroz_msgs::std_srvs::{TriggerRequest, TriggerResponse};
 use hiroz_msgs::std_srvs::srv::Trigger;
+use hiroz_msgs::std_srvs::{TriggerRequest, TriggerResponse};
 use hiroz_msgs::tf2_msgs::TFMessage;
 use serde_json::{Value, json};
 use tokio::time::Instant;
@@ -73,20 +73,24 @@ struct RosidlTriggerRequest {
 
 impl CdrSerialize for RosidlTriggerRequest {
     fn cdr_serialize<BO: ByteOrder, B: CdrBuffer>(&self, writer: &mut CdrWriter<'_, BO, B>) {
-        self.structure_needs_at_least_one_member.cdr_serialize(writer);
+        self.structure_needs_at_least_one_member
+            .cdr_serialize(writer);
     }
 }
 
 impl CdrDeserialize for RosidlTriggerRequest {
     fn cdr_deserialize<BO: ByteOrder>(reader: &mut CdrReader<'_, BO>) -> hiroz_cdr::Result<Self> {
         let structure_needs_at_least_one_member = u8::cdr_deserialize(reader)?;
-        Ok(Self { structure_needs_at_least_one_member })
+        Ok(Self {
+            structure_needs_at_least_one_member,
+        })
     }
 }
 
 impl CdrSerializedSize for RosidlTriggerRequest {
     fn cdr_serialized_size(&self, current_alignment: usize) -> usize {
-        self.structure_needs_at_least_one_member.cdr_serialized_size(current_alignment)
+        self.structure_needs_at_least_one_member
+            .cdr_serialized_size(current_alignment)
     }
 }
 
@@ -106,7 +110,11 @@ impl ServiceTypeInfo for RosidlTrigger {
 
 /// The CDR of a request as hiroz serializes it, in hex.
 fn hex_cdr<T: ZMessage>(request: &T) -> String {
-    request.serialize().iter().map(|b| format!("{b:02x}")).collect()
+    request
+        .serialize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// The Trigger clients of the peer, declared on first use: hiroz's own and the rosidl form.
@@ -195,10 +203,8 @@ fn keep_last(depth: usize) -> QosProfile {
 fn subscribe<T, F>(node: &ZNode, topic: &str, qos: QosProfile, event: F) -> Result<(), Error>
 where
     T: ZMessage + WithTypeInfo,
-    T::Serdes: for<'a> hiroz::msg::ZDeserializer<Output = T, Input<'a> = &'a [u8]>
-        + Send
-        + Sync
-        + 'static,
+    T::Serdes:
+        for<'a> hiroz::msg::ZDeserializer<Output = T, Input<'a> = &'a [u8]> + Send + Sync + 'static,
     F: Fn(&T, Value) -> Value + Send + 'static,
 {
     let sub = node.create_sub::<T>(topic).with_qos(qos).build()?;
@@ -261,7 +267,9 @@ async fn run(ctx: ZContext, args: Args) -> Result<(), Error> {
     let publisher = match &args.publish_pose {
         Some(topic) => Some((
             topic.clone(),
-            node.create_pub::<PoseStamped>(topic).with_qos(keep_last(10)).build()?,
+            node.create_pub::<PoseStamped>(topic)
+                .with_qos(keep_last(10))
+                .build()?,
         )),
         None => None,
     };
@@ -353,7 +361,10 @@ async fn run(ctx: ZContext, args: Args) -> Result<(), Error> {
                     Err(e) => command_error(&line, &e.to_string()),
                 }
             }
-            _ => command_error(&line, "expected `call`, `call-rosidl`, `pose`, `ping` or `quit`"),
+            _ => command_error(
+                &line,
+                "expected `call`, `call-rosidl`, `pose`, `ping` or `quit`",
+            ),
         }
     }
     for call in calls {
@@ -369,12 +380,24 @@ fn pose_message(numbers: &[&str]) -> Option<PoseStamped> {
     let f = |s: &str| s.parse::<f64>().ok();
     Some(PoseStamped {
         header: Header {
-            stamp: Time { sec: sec.parse().ok()?, nanosec: nanosec.parse().ok()? },
+            stamp: Time {
+                sec: sec.parse().ok()?,
+                nanosec: nanosec.parse().ok()?,
+            },
             frame_id: "mocap".into(),
         },
         pose: Pose {
-            position: Point { x: f(x)?, y: f(y)?, z: f(z)? },
-            orientation: Quaternion { x: f(qx)?, y: f(qy)?, z: f(qz)?, w: f(qw)? },
+            position: Point {
+                x: f(x)?,
+                y: f(y)?,
+                z: f(z)?,
+            },
+            orientation: Quaternion {
+                x: f(qx)?,
+                y: f(qy)?,
+                z: f(qz)?,
+                w: f(qw)?,
+            },
         },
     })
 }
