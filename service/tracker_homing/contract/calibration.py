@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .keys import TRACKER_ID_PATTERN
 from .params import HomingParams
-from .payloads import FrameQuality, FrameUncertainty, Matrix3, Quaternion, Vector3
+from .payloads import FitQuality, FrameQuality, FrameUncertainty, Matrix3, Quaternion, Vector3
 
 CALIBRATION_FORMAT: Final = "tracker-homing/calibration"
 CALIBRATION_VERSION: Final = 3
@@ -59,6 +59,9 @@ class Homing(BaseModel):
 
     model_config = _MODEL
 
+    method: Literal["three_point"] = Field(
+        "three_point", description="taught with the three-point method (absent in older files)"
+    )
     p1: Window
     p2: Window
     p3: Window
@@ -74,6 +77,45 @@ class Homing(BaseModel):
         description="the parameters P1, P2 and P3 were taught under: the points, R_bc and "
         "the quality are checked against these, whatever the parameters in force"
     )
+
+    @property
+    def origin(self) -> Vector3:
+        """O_c in F_b [m]: P1."""
+        return self.p1.position
+
+
+class FitPoint(BaseModel):
+    """A point of a fitted frame: its known position in F_c and the window measured there."""
+
+    model_config = _MODEL
+
+    at_c: Vector3 = Field(description="the point's known position in F_c [m]")
+    window: Window = Field(description="the averaged window measured at it, in F_b")
+
+
+class FittedHoming(BaseModel):
+    """The frame F_c fitted by rigid least squares to 3-32 points of known position in F_c."""
+
+    model_config = _MODEL
+
+    method: Literal["fitted"]
+    points: list[FitPoint] = Field(description="the points it was fitted to, in the order taught")
+    origin: Vector3 = Field(description="O_c in F_b [m]")
+    r_bc: Matrix3 = Field(description="R_bc, columns = F_c axes in F_b, row-major")
+    quality: FitQuality
+    uncertainty: FrameUncertainty | None = Field(
+        None, description="1σ of the frame; null when a window had a single sample"
+    )
+    reference: ReferencePose | None = Field(
+        None, description="the reference tracker's pose at the first point; null without one"
+    )
+    parameters: HomingParams = Field(
+        description="the parameters the points were taught and fitted under"
+    )
+
+
+AnyHoming = Homing | FittedHoming
+"""A taught frame, by either method (``method`` tells which)."""
 
 
 class ZeroOffset(BaseModel):
@@ -96,7 +138,7 @@ class CalibrationState(BaseModel):
 
     model_config = _MODEL
 
-    homing: Homing | None = None
+    homing: AnyHoming | None = None
     zero: ZeroOffset | None = None
 
 

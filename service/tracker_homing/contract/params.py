@@ -52,6 +52,12 @@ class HomingParams(BaseModel):
         description="a verified point farther than this from its taught position is out of "
         "tolerance [mm]",
     )
+    fit_outlier_mm: float = Field(
+        2.0,
+        ge=0.01,
+        le=1000.0,
+        description="a point of a fitted frame farther than this from the fit is an outlier [mm]",
+    )
     reference_drift_mm: float = Field(
         3.0,
         ge=0.01,

@@ -68,6 +68,9 @@ ErrorCode = Literal[
     "reference_lost",
     "too_close",
     "collinear",
+    "too_few_points",
+    "too_many_points",
+    "no_revision",
     "moved",
     "timeout",
     "cancelled",
@@ -348,6 +351,79 @@ class VerifyResult(_Ok, _Window, _Flags):
     within_tolerance: bool
 
 
+class FitQuality(BaseModel):
+    """How well a frame fitted to N points fits them (contract §10); points numbered from 1."""
+
+    model_config = _CLOSED
+
+    residuals_mm: list[float] = Field(
+        description="|R_bc at_c + origin − measured| of each point, in the order taught [mm]"
+    )
+    rms_mm: float = Field(ge=0.0, description="RMS of the residuals [mm]")
+    worst_point: int = Field(ge=1, description="the point with the largest residual")
+    outliers: list[int] = Field(description="the points whose residual is over outlier_mm")
+    outlier_mm: float = Field(gt=0.0, description="fit_outlier_mm the points were judged by")
+
+
+class TeachAtResult(_Ok, _TeachWindow, _Flags):
+    """``teach?at=X,Y,Z`` recorded a point whose position in F_c is known, for ``fit``."""
+
+    command: Literal["teach"]
+    fit_point: int = Field(ge=1, description="its number among the recorded points")
+    at_c: Vector3 = Field(description="its known position in F_c [m]")
+    fit_points: int = Field(ge=1, description="how many points are recorded now")
+
+
+class FitResult(_Ok, FitQuality, _Flags):
+    """``fit`` fitted the frame to the recorded points (and saved it)."""
+
+    command: Literal["fit"]
+    points: int = Field(ge=3, description="how many points the frame was fitted to")
+    dropped: int | None = Field(description="the point left out (fit?drop=N); null: none")
+    uncertainty: FrameUncertainty | None = Field(
+        description="how well the frame is known; null when a window had a single sample"
+    )
+
+
+class HistoryItem(BaseModel):
+    """One saved calibration in ``cmd/history``, with the change of frame since the one before."""
+
+    model_config = _CLOSED
+
+    revision: int = Field(ge=1, description="1, 2, 3, … with every save, never reused")
+    saved_at: float = Field(description="when it was saved (UNIX time) [s]")
+    kind: str = Field(description="the command whose save made it: teach, fit, zero, load, …")
+    method: Literal["three_point", "fitted"] | None = Field(
+        description="how its frame was taught; null: no homing"
+    )
+    home_done: bool
+    zero_done: bool
+    quality: FrameQuality | FitQuality | None
+    uncertainty: FrameUncertainty | None
+    tool: dict[str, Any] | None = Field(description="the tool tip saved with it; null: none")
+    change_mm: float | None = Field(
+        description="how far its origin is from the one before's [mm]; null: either has no frame"
+    )
+    change_deg: float | None = Field(
+        description="the angle between its R_bc and the one before's [deg]; null: either has "
+        "no frame"
+    )
+
+
+class HistoryResult(_Ok):
+    """``cmd/history``: the saved calibrations, oldest first (read-only)."""
+
+    command: Literal["history"]
+    entries: list[HistoryItem]
+
+
+class LoadRevisionResult(_Ok, _Flags):
+    """``load?revision=N`` restored revision N and saved it as a new revision."""
+
+    command: Literal["load"]
+    revision: int = Field(ge=1, description="the revision restored")
+
+
 ExportFormat = Literal["matrix", "xyz-quat", "kuka", "abb", "fanuc", "urdf", "tf2", "json"]
 """The conventions ``cmd/export`` writes the taught frame in (contract §10)."""
 
@@ -412,6 +488,22 @@ class VerifyReply(VerifyResult, _Replied):
 
 class ExportReply(ExportResult, _Replied):
     """Ok reply: the taught frame exported."""
+
+
+class TeachAtReply(TeachAtResult, _Replied):
+    """Ok reply: a point of known position recorded."""
+
+
+class FitReply(FitResult, _Replied):
+    """Ok reply: the frame fitted to the recorded points."""
+
+
+class HistoryReply(HistoryResult, _Replied):
+    """Ok reply: the calibration history."""
+
+
+class LoadRevisionReply(LoadRevisionResult, _Replied):
+    """Ok reply: a revision of the history restored."""
 
 
 class CommandError(CommandFailure):
@@ -481,6 +573,18 @@ class RecordedCancel(CancelResult, _At):
     """``status.last_result`` after a cancel."""
 
 
+class RecordedTeachAt(TeachAtResult, _At):
+    """``status.last_result`` after a point of known position."""
+
+
+class RecordedFit(FitResult, _At):
+    """``status.last_result`` after a fit."""
+
+
+class RecordedLoadRevision(LoadRevisionResult, _At):
+    """``status.last_result`` after a revision was restored."""
+
+
 class RecordedVerify(VerifyResult, _At):
     """``status.verify``: the last verify that completed."""
 
@@ -496,7 +600,15 @@ def _result_tag(value: Any) -> str | None:
     else:
         command, point = getattr(value, "command", None), getattr(value, "point", None)
     if command == "teach":
+        at = value.get("at_c") if isinstance(value, dict) else getattr(value, "at_c", None)
+        if at is not None:
+            return "teach-at"
         return "teach-homed" if point == 3 else "teach-point"
+    if command == "load":
+        restored = (
+            value.get("revision") if isinstance(value, dict) else getattr(value, "revision", None)
+        )
+        return "load" if restored is None else "load-revision"
     return command if isinstance(command, str) else None
 
 
@@ -508,10 +620,14 @@ CommandReply = Annotated[
     | Annotated[LoadReply, Tag("load")]
     | Annotated[CancelReply, Tag("cancel")]
     | Annotated[VerifyReply, Tag("verify")]
-    | Annotated[ExportReply, Tag("export")],
+    | Annotated[ExportReply, Tag("export")]
+    | Annotated[TeachAtReply, Tag("teach-at")]
+    | Annotated[FitReply, Tag("fit")]
+    | Annotated[HistoryReply, Tag("history")]
+    | Annotated[LoadRevisionReply, Tag("load-revision")],
     Discriminator(_result_tag),
 ]
-"""The ok reply to ``get`` on ``cmd/<name>``: one of eight shapes (exactly one matches)."""
+"""The ok reply to ``get`` on ``cmd/<name>``: one of twelve shapes (exactly one matches)."""
 
 RecordedResult = Annotated[
     Annotated[RecordedTeachPoint, Tag("teach-point")]
@@ -519,7 +635,10 @@ RecordedResult = Annotated[
     | Annotated[RecordedZero, Tag("zero")]
     | Annotated[RecordedReset, Tag("reset")]
     | Annotated[RecordedLoad, Tag("load")]
-    | Annotated[RecordedCancel, Tag("cancel")],
+    | Annotated[RecordedCancel, Tag("cancel")]
+    | Annotated[RecordedTeachAt, Tag("teach-at")]
+    | Annotated[RecordedFit, Tag("fit")]
+    | Annotated[RecordedLoadRevision, Tag("load-revision")],
     Discriminator(_result_tag),
 ]
 """``status.last_result``: an ok reply without ``tracker``, with ``at`` (verify: ``verify``)."""
@@ -533,6 +652,10 @@ CommandResult = (
     | CancelResult
     | VerifyResult
     | ExportResult
+    | TeachAtResult
+    | FitResult
+    | HistoryResult
+    | LoadRevisionResult
     | CommandFailure
 )
 """What a command produces: one ok result or a failure (the reply without ``tracker``)."""

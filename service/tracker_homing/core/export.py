@@ -30,7 +30,7 @@ from typing import Final, get_args
 
 import orjson
 
-from ..contract.calibration import Homing
+from ..contract.calibration import AnyHoming
 from ..contract.payloads import CommandFailure, ExportFormat, ExportResult
 from .homing import failure
 from .rotations import Mat3, Quat, Vec3, matrix_to_quat, matrix_to_zyx_deg
@@ -71,7 +71,7 @@ class FramePose:
         return (w, x, y, z) if w >= 0.0 else (-w, -x, -y, -z)
 
 
-def taught_frame(homing: Homing, parent: str, child: str) -> FramePose:
+def taught_frame(homing: AnyHoming, parent: str, child: str) -> FramePose:
     """F_c in F_b of a homing: R_bc, and P1 (the origin of F_c) as the translation."""
     r = homing.r_bc
     rotation: Mat3 = (
@@ -79,7 +79,7 @@ def taught_frame(homing: Homing, parent: str, child: str) -> FramePose:
         (r[1][0], r[1][1], r[1][2]),
         (r[2][0], r[2][1], r[2][2]),
     )
-    origin = homing.p1.position
+    origin = homing.origin
     return FramePose(rotation, (origin.x, origin.y, origin.z), parent, child)
 
 
@@ -172,7 +172,9 @@ def parse_export(
     return ExportRequest(fmt, inverse == "true", base_frame, cell_frame)
 
 
-def export_homing(homing: Homing | None, request: ExportRequest) -> ExportResult | CommandFailure:
+def export_homing(
+    homing: AnyHoming | None, request: ExportRequest
+) -> ExportResult | CommandFailure:
     """The reply to ``request`` for the homing in force (``not_homed`` without one)."""
     if homing is None:
         return failure(

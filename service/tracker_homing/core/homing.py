@@ -22,7 +22,15 @@ from typing import Literal, TypedDict
 
 import numpy as np
 
-from ..contract.calibration import CalibrationState, Homing, Window, ZeroOffset
+from ..contract.calibration import (
+    AnyHoming,
+    CalibrationState,
+    FitPoint,
+    FittedHoming,
+    Homing,
+    Window,
+    ZeroOffset,
+)
 from ..contract.calibration import ReferencePose as StoredReference
 from ..contract.params import MAX_WINDOW, HomingParams
 from ..contract.payloads import (
@@ -30,9 +38,12 @@ from ..contract.payloads import (
     CommandFailure,
     CommandResult,
     ErrorCode,
+    FitResult,
     LoadResult,
+    LoadRevisionResult,
     Quaternion,
     ResetResult,
+    TeachAtResult,
     TeachHomedResult,
     TeachPointResult,
     Vector3,
@@ -40,6 +51,14 @@ from ..contract.payloads import (
     ZeroResult,
 )
 from .averaging import WindowMean, average
+from .fitting import (
+    MAX_FIT_POINTS,
+    FitRejected,
+    check_spread,
+    fit_frame,
+    fit_quality,
+    fit_uncertainty,
+)
 from .geometry import FrameRejected, PoseTransform, check_distance, frame_from_points, frame_quality
 from .reference import (
     BaseChange,
@@ -88,7 +107,7 @@ class Proposal:
     """A completed homing or zeroing that takes effect once saved."""
 
     state: CalibrationState
-    result: TeachHomedResult | ZeroResult
+    result: TeachHomedResult | ZeroResult | FitResult | LoadRevisionResult
 
 
 @dataclass(frozen=True)
@@ -181,7 +200,7 @@ sentence saying why there is none (lost, window not full)."""
 class _Averaging:
     """Samples collected for one window, in F_b."""
 
-    __slots__ = ("command", "deadline", "point", "positions", "quats", "target", "verify")
+    __slots__ = ("at_c", "command", "deadline", "point", "positions", "quats", "target", "verify")
 
     def __init__(
         self,
@@ -190,8 +209,11 @@ class _Averaging:
         deadline: float,
         point: int | None,
         verify: VerifyTarget | None,
+        at_c: Vec3 | None = None,
     ) -> None:
         self.command: AveragingCommand = command
+        self.at_c = at_c
+        """For ``teach?at``: the point's known position in F_c [m]."""
         self.target = target
         self.deadline = deadline
         self.point = point
@@ -200,14 +222,17 @@ class _Averaging:
         self.quats: list[Quat] = []
 
     def what(self) -> str:
-        """``teach P2``, ``zero``, ``verify P1`` or ``verify`` (of an expected point)."""
+        """``teach P2``, ``zero``, ``verify P1``, ``verify`` (of an expected point) or
+        ``teach at (x, y, z)``."""
+        if self.at_c is not None:
+            return "teach at ({:g}, {:g}, {:g})".format(*self.at_c)
         return self.command if self.point is None else f"{self.command} P{self.point}"
 
 
-def _frame_of(homing: Homing, change: BaseChange | None) -> tuple[FloatArray, FloatArray]:
-    """``(R_bc, P1)`` of a homing, carried through a change of F_b when there is one."""
+def _frame_of(homing: AnyHoming, change: BaseChange | None) -> tuple[FloatArray, FloatArray]:
+    """``(R_bc, O_c)`` of a homing, carried through a change of F_b when there is one."""
     r_bc = np.array(homing.r_bc, dtype=np.float64)
-    p1 = np.array(homing.p1.position.as_tuple())
+    p1 = np.array(homing.origin.as_tuple())
     return (r_bc, p1) if change is None else compensated_homing(r_bc, p1, change)
 
 
@@ -246,6 +271,10 @@ class TrackerHoming:
         self._averaging: _Averaging | None = None
         self._proposal: Proposal | None = None
         self._accepted = 0
+        self._fit_points: list[FitPoint] = []
+        """The points of known position recorded for ``fit`` (contract §10)."""
+        self._fit_reference: StoredReference | None = None
+        """The reference tracker's pose at the first of them."""
 
     # --- outputs ---------------------------------------------------------------------
 
@@ -385,11 +414,138 @@ class TrackerHoming:
             )
         return self._start("verify", now, samples, timeout_s, point=target.point, verify=target)
 
+    def start_teach_at(
+        self,
+        now: float,
+        at_c: Vec3,
+        samples: int | None = None,
+        timeout_s: float | None = None,
+    ) -> CommandFailure | None:
+        """Starts averaging a point whose position in F_c is ``at_c`` [m], recorded for
+        :meth:`fit`; None when started, else the refusal."""
+        busy = self._enter("teach", idle=True)
+        if busy is not None:
+            return busy
+        if len(self._fit_points) >= MAX_FIT_POINTS:
+            return failure(
+                "teach",
+                "too_many_points",
+                f"{MAX_FIT_POINTS} points are recorded, the most a fit takes: fit, drop one "
+                "(fit --drop N) or reset",
+            )
+        if not all(math.isfinite(v) and abs(v) <= MAX_ABS_ZERO_OFFSET_M for v in at_c):
+            shown = ", ".join(f"{v:g}" for v in at_c)
+            return failure(
+                "teach",
+                "bad_request",
+                f"at must be finite numbers within ±{MAX_ABS_ZERO_OFFSET_M:.4g} m, not ({shown})",
+            )
+        started = self._start("teach", now, samples, timeout_s)
+        if started is None:
+            assert self._averaging is not None
+            self._averaging.at_c = at_c
+        return started
+
+    def fit(self, drop: int | None = None) -> Proposal | CommandFailure:
+        """Fits the frame to the recorded points (without point ``drop``, numbered from 1,
+        which is then forgotten once the fit is saved): a proposal, or the refusal."""
+        busy = self._enter("fit", idle=True)
+        if busy is not None:
+            return busy
+        points = list(self._fit_points)
+        if drop is not None:
+            if not 1 <= drop <= len(points):
+                return failure(
+                    "fit",
+                    "bad_request",
+                    f"drop must be a recorded point, 1 … {len(points)}, not {drop}",
+                )
+            del points[drop - 1]
+        params = self.params
+        at_c = np.array([p.at_c.as_tuple() for p in points], dtype=np.float64).reshape(-1, 3)
+        try:
+            check_spread(at_c, params.min_point_distance_m, params.min_axis_angle_deg)
+        except FitRejected as rejected:
+            return failure("fit", rejected.code, rejected.message)
+        measured = np.array([p.window.position.as_tuple() for p in points], dtype=np.float64)
+        fitted = fit_frame(at_c, measured)
+        quality = fit_quality(
+            at_c,
+            measured,
+            fitted.residuals_mm,
+            params.fit_outlier_mm,
+            params.min_point_distance_m,
+            params.min_axis_angle_deg,
+        )
+        covariances = [p.window.mean_covariance_m2 for p in points]
+        uncertainty = (
+            fit_uncertainty(at_c, fitted.r_bc, [np.array(c) for c in covariances])
+            if all(c is not None for c in covariances)
+            else None
+        )
+        homing = FittedHoming(
+            method="fitted",
+            points=points,
+            origin=Vector3.of(fitted.origin),
+            r_bc=fitted.r_bc.tolist(),
+            quality=quality,
+            uncertainty=uncertainty,
+            reference=self._fit_reference,
+            parameters=params,
+        )
+        zero = self._zero_after_home(fitted.r_bc, points[0].window)
+        outliers = ", ".join(str(k) for k in quality.outliers)
+        message = (
+            f"frame fitted to {len(points)} points: RMS {quality.rms_mm:.2f} mm, worst point "
+            f"{quality.worst_point} ({max(quality.residuals_mm):.2f} mm)"
+            + (f"; outliers over {params.fit_outlier_mm:g} mm: {outliers}" if outliers else "")
+            + (f"; point {drop} dropped, the points after it are renumbered" if drop else "")
+        )
+        result = FitResult(
+            ok=True,
+            command="fit",
+            message=message,
+            points=len(points),
+            dropped=drop,
+            **quality.model_dump(),
+            uncertainty=uncertainty,
+            home_done=True,
+            zero_done=zero is not None,
+            teach_point_order=3,
+        )
+        self._proposal = Proposal(CalibrationState(homing=homing, zero=zero), result)
+        return self._proposal
+
+    def restore(self, state: CalibrationState, revision: int) -> Proposal | CommandFailure:
+        """Proposes a saved state of the history (revision ``revision``) to be saved again and
+        put in force, as a teach or a zero is; the refusal when it is not valid now."""
+        busy = self._enter("load", idle=True)
+        if busy is not None:
+            return busy
+        problem = check_state(state, self.params)
+        if problem is not None:
+            return failure(
+                "load", "invalid_file", f"revision {revision} is not valid now: {problem}"
+            )
+        restored = CalibrationState(homing=state.homing, zero=state.zero)
+        result = LoadRevisionResult(
+            ok=True,
+            command="load",
+            message=f"revision {revision} restored and saved as a new revision",
+            revision=revision,
+            home_done=restored.homing is not None,
+            zero_done=restored.zero is not None,
+            teach_point_order=3 if restored.homing is not None else 0,
+        )
+        self._proposal = Proposal(restored, result)
+        return self._proposal
+
     def reset(self) -> tuple[CommandFailure | None, ResetResult]:
         """Forgets homing and zeroing in memory: (the cancelled averaging's result, reset's)."""
         self._enter("reset")
         ended = self._end_averaging("cancelled", "was cancelled by reset")
         self._clear_sequence()
+        self._adopt_points(None)
         self._set_state(CalibrationState())
         return ended, ResetResult(
             ok=True,
@@ -431,6 +587,7 @@ class TrackerHoming:
             return failure("load", "invalid_file", f"the calibration is inconsistent: {problem}")
         self._clear_sequence()
         self._set_state(CalibrationState(homing=state.homing, zero=state.zero))
+        self._adopt_points(state.homing)
         return LoadResult(ok=True, command="load", message="calibration loaded", **self._flags())
 
     @property
@@ -447,11 +604,15 @@ class TrackerHoming:
         self._change = change
         self._transform = _transform_for(self._state, change)
 
-    def accept(self, proposal: Proposal) -> TeachHomedResult | ZeroResult:
+    def accept(
+        self, proposal: Proposal
+    ) -> TeachHomedResult | ZeroResult | FitResult | LoadRevisionResult:
         """Applies a proposal once it has been saved."""
         self._resolve(proposal)
-        if proposal.result.command == "teach":
+        if proposal.result.command in ("teach", "load"):
             self._clear_sequence()
+        if proposal.result.command in ("teach", "fit", "load"):
+            self._adopt_points(proposal.state.homing)
         self._set_state(proposal.state)
         return proposal.result
 
@@ -554,10 +715,82 @@ class TrackerHoming:
         if avg.command == "verify":
             assert avg.verify is not None
             return self._verified(avg.verify, mean)
+        if avg.at_c is not None:
+            return self._recorded_at(avg.at_c, mean)
         try:
             return self._taught(avg.point or 1, mean)
         except FrameRejected as rejected:
             return failure("teach", rejected.code, rejected.message)
+
+    def _zero_after_home(self, r_bc: FloatArray, first: Window) -> ZeroOffset | None:
+        """With ``zero_after_home``: the zero at the first point's orientation (p0 = 0)."""
+        if not self.params.zero_after_home:
+            return None
+        r0 = r_bc.T @ np.array(quat_to_matrix(first.orientation.wxyz()))
+        return ZeroOffset(
+            frame="homed",
+            position=Vector3(x=0.0, y=0.0, z=0.0),
+            orientation=_quaternion(r0),
+            **_window_fields(first),
+        )
+
+    def _adopt_points(self, homing: AnyHoming | None) -> None:
+        """The recorded points become those of ``homing`` (a fitted one's, else none)."""
+        self._fit_points = list(homing.points) if isinstance(homing, FittedHoming) else []
+        self._fit_reference = homing.reference if isinstance(homing, FittedHoming) else None
+
+    def _recorded_at(self, at_c: Vec3, mean: WindowMean) -> TeachAtResult | CommandFailure:
+        """Records a point of known position ``at_c`` [m, F_c] measured at ``mean``."""
+        number = len(self._fit_points) + 1
+        reference = self._reference_at_fit_point(number)
+        if isinstance(reference, CommandFailure):
+            return reference
+        window = mean.window
+        self._fit_points = [*self._fit_points, FitPoint(at_c=Vector3.of(at_c), window=window)]
+        self._fit_reference = self._fit_reference or reference
+        more = "fit next" if number >= 3 else f"teach {3 - number} more before fit"
+        return TeachAtResult(
+            ok=True,
+            command="teach",
+            message=f"point {number} at ({at_c[0]:g}, {at_c[1]:g}, {at_c[2]:g}) m recorded; {more}",
+            fit_point=number,
+            at_c=Vector3.of(at_c),
+            fit_points=number,
+            **_window_fields(window),
+            position_b=window.position,
+            orientation_b=window.orientation,
+            **self._flags(),
+        )
+
+    def _reference_at_fit_point(self, number: int) -> StoredReference | CommandFailure | None:
+        """The reference tracker's pose at recorded point ``number``, or the refusal as for a
+        three-point teach (it moved since the first point: the points are discarded)."""
+        if self._reference is None:
+            return None
+        reading = self._reference()
+        if isinstance(reading, str):
+            return failure(
+                "teach",
+                "reference_lost",
+                f"point {number} refused: {reading}; bring it into view and teach it again",
+            )
+        first = self._fit_reference
+        if first is None:
+            return reading
+        drift_mm, drift_deg = drift(_reference_pose(first), _reference_pose(reading))
+        limits = self.params
+        if not beyond_limits(
+            drift_mm, drift_deg, limits.reference_drift_mm, limits.reference_drift_deg
+        ):
+            return reading
+        self._adopt_points(None)
+        return failure(
+            "teach",
+            "reference_moved",
+            f"point {number} refused: the reference tracker {reading.tracker} moved "
+            f"{drift_mm:.1f} mm / {drift_deg:.2f} deg since the first point: the base stations "
+            "moved, so the recorded points are discarded; teach them again",
+        )
 
     def _clear_sequence(self) -> None:
         self._sequence = []
@@ -643,15 +876,7 @@ class TrackerHoming:
             reference=reference,
             parameters=params,
         )
-        zero = None
-        if params.zero_after_home:
-            r0 = r_bc.T @ np.array(quat_to_matrix(p1_w.orientation.wxyz()))
-            zero = ZeroOffset(
-                frame="homed",
-                position=Vector3(x=0.0, y=0.0, z=0.0),
-                orientation=_quaternion(r0),
-                **_window_fields(p1_w),
-            )
+        zero = self._zero_after_home(r_bc, p1_w)
         result = TeachHomedResult(
             ok=True,
             command="teach",
@@ -712,9 +937,7 @@ class TrackerHoming:
         r_bc, p1 = _frame_of(homing, self._change)
         measured_c = r_bc.T @ (mean.position - p1)
         if target.point is not None:  # the stored point, carried through the correction
-            stored_b = np.array(
-                (homing.p1, homing.p2, homing.p3)[target.point - 1].position.as_tuple()
-            )
+            stored_b = np.array(_taught_window(homing, target.point).position.as_tuple())
             if self._change is not None:
                 stored_b = carry_point(stored_b, self._change)
             expected_c = r_bc.T @ (stored_b - p1)
@@ -762,6 +985,13 @@ class TrackerHoming:
             "zero_done": self.zero_done,
             "teach_point_order": self.teach_point_order,
         }
+
+
+def _taught_window(homing: AnyHoming, point: int) -> Window:
+    """Taught point ``point`` (from 1): P1-P3, or a fitted frame's recorded point."""
+    if isinstance(homing, FittedHoming):
+        return homing.points[point - 1].window
+    return (homing.p1, homing.p2, homing.p3)[point - 1]
 
 
 def _spread(window: Window) -> _Spread:

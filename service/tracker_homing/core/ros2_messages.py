@@ -67,7 +67,7 @@ from rosbags.typesys.stores.ros2_jazzy import (
     tf2_msgs__msg__TFMessage as TFMessage,
 )
 
-from ..contract.calibration import Homing
+from ..contract.calibration import AnyHoming
 from ..contract.payloads import CommandResult, Status, VerifyResult
 from .homing import OutputPose
 from .rotations import matrix_to_quat
@@ -397,13 +397,15 @@ def pose_transform(pose: OutputPose, parent: str, child: str) -> TFMessage:
     )
 
 
-def taught_frame(homing: Homing, base_frame: str, frame: str, stamp_s: float) -> TransformStamped:
+def taught_frame(
+    homing: AnyHoming, base_frame: str, frame: str, stamp_s: float
+) -> TransformStamped:
     """The taught frame F_c in F_b (``base_frame`` -> ``frame``): rotation R_bc, origin P1."""
     return transform_stamped(
         stamp_s,
         base_frame,
         frame,
-        homing.p1.position.as_tuple(),
+        homing.origin.as_tuple(),
         matrix_to_quat(np.array(homing.r_bc, dtype=np.float64)),
     )
 

@@ -17,9 +17,17 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from ..contract.calibration import CalibrationState, Homing, Window, ZeroOffset
+from ..contract.calibration import (
+    AnyHoming,
+    CalibrationState,
+    FittedHoming,
+    Homing,
+    Window,
+    ZeroOffset,
+)
 from ..contract.params import MAX_WINDOW, HomingParams
 from ..contract.payloads import Quaternion, Vector3
+from .fitting import FitRejected, check_spread, fit_frame, fit_quality, fit_uncertainty
 from .geometry import FrameRejected, frame_from_points, frame_quality
 from .rotations import FloatArray, rotation_error
 from .samples import MAX_ABS_POSITION_M
@@ -46,7 +54,9 @@ def check_state(state: CalibrationState, params: HomingParams) -> str | None:
 
 def _problems(state: CalibrationState, params: HomingParams) -> Iterator[str]:
     homing, zero = state.homing, state.zero
-    if homing is not None:
+    if isinstance(homing, FittedHoming):
+        yield from _fitted_problems(homing, homing.parameters)
+    elif homing is not None:
         yield from _homing_problems(homing, homing.parameters)
     if zero is not None:
         yield from _zero_problems(zero, homing, params)
@@ -114,6 +124,63 @@ def _uncertainty_problems(
         yield "homing.uncertainty is not what the windows' covariances give"
 
 
+def _fitted_problems(homing: FittedHoming, params: HomingParams) -> Iterator[str]:
+    """A fitted frame is what its points give: R_bc, the origin, the residuals, the
+    uncertainty (the points themselves pass the rules a teach of them passes)."""
+    for k, point in enumerate(homing.points, start=1):
+        yield from _window_problems(f"homing.points[{k}].window", point.window, params)
+        yield from _position_problems(f"homing.points[{k}].at_c", point.at_c, MAX_ABS_ZERO_OFFSET_M)
+    at_c = np.array([p.at_c.as_tuple() for p in homing.points], dtype=np.float64).reshape(-1, 3)
+    try:
+        check_spread(at_c, params.min_point_distance_m, params.min_axis_angle_deg)
+    except FitRejected as rejected:
+        yield f"the points define no frame ({rejected.code}): {rejected.message}"
+        return
+    measured = np.array([p.window.position.as_tuple() for p in homing.points], dtype=np.float64)
+    fit = fit_frame(at_c, measured)
+    r_bc = np.array(homing.r_bc, dtype=np.float64)
+    if r_bc.shape != (3, 3) or not np.all(np.isfinite(r_bc)):
+        yield "homing.r_bc is not a 3x3 matrix of finite numbers"
+        return
+    if not np.allclose(fit.r_bc, r_bc, rtol=0.0, atol=STORED_TOLERANCE):
+        yield "homing.r_bc does not match the frame fitted to the points"
+    if not np.allclose(fit.origin, _array(homing.origin), rtol=0.0, atol=STORED_TOLERANCE):
+        yield "homing.origin does not match the frame fitted to the points"
+    stored = homing.quality
+    residuals = np.array(stored.residuals_mm, dtype=np.float64)
+    if residuals.shape != fit.residuals_mm.shape or not np.allclose(
+        residuals, fit.residuals_mm, rtol=0.0, atol=STORED_TOLERANCE * 1000.0
+    ):
+        yield "homing.quality.residuals_mm are not what the points give"
+    elif stored != fit_quality(
+        at_c,
+        measured,
+        residuals,
+        stored.outlier_mm,
+        params.min_point_distance_m,
+        params.min_axis_angle_deg,
+    ):
+        yield "homing.quality's RMS, worst point or outliers are not what its residuals give"
+    covariances = [p.window.mean_covariance_m2 for p in homing.points]
+    if any(c is None for c in covariances):
+        if homing.uncertainty is not None:
+            yield "homing.uncertainty is given without the covariances of all the windows"
+        return
+    arrays = [np.array(c, dtype=np.float64) for c in covariances]
+    for k, c in enumerate(arrays, start=1):
+        if c.shape != (3, 3) or not np.all(np.isfinite(c)) or np.max(np.abs(c)) > _MAX_COV_M2:
+            yield f"homing.points[{k}].window.mean_covariance_m2 is not a sane 3x3 matrix"
+            return
+    expected = fit_uncertainty(at_c, fit.r_bc, arrays).model_dump()
+    recorded = None if homing.uncertainty is None else homing.uncertainty.model_dump()
+    if recorded is None or not _close(recorded, expected):
+        yield "homing.uncertainty is not what the windows' covariances give"
+    if homing.reference is not None:
+        ref = homing.reference
+        yield from _position_problems("homing.reference.position", ref.position, MAX_ABS_POSITION_M)
+        yield from _unit_problems("homing.reference.orientation", ref.orientation)
+
+
 def _close(a: object, b: object) -> bool:
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
@@ -121,7 +188,9 @@ def _close(a: object, b: object) -> bool:
     return math.isclose(a, b, rel_tol=1e-9, abs_tol=STORED_TOLERANCE)
 
 
-def _zero_problems(zero: ZeroOffset, homing: Homing | None, params: HomingParams) -> Iterator[str]:
+def _zero_problems(
+    zero: ZeroOffset, homing: AnyHoming | None, params: HomingParams
+) -> Iterator[str]:
     if zero.frame == "homed" and homing is None:
         yield "the zero offset was taken on a homed pose but there is no homing"
         return

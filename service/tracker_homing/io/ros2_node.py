@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import zenoh
 import zenoh.ext
 
-from ..contract.calibration import Homing
+from ..contract.calibration import AnyHoming
 from ..contract.payloads import CommandResult, Status
 from ..core import ros2_messages as ros
 from ..core.homing import OutputPose, VerifyTarget
@@ -367,7 +367,7 @@ class Ros2Node:
             except Exception:
                 log.exception("ROS 2: /tf_static or /diagnostics not published")
 
-    def _publish_static(self, tracker: str, homing: Homing | None, wall: float) -> None:
+    def _publish_static(self, tracker: str, homing: AnyHoming | None, wall: float) -> None:
         """Republishes /tf_static with ``tracker``'s taught frame (or without it)."""
         out = self._trackers[tracker]
         self._static.pop(tracker, None)
