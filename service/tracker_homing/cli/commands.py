@@ -1,5 +1,5 @@
-"""The one-shot client commands: teach, zero, verify, cancel, reset, load, status,
-calibration, export, and ``sim goto`` / ``sim base``.
+"""The one-shot client commands: teach, zero, verify, cancel, reset, load, fit, history,
+status, calibration, export, and ``sim goto`` / ``sim base``.
 
 Each prints the reply JSON on stdout (``status`` on a terminal: a summary, and ``export``:
 the exported text, unless ``--json``) and exits with
@@ -49,12 +49,14 @@ def _verify(client: TrackerClient, args: argparse.Namespace, timeout_s: float) -
 
 
 HANDLERS: dict[str, Handler] = {
-    "teach": lambda c, a, t: c.teach(samples=a.samples, timeout_s=t),
+    "teach": lambda c, a, t: c.teach(samples=a.samples, at=a.at, timeout_s=t),
     "zero": lambda c, a, t: c.zero(samples=a.samples, timeout_s=t),
     "verify": _verify,
     "cancel": lambda c, a, t: c.cancel(timeout_s=t),
     "reset": lambda c, a, t: c.command("reset", timeout_s=t),
-    "load": lambda c, a, t: c.command("load", timeout_s=t),
+    "load": lambda c, a, t: c.load(a.revision, timeout_s=t),
+    "fit": lambda c, a, t: c.fit(a.drop, timeout_s=t),
+    "history": lambda c, a, t: c.history(timeout_s=t),
     "status": lambda c, a, t: c.status(timeout_s=t),
     "calibration": lambda c, a, t: c.calibration(timeout_s=t),
     "export": lambda c, a, t: c.export(a.format, a.inverse, timeout_s=t),

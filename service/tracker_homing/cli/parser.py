@@ -23,11 +23,14 @@ QUICK = {
     "status": "print the status (a summary on a terminal, JSON with --json or in a pipe)",
     "calibration": "print the calibration in force (JSON)",
     "reset": "forget homing and zeroing (in memory; the file stays)",
-    "load": "load the calibration file again",
+    "load": "load the calibration file again (--revision N: restore a saved revision)",
+    "fit": "fit the frame to the points taught with teach --at (--drop N: without point N)",
+    "history": "list the saved calibrations, oldest first, with the change of frame (JSON)",
     "cancel": "end a teach, zero or verify that is averaging (ok when none is)",
 }
 AVERAGING = {
-    "teach": "teach the next point P1, P2 or P3 (held until its window is averaged)",
+    "teach": "teach the next point P1, P2 or P3, or with --at a point of known position "
+    "(held until its window is averaged)",
     "zero": "zero the pose at the current position and orientation",
     "verify": "compare a window with a taught point (--point) or a known one (--expected)",
 }
@@ -113,6 +116,21 @@ def _add_averaging_options(sub: argparse.ArgumentParser) -> None:
         metavar="N",
         help="samples to average (default: the service's avg_samples)",
     )
+
+
+def _add_fit_options(name: str, sub: argparse.ArgumentParser) -> None:
+    """``fit --drop N`` and ``load --revision N``."""
+    if name == "fit":
+        sub.add_argument(
+            "--drop", type=number(int, ge=1, le=32), metavar="N", help="fit without point N"
+        )
+    elif name == "load":
+        sub.add_argument(
+            "--revision",
+            type=number(int, ge=1),
+            metavar="N",
+            help="restore revision N of the history (see history); saved as a new revision",
+        )
 
 
 def _add_export(commands: argparse._SubParsersAction[Any], timeout_s: float) -> None:
@@ -217,6 +235,14 @@ def build_parser() -> argparse.ArgumentParser:
     for name, text in AVERAGING.items():
         sub = _add_client(commands, name, text, DEFAULT_AVERAGING_TIMEOUT_S)
         _add_averaging_options(sub)
+        if name == "teach":
+            sub.add_argument(
+                "--at",
+                type=number(),
+                nargs=3,
+                metavar=("X", "Y", "Z"),
+                help="the point's known position in F_c [m]: recorded for fit (3 to 32 points)",
+            )
         if name == "verify":
             target = sub.add_mutually_exclusive_group(required=True)
             target.add_argument(
@@ -231,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
             )
     for name, text in QUICK.items():
         sub = _add_client(commands, name, text, DEFAULT_TIMEOUT_S)
+        _add_fit_options(name, sub)
         if name == "status":
             sub.add_argument("--json", action="store_true", help="JSON even on a terminal")
     _add_export(commands, DEFAULT_TIMEOUT_S)

@@ -186,3 +186,26 @@ def upgrade_document(doc: dict[str, Any], prefix: str) -> dict[str, Any]:
     if isinstance(doc.get("zero"), dict):
         upgraded["zero"] = window(doc["zero"])
     return upgraded
+
+
+HISTORY_KEPT: Final = 100
+"""Entries kept in ``{name}.history.jsonl``: the last ones."""
+
+
+class HistoryEntry(BaseModel):
+    """One line of ``{name}.history.jsonl``: a calibration as it was saved (contract §10)."""
+
+    model_config = _MODEL
+
+    revision: int = Field(
+        ge=1, description="1, 2, 3, … with every save of the tracker, never reused"
+    )
+    saved_at: float = Field(description="when it was saved (UNIX time) [s]")
+    kind: str = Field(description="the command whose save made it: teach, fit, zero, load, …")
+    method: Literal["three_point", "fitted"] | None = Field(
+        description="how its frame was taught; null: no homing"
+    )
+    quality: FrameQuality | FitQuality | None = Field(description="the homing's quality figures")
+    uncertainty: FrameUncertainty | None = Field(description="the homing's 1σ uncertainty")
+    tool: dict[str, Any] | None = Field(None, description="the tool tip saved with it; null: none")
+    calibration: Calibration = Field(description="the calibration saved, as in the file")

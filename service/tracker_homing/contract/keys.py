@@ -14,9 +14,11 @@ DEFAULT_TRACKER = "vive1"
 TRACKER_ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 _TRACKER_ID = re.compile(TRACKER_ID_PATTERN)
 _PREFIX = re.compile(r"[A-Za-z0-9_-]{1,64}(/[A-Za-z0-9_-]{1,64}){0,7}")
-COMMANDS = ("teach", "zero", "reset", "load", "cancel", "verify")
+COMMANDS = ("teach", "zero", "reset", "load", "cancel", "verify", "fit")
 EXPORT = "export"
 """``cmd/export``: a get that reads the taught frame; it changes nothing, so it is no command."""
+HISTORY = "history"
+"""``cmd/history``: a get that lists the saved calibrations; it changes nothing either."""
 SIM_CONTROLS = ("goto", "base", "truth")
 
 

@@ -1,13 +1,15 @@
 """Commands as they arrive over the key space (contract §5), parsed into requests.
 
 A ``get`` on ``{prefix}/{id}/cmd/<name>`` carries selector parameters (``samples``,
-``timeout``, for verify ``point``) and, for verify, may carry a JSON payload
-``{"point": N}`` or ``{"expected": {"x", "y", "z"}}``. A ``put`` on the same key runs the
-command without a reply when its payload is a trigger: empty, JSON ``true`` or ``1``; JSON
-``false``, ``0`` or ``null`` is the falling edge of a PLC-style boolean and is ignored;
-anything else is invalid and never executed. A verify put may carry the point or expected
-payload itself. Only puts and gets are commands: any other sample kind (a Zenoh DELETE, a REST
-``DELETE``) is ignored and counted as ``not_put``.
+``timeout``, for verify ``point``, for teach ``at=X,Y,Z``, for fit ``drop``, for load
+``revision``) and, for verify, may carry a JSON payload ``{"point": N}`` or
+``{"expected": {"x", "y", "z"}}``, for teach ``{"at": {"x", "y", "z"}}`` (metres in F_c).
+A ``put`` on the same key runs the command without a reply when its payload is a trigger:
+empty, JSON ``true`` or ``1``; JSON ``false``, ``0`` or ``null`` is the falling edge of a
+PLC-style boolean and is ignored; anything else is invalid and never executed. A verify put
+may carry the point or expected payload itself, a teach put its ``at`` payload. Only puts
+and gets are commands: any other sample kind (a Zenoh DELETE, a REST ``DELETE``) is ignored
+and counted as ``not_put``.
 """
 
 from __future__ import annotations
@@ -23,14 +25,16 @@ from ..contract.keys import COMMANDS
 from ..contract.payloads import CommandFailure
 from .homing import VerifyTarget, failure
 
-CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify"]
+CommandName = Literal["teach", "zero", "reset", "load", "cancel", "verify", "fit"]
 PutKind = Literal["executed", "falling_edge", "invalid", "not_put"]
 """What a sample on ``cmd/<name>`` did: ``not_put`` is any other sample kind (a DELETE)."""
 
 _PARAMETERS: dict[str, frozenset[str]] = {
-    "teach": frozenset({"samples", "timeout"}),
+    "teach": frozenset({"samples", "timeout", "at"}),
     "zero": frozenset({"samples", "timeout"}),
     "verify": frozenset({"samples", "timeout", "point"}),
+    "fit": frozenset({"drop"}),
+    "load": frozenset({"revision"}),
 }
 _MAX_REQUEST_PAYLOAD = 4096
 _WHOLE_NUMBER = re.compile(r"[+-]?[0-9]{1,18}")
@@ -50,6 +54,12 @@ class Request:
     samples: int | None = None
     timeout_s: float | None = None
     verify: VerifyTarget | None = None
+    at_c: tuple[float, float, float] | None = None
+    """teach: the point's known position in F_c [m] (recorded for fit)."""
+    drop: int | None = None
+    """fit: the point left out (from 1)."""
+    revision: int | None = None
+    """load: the revision of the history to restore (None: the file)."""
 
 
 def query_parameters(text: str) -> dict[str, str]:
@@ -91,6 +101,13 @@ def parse_get(
         )
     samples = None if samples_text is None else int(samples_text)
     timeout = None if timeout_text is None else float(timeout_text)
+    if name in ("fit", "load"):
+        return _numbered(name, parameters.get("drop" if name == "fit" else "revision"))
+    if name == "teach" and ("at" in parameters or _has_payload(payload)):
+        at_c = _teach_at(parameters.get("at"), payload)
+        return (
+            at_c if isinstance(at_c, CommandFailure) else Request(name, samples, timeout, at_c=at_c)
+        )
     if name != "verify":
         return Request(name, samples, timeout)
     target = _verify_target(parameters.get("point"), payload)
@@ -122,6 +139,9 @@ def parse_put(name: CommandName, payload: bytes) -> Request | PutKind:
     if name == "verify" and payload.lstrip().startswith(b"{"):
         target = _verify_target(None, payload)
         return "invalid" if isinstance(target, CommandFailure) else Request(name, verify=target)
+    if name == "teach" and payload.lstrip().startswith(b"{"):
+        at_c = _teach_at(None, payload)
+        return "invalid" if isinstance(at_c, CommandFailure) else Request(name, at_c=at_c)
     kind = classify_put(payload)
     if kind != "executed":
         return kind
@@ -165,3 +185,58 @@ def _verify_target(point_text: str | None, payload: bytes | None) -> VerifyTarge
 
 def _bad_verify(why: str) -> CommandFailure:
     return failure("verify", "bad_request", f"verify: {why}")
+
+
+def _has_payload(payload: bytes | None) -> bool:
+    return payload is not None and bool(payload.strip())
+
+
+def _numbered(name: CommandName, text: str | None) -> Request | CommandFailure:
+    """fit (``drop``) or load (``revision``) with its number, when given: a whole number ≥ 1."""
+    if text is None:
+        return Request(name)
+    what = "drop" if name == "fit" else "revision"
+    if not _WHOLE_NUMBER.fullmatch(text) or int(text) < 1:
+        return failure(
+            name,
+            "bad_request",
+            f"{what} must be a whole number ≥ 1 in ASCII digits, not {text[:40]!r}",
+        )
+    number = int(text)
+    return Request(name, drop=number) if name == "fit" else Request(name, revision=number)
+
+
+def _teach_at(
+    text: str | None, payload: bytes | None
+) -> tuple[float, float, float] | CommandFailure:
+    """The known position of a ``teach?at=X,Y,Z`` (or payload ``{"at": {x, y, z}}``) [m, F_c]."""
+    values: list[Any]
+    if text is not None:
+        if _has_payload(payload):
+            return _bad_teach("give the point once, as at=X,Y,Z or in the payload")
+        parts = text.split(",")
+        if len(parts) != 3 or not all(_DECIMAL_NUMBER.fullmatch(p) for p in parts):
+            return _bad_teach(f"at must be X,Y,Z in metres (ASCII numbers), not {text[:60]!r}")
+        values = [float(p) for p in parts]
+    else:
+        assert payload is not None
+        if len(payload) > _MAX_REQUEST_PAYLOAD:
+            return _bad_teach(f"the payload is larger than {_MAX_REQUEST_PAYLOAD} bytes")
+        try:
+            doc = orjson.loads(payload)
+        except orjson.JSONDecodeError:
+            return _bad_teach("the payload is not JSON")
+        at = doc.get("at") if type(doc) is dict and set(doc) == {"at"} else None
+        if type(at) is not dict or set(at) != {"x", "y", "z"}:
+            return _bad_teach('the payload must be {"at": {"x": .., "y": .., "z": ..}} in metres')
+        values = [at[k] for k in ("x", "y", "z")]
+        if not all(type(v) in (int, float) for v in values):
+            return _bad_teach("at must hold numbers [m]")
+    if not all(math.isfinite(v) for v in values):
+        return _bad_teach("at must hold finite numbers [m]")
+    x, y, z = (float(v) for v in values)
+    return (x, y, z)
+
+
+def _bad_teach(why: str) -> CommandFailure:
+    return failure("teach", "bad_request", f"teach: {why}")

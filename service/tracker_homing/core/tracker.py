@@ -77,9 +77,10 @@ class ReferenceConfig:
 
 @dataclass(frozen=True)
 class LoadFailure:
-    """A calibration file that could not be loaded: ``no_file`` or ``invalid_file``."""
+    """A calibration that could not be loaded: ``no_file`` or ``invalid_file`` (a file, or the
+    history), ``no_revision`` (no such revision in the history)."""
 
-    code: Literal["no_file", "invalid_file"]
+    code: Literal["no_file", "invalid_file", "no_revision"]
     message: str
 
 
@@ -228,8 +229,14 @@ class TrackerCore:
             )
             return effects
         homing = self.homing
-        if request.name in ("teach", "zero", "verify"):
-            if request.name == "teach":
+        if request.name == "fit":
+            self._propose(homing.fit(request.drop), holder, wall, effects)
+        elif request.name in ("teach", "zero", "verify"):
+            if request.at_c is not None:
+                refusal = homing.start_teach_at(
+                    now, request.at_c, request.samples, request.timeout_s
+                )
+            elif request.name == "teach":
                 refusal = homing.start_teach(now, request.samples, request.timeout_s)
             elif request.name == "zero":
                 refusal = homing.start_zero(now, request.samples, request.timeout_s)
@@ -282,6 +289,47 @@ class TrackerCore:
                 self._warn_if_unwatched(effects)
         self._finish(result, holder, wall, effects)
         return effects
+
+    def restore(
+        self, revision: int, saved: Calibration | LoadFailure, holder: Holder | None, wall: float
+    ) -> Effects:
+        """``load?revision=N``: puts revision ``revision`` of the history (``saved``, read by
+        the adapter) in force through the save path a teach takes: a new revision."""
+        self._require_no_proposal()
+        effects = Effects()
+        if self._closed:
+            self._finish(
+                failure("load", "shutting_down", "the service is stopping"), holder, wall, effects
+            )
+        elif isinstance(saved, LoadFailure):
+            refusal = self.homing.busy("load") or failure("load", saved.code, saved.message)
+            self._finish(refusal, holder, wall, effects)
+        else:
+            self._propose(self.homing.restore(saved, revision), holder, wall, effects)
+        return effects
+
+    @property
+    def save_kind(self) -> str:
+        """The command whose save is pending (teach, zero, fit, load), for the history."""
+        if self._proposal is None:
+            raise RuntimeError("no save is pending")
+        return self._proposal.result.command
+
+    def _propose(
+        self,
+        proposal: Proposal | CommandFailure,
+        holder: Holder | None,
+        wall: float,
+        effects: Effects,
+    ) -> None:
+        """A proposal made at once (fit, restore) is to be saved; a refusal is answered."""
+        if isinstance(proposal, CommandFailure):
+            self._finish(proposal, holder, wall, effects)
+            return
+        self._proposal = proposal
+        self._holder = holder
+        self._source = "put" if holder is None else "query"
+        effects.save = self._calibration_of(proposal, wall)
 
     def load_at_start(self, loaded: Calibration | LoadFailure, wall: float) -> Effects:
         """Takes the file found at start: in force when valid (no ``last_result``: nothing

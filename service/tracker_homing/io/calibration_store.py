@@ -34,8 +34,10 @@ from pydantic import ValidationError
 
 from ..contract.calibration import (
     CALIBRATION_FORMAT,
+    HISTORY_KEPT,
     READABLE_VERSIONS,
     Calibration,
+    HistoryEntry,
     upgrade_document,
 )
 from ..contract.keys import DEFAULT_PREFIX, check_prefix, check_tracker_id
@@ -47,6 +49,7 @@ MAX_FILE_BYTES = 1024 * 1024
 """Larger files are refused as invalid (a calibration is a few kB)."""
 
 BACKUP_SUFFIX = ".bak"
+HISTORY_SUFFIX = ".history.jsonl"
 _TEMP_SUFFIX = ".tmp"
 _PROBE = "write-probe"
 _PROBE_RENAMED = "write-probe.renamed"
@@ -550,3 +553,99 @@ def _os_reason(exc: OSError) -> str:
     if exc.errno is not None:
         return os.strerror(exc.errno).lower()
     return str(exc)
+
+
+# --- history ---------------------------------------------------------------------------
+
+
+def history_path(path: str | os.PathLike[str]) -> Path:
+    """``{name}.history.jsonl`` beside the file a save of ``path`` writes (through links)."""
+    target = file_to_write(path)
+    return target.with_name(target.name + HISTORY_SUFFIX)
+
+
+def read_history(
+    path: str | os.PathLike[str], tracker_id: str, prefix: str = DEFAULT_PREFIX
+) -> list[HistoryEntry]:
+    """The history of the calibration file ``path``, oldest first: every line that is an
+    entry of this prefix and tracker (others, which no save of this store writes, are
+    skipped). None yet: an empty list. Raises CalibrationError ``invalid_file`` when the
+    history cannot be read."""
+    file = history_path(path)
+    try:
+        raw = file.read_bytes()
+    except FileNotFoundError:
+        return []
+    except OSError as exc:
+        raise _invalid(file, f"cannot be read: {_os_reason(exc)}") from None
+    entries: list[HistoryEntry] = []
+    for line in raw.splitlines():
+        try:
+            entry = HistoryEntry.model_validate_json(line, strict=True)
+        except ValidationError:
+            continue
+        owner = entry.calibration
+        if owner.prefix == prefix and owner.tracker == tracker_id:
+            entries.append(entry)
+    return entries
+
+
+def append_history(
+    path: str | os.PathLike[str], calibration: Calibration, kind: str, saved_at: float
+) -> HistoryEntry:
+    """Appends ``calibration`` (saved at ``saved_at``, UNIX seconds, by command ``kind``) to
+    the history of ``path`` as the next revision, keeping the last :data:`HISTORY_KEPT`.
+
+    The history is replaced as the file is (temporary file, fsync, rename, folder fsync), so
+    a crash leaves the old or the new history. Raises CalibrationError ``save_failed``.
+    """
+    file = history_path(path)
+    earlier = read_history(path, calibration.tracker, calibration.prefix)
+    revision = max((e.revision for e in earlier), default=0) + 1
+    homing = calibration.homing
+    entry = HistoryEntry(
+        revision=revision,
+        saved_at=saved_at,
+        kind=kind,
+        method=None if homing is None else homing.method,
+        quality=None if homing is None else homing.quality,
+        uncertainty=None if homing is None else homing.uncertainty,
+        tool=calibration.model_dump(mode="json").get("tool"),
+        calibration=calibration,
+    )
+    kept = [*earlier, entry][-HISTORY_KEPT:]
+    data = b"".join(e.model_dump_json().encode() + b"\n" for e in kept)
+    folder = file.parent
+    temp = _temp_name(folder, file.name)
+    try:
+        _make_folder(folder)
+        _write_synced(temp, data)
+        os.replace(temp, file)
+        _fsync_dir(folder)
+    except OSError as exc:
+        _unlink_quietly(temp)
+        raise CalibrationError(
+            "save_failed", f"cannot write calibration history {file}: {_os_reason(exc)}", file
+        ) from exc
+    _remove_stale_temps(folder, (file.name,))
+    return entry
+
+
+def history_revision(
+    path: str | os.PathLike[str], tracker_id: str, revision: int, prefix: str = DEFAULT_PREFIX
+) -> Calibration | None:
+    """The calibration saved as ``revision``, or None when the history holds no such revision
+    (never saved, or trimmed); CalibrationError ``invalid_file`` when it is one teach and zero
+    could not have made."""
+    for entry in read_history(path, tracker_id, prefix):
+        if entry.revision != revision:
+            continue
+        calibration = entry.calibration
+        problem = check_state(calibration, calibration.parameters)
+        if problem is not None:
+            raise _invalid(
+                history_path(path),
+                f"holds a revision {revision} that teach and zero could not have made: {problem}",
+            )
+        return calibration
+    return None

@@ -400,16 +400,37 @@ class TrackerClient:
         """``reset``, ``load`` or ``cancel``: one reply."""
         return self.request(self.keys.cmd(name), name, timeout_s=timeout_s)
 
+    def fit(self, drop: int | None = None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """Fit the frame to the points taught with ``teach(at=...)`` (without point ``drop``)."""
+        params = {} if drop is None else {"drop": drop}
+        return self.request(self.keys.cmd("fit"), "fit", params=params, timeout_s=timeout_s)
+
+    def history(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """The saved calibrations, oldest first, with the change of frame between them."""
+        return self.request(self.keys.cmd("history"), "history", timeout_s=timeout_s)
+
+    def load(self, revision: int | None = None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply:
+        """Load the calibration file again, or restore ``revision`` of the history (saved as a
+        new revision)."""
+        params = {} if revision is None else {"revision": revision}
+        return self.request(self.keys.cmd("load"), "load", params=params, timeout_s=timeout_s)
+
     def cancel(self, timeout_s: float = CANCEL_TIMEOUT_S) -> Reply:
         """End an averaging in progress (its caller gets ``cancelled``); ok no-op otherwise."""
         return self.command("cancel", timeout_s)
 
     # --- averaging commands -------------------------------------------------------------
     def teach(
-        self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S
+        self,
+        *,
+        samples: int | None = None,
+        at: Sequence[float] | None = None,
+        timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S,
     ) -> Reply:
-        """Teach the next point (held until its window is averaged)."""
-        return self.averaging("teach", timeout_s=timeout_s, samples=samples)
+        """Teach the next point (held until its window is averaged); with ``at`` (x, y, z in
+        F_c [m]) record a point of known position for :meth:`fit` instead."""
+        params = {} if at is None else {"at": ",".join(repr(float(v)) for v in at)}
+        return self.averaging("teach", timeout_s=timeout_s, samples=samples, params=params)
 
     def zero(
         self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S

@@ -33,7 +33,7 @@ import zenoh
 
 from .. import __version__
 from ..contract.exit_codes import CommandFailed, ExitCode
-from ..contract.keys import EXPORT, TrackerKeys, is_tracker_id, split_key
+from ..contract.keys import EXPORT, HISTORY, TrackerKeys, is_tracker_id, split_key
 from ..contract.payloads import CommandFailure, ServiceInfo
 from ..core.export import parse_export
 from ..core.homing import failure
@@ -274,6 +274,9 @@ class HomingService:
             result = export if isinstance(export, CommandFailure) else server.export(export)
             reply(query, server.tracker, result)
             return
+        if rest[-1] == HISTORY:
+            reply(query, server.tracker, server.history())
+            return
         name = command_name(rest[-1])
         if name is None:
             reply(
@@ -283,7 +286,7 @@ class HomingService:
                     rest[-1][:80],
                     "bad_request",
                     f"unknown command {rest[-1][:80]!r}; use teach, zero, reset, load, cancel, "
-                    "verify or export",
+                    "verify, fit, export or history",
                 ),
             )
             return

@@ -29,14 +29,18 @@ from ..contract.calibration import Calibration
 from ..contract.keys import TrackerKeys
 from ..contract.payloads import CommandFailure, CommandResult, MavlinkOutStats, Status
 from ..core.export import ExportRequest, export_homing
+from ..core.history import history_result
 from ..core.homing import OutputPose, failure
 from ..core.requests import PutKind, Request
 from ..core.samples import TOO_LARGE, Sample, parse_raw
 from ..core.tracker import Effects, LoadFailure, TrackerCore
 from .calibration_store import (
     CalibrationError,
+    append_history,
     file_to_write,
+    history_revision,
     load_calibration,
+    read_history,
     save_calibration,
 )
 from .mavlink_udp import MavlinkSender
@@ -351,7 +355,10 @@ class TrackerServer:
             origin = CommandOrigin("put" if replier is None else "query")
         with self._lock:
             holder = LoggedCommand(replier, origin, wall, self._last_seq, self._publish_event)
-            if isinstance(request, Request) and request.name == "load":
+            if isinstance(request, Request) and request.revision is not None:
+                revision = request.revision
+                effects = self.core.restore(revision, self._read_revision(revision), holder, wall)
+            elif isinstance(request, Request) and request.name == "load":
                 effects = self.core.load(self._read_file(), holder, wall)
             else:
                 source: Literal["query", "put"] = "put" if replier is None else "query"
@@ -387,6 +394,15 @@ class TrackerServer:
         with self._lock:
             homing = self.core.calibration().homing
         return export_homing(homing, request)
+
+    def history(self) -> CommandResult:
+        """The saved calibrations, oldest first (read-only; the history file is replaced
+        whole, so it is read without the tracker's lock)."""
+        try:
+            entries = read_history(self.path, self.tracker, self.core.prefix)
+        except CalibrationError as exc:
+            return failure("history", "invalid_file", exc.message)
+        return history_result(entries)
 
     def calibration(self) -> bytes:
         """The calibration in force, in the file's schema (``saved_at`` null if never saved)."""
@@ -440,6 +456,7 @@ class TrackerServer:
     def _save(self, calibration: Calibration, effects: Effects) -> Effects:
         """Writes the proposal's file and resolves the proposal whatever happens."""
         error: str | None = None
+        kind = self.core.save_kind
         try:
             report = save_calibration(self.path, calibration)
         except CalibrationError as exc:
@@ -460,12 +477,36 @@ class TrackerServer:
                 effects.logs.append(
                     ("warning", f"stale temporary files not cleaned: {report.housekeeping_error}")
                 )
+            self._record_history(calibration, kind, effects)
         resolved = self.core.saved(error, time.time())
         effects.save = None
         effects.replies.extend(resolved.replies)
         effects.logs.extend(resolved.logs)
         effects.calibration_changed |= resolved.calibration_changed
         return effects
+
+    def _record_history(self, calibration: Calibration, kind: str, effects: Effects) -> None:
+        """Appends a saved calibration to the history; a failure is logged, the save stands."""
+        saved_at = time.time() if calibration.saved_at is None else calibration.saved_at.timestamp()
+        try:
+            entry = append_history(self.path, calibration, kind, saved_at)
+        except CalibrationError as exc:
+            effects.logs.append(("warning", f"the calibration history was not written: {exc}"))
+        else:
+            effects.logs.append(("info", f"calibration history: revision {entry.revision}"))
+
+    def _read_revision(self, revision: int) -> Calibration | LoadFailure:
+        try:
+            calibration = history_revision(self.path, self.tracker, revision, self.core.prefix)
+        except CalibrationError as exc:
+            return LoadFailure("invalid_file", exc.message)
+        if calibration is None:
+            return LoadFailure(
+                "no_revision",
+                f"the calibration history holds no revision {revision} (see tracker-homing "
+                "history; the last 100 saves are kept)",
+            )
+        return calibration
 
     def _read_file(self) -> Calibration | LoadFailure:
         try:
