@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import random
-import select
 import signal
 import subprocess
 import sys
@@ -22,6 +21,7 @@ import time
 from pathlib import Path
 
 from support.calibration import TRACKER, make_calibration
+from support.pipes import LineReader
 from tracker_homing.io.calibration_store import load_calibration, save_calibration
 
 HELPER = Path(__file__).resolve().parents[1] / "support" / "calibration.py"
@@ -29,29 +29,6 @@ KILLS = 400
 SEED = 20251214
 LINE_TIMEOUT_S = 20.0
 MAX_KILL_DELAY_S = 0.002
-
-
-class LineReader:
-    """Lines from a pipe, each read with a deadline."""
-
-    def __init__(self, fd: int) -> None:
-        self._fd = fd
-        self._buffer = b""
-
-    def readline(self, timeout_s: float = LINE_TIMEOUT_S) -> str:
-        deadline = time.monotonic() + timeout_s
-        while b"\n" not in self._buffer:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise TimeoutError(f"no line from the fork server within {timeout_s} s")
-            ready, _, _ = select.select([self._fd], [], [], remaining)
-            if ready:
-                chunk = os.read(self._fd, 65536)
-                if not chunk:
-                    raise EOFError("the fork server closed its stdout")
-                self._buffer += chunk
-        line, _, self._buffer = self._buffer.partition(b"\n")
-        return line.decode()
 
 
 def test_sigkill_during_saves_leaves_the_old_or_the_new_file(tmp_path: Path) -> None:
