@@ -1,9 +1,10 @@
 """Child-process side of the history crash test: saves as the service does, until killed.
 
-Run with ``tests`` on ``PYTHONPATH``. ``forkserver PATH``: print ``ready``; for each ``run N`` line on stdin fork a worker that
-prints ``pid P`` and then, for N, N+1, ..., saves ``make_calibration(K)`` to PATH and appends
-it to the history (as the service's save does: the file, then its history line), printing
-``saved K`` after both; when the worker has ended print ``exited P STATUS``.
+Run with ``tests`` on ``PYTHONPATH``. ``forkserver PATH``: print ``ready``; for each
+``run N`` line on stdin fork a worker that prints ``pid P`` and then, for N, N+1, ..., saves
+``make_calibration(K)`` to PATH and appends it to the history (as the service's save does:
+the file, then its history line), printing ``saved K`` after both; when the worker has ended
+print ``exited P STATUS``.
 """
 
 from __future__ import annotations
