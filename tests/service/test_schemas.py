@@ -107,6 +107,7 @@ def test_generator_writes_one_file_per_payload(regenerated: dict[str, bytes]) ->
         "command-error",
         "command-event",
         "calibration",
+        "calibration-history-entry",
     }
     assert set(NAMES) == expected_names
     for name, data in regenerated.items():
@@ -305,6 +306,18 @@ def _run_scenario(scenario: Scenario, svc: ServiceProcess, calibration_file: Pat
     s.ask(f"{T}/cmd/zero?samples=20", "zero homed", expect_ok=True)
     s.wait_pose(lambda d: d["frame"] == "homed" and d["zero_done"], "a zeroed homed pose")
     s.captured.add("calibration", "file zeroed", json.loads(calibration_file.read_text("utf-8")))
+    # a frame fitted to points of known position, the history and a rollback (contract §10)
+    for x, y, z in ((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (0.2, 0.4, 0.0)):
+        s.settle((x, y, z))
+        s.ask(f"{T}/cmd/teach?samples=20;at={x},{y},{z}", "teach at", expect_ok=True)
+    s.ask(f"{T}/cmd/fit", "fit", expect_ok=True)
+    s.captured.add("calibration", "file fitted", json.loads(calibration_file.read_text("utf-8")))
+    s.ask(f"{T}/cmd/history", "history", expect_ok=True)
+    s.ask(f"{T}/cmd/load?revision=1", "load revision", expect_ok=True)
+    s.ask(f"{T}/cmd/load?revision=99", "load no_revision", expect_ok=False)
+    history = calibration_file.with_name(calibration_file.name + ".history.jsonl")
+    for line in history.read_text("utf-8").splitlines():
+        s.captured.add("calibration-history-entry", "history line", json.loads(line))
     s.ask(f"{T}/cmd/reset", "reset", expect_ok=True)
     s.ask(f"{T}/calibration", "calibration never saved", expect_ok=True)
     s.ask(f"{T}/cmd/load", "load", expect_ok=True)
@@ -398,6 +411,10 @@ EXPECTED_LABELS = {
         "zero raw",
         "reset",
         "load",
+        "teach at",
+        "fit",
+        "history",
+        "load revision",
     },
     "command-error": {
         "load no_file",
@@ -411,8 +428,16 @@ EXPECTED_LABELS = {
         "teach moved",
         "load invalid_file",
         "teach shutting_down",
+        "load no_revision",
     },
-    "calibration": {"calibration homed", "calibration never saved", "file homed", "file zero raw"},
+    "calibration": {
+        "calibration homed",
+        "calibration never saved",
+        "file homed",
+        "file zero raw",
+        "file fitted",
+    },
+    "calibration-history-entry": {"history line"},
     "command-event": {"event query ok", "event query error", "event put error"},
 }
 
@@ -434,6 +459,7 @@ def test_every_payload_kind_was_captured(captured: Captured) -> None:
         "unknown_tracker",
         "bad_request",
         "shutting_down",
+        "no_revision",
     }
     published = [doc for label, doc in captured.items["status"] if label == "status published"]
     assert captured.first("status", "status queried at start")["tracking"] == "never"
@@ -529,6 +555,16 @@ def test_schemas_reject_what_the_contract_forbids(captured: Captured) -> None:
     calibration = captured.first("calibration", "file homed")
     assert schema_errors("calibration", _with(calibration, version=4))
     assert schema_errors("calibration", _without(calibration, "format"))
+
+    fitted = captured.first("calibration", "file fitted")
+    assert fitted["homing"]["method"] == "fitted"
+    three_point = _with(fitted["homing"], method="three_point")
+    assert schema_errors("calibration", _with(fitted, homing=three_point))
+    fit = captured.first("command-reply", "fit")
+    assert schema_errors("command-reply", _without(fit, "residuals_mm"))
+    restored = captured.first("command-reply", "load revision")
+    assert restored["revision"] == 1
+    assert schema_errors("command-reply", _with(restored, revision=0))
 
 
 def test_spec_examples_validate() -> None:

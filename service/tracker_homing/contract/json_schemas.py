@@ -21,7 +21,7 @@ from pydantic import TypeAdapter
 from pydantic.json_schema import GenerateJsonSchema, JsonSchemaMode
 from pydantic_core import core_schema
 
-from .calibration import Calibration
+from .calibration import Calibration, HistoryEntry
 from .payloads import CommandError, CommandEvent, CommandReply, HomedPose, RawSample, Status
 
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
@@ -99,6 +99,14 @@ SCHEMAS: tuple[SchemaSpec, ...] = (
         "Calibration",
         "The file calibration/{prefix}/{id}.json, and the reply to get on "
         "{prefix}/{id}/calibration (saved_at null for a state in memory never saved).",
+    ),
+    SchemaSpec(
+        "calibration-history-entry",
+        HistoryEntry,
+        "serialization",
+        "CalibrationHistoryEntry",
+        "One line of {name}.history.jsonl beside the calibration file: a calibration as it "
+        "was saved, with its revision (the last 100 are kept).",
     ),
 )
 
