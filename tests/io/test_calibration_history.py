@@ -153,9 +153,9 @@ def test_sigkill_during_saves_leaves_a_valid_history(tmp_path: Path) -> None:
         server.stdin.close()
         server.wait(timeout=20.0)
     assert server.returncode == 0
-    save(path, next_n)  # over whatever the last kill left: stale temporary files go away
+    save(path, next_n)  # over whatever the last kill left: stale temporary histories go away
     names = os.listdir(path.parent)
-    assert not any(name.endswith(".tmp") for name in names), names
+    assert not any(name.startswith(".vive1.json.history.jsonl.") for name in names), names
     # Kills landed inside history writes (a temporary history left) or between the two.
     assert temps_left + between > 0
     print(
