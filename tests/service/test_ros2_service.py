@@ -260,6 +260,20 @@ def test_trigger_calls_teach_and_answer_with_the_clients_sequence_and_gid(cell: 
     assert response.message == cell.status()["last_error"]["message"]
 
 
+def test_the_fit_trigger_fits_the_points_taught_with_at(cell: Cell) -> None:
+    gid, fit = bytes(range(16)), "/tracker_homing/vive1/fit"
+    ((ok, payload, _),) = call(cell.session, fit, REQUEST, ros.encode_attachment(1, 0, gid))
+    response = decode(payload, "std_srvs/srv/Trigger_Response")
+    assert ok and response.success is False and "at least 3 points" in response.message
+    for at in ((0.0, 0.0, 0.0), (0.3, 0.0, 0.0), (0.1, 0.2, 0.0)):
+        cell.teach_at(at, params="at=" + ",".join(str(v) for v in at))
+    ((ok, payload, _),) = call(cell.session, fit, REQUEST, ros.encode_attachment(2, 0, gid))
+    response = decode(payload, "std_srvs/srv/Trigger_Response")
+    assert ok and response.success is True and "frame fitted to 3 points" in response.message
+    assert cell.status()["home_done"] is True
+    assert cell.calibration()["homing"]["method"] == "fitted"
+
+
 def test_calls_that_are_not_trigger_calls_run_nothing(cell: Cell) -> None:
     gid, teach = bytes(16), "/tracker_homing/vive1/teach"
     attachment = ros.encode_attachment(1, 0, gid)

@@ -2,7 +2,7 @@
 
 Per tracker ID: ``/tracker_homing/ID/pose`` (PoseStamped) and one transform on ``/tf`` for every
 output pose, the taught frame on ``/tf_static`` (transient local, depth 1) and Trigger services
-``/tracker_homing/ID/{teach,zero,reset,load,cancel,verify_p1,verify_p2,verify_p3}`` that run
+``/tracker_homing/ID/{teach,zero,reset,load,cancel,fit,verify_p1,verify_p2,verify_p3}`` that run
 the same code path as the Zenoh commands (none with ``ros2_read_only``); ``/diagnostics`` at
 1 Hz. Each entity has its
 liveliness token under ``@ros2_lv`` so that ROS 2 tools see it.
@@ -45,7 +45,7 @@ HEARTBEAT_S = 0.5  # rmw_zenoh's sample miss detection heartbeat of transient-lo
 DIAGNOSTICS_PERIOD_S = 1.0
 _LOG_EVERY_S = 60.0
 _REQUESTS: dict[str, Request] = {
-    **{name: Request(name) for name in ("teach", "zero", "reset", "load", "cancel")},
+    **{name: Request(name) for name in ("teach", "zero", "reset", "load", "cancel", "fit")},
     **{f"verify_p{n}": Request("verify", verify=VerifyTarget(point=n)) for n in (1, 2, 3)},
 }
 
