@@ -26,7 +26,17 @@ from tracker_homing.console.page import HandshakeGuard, guarded_serve
 from .cell import Cell, key, origin_of, start_console
 from .wire import WirePage, open_socket
 
-CONTROLS = {"Teach P1", "Zero", "Cancel", "Load", "Reset", "Verify P1", "Verify P2", "Verify P3"}
+CONTROLS = {
+    "Teach P1",
+    "Zero",
+    "Cancel",
+    "Load",
+    "Fit",
+    "Reset",
+    "Verify P1",
+    "Verify P2",
+    "Verify P3",
+}
 GHOSTS = 300
 
 

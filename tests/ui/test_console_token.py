@@ -10,7 +10,7 @@ from selenium.webdriver.common.by import By
 from .browser import Browser
 from .cell import P1, Cell, origin_of
 
-CONTROLS = ("Teach P1", "Teach P2", "Zero", "Cancel", "Load", "Reset", "Verify P1")
+CONTROLS = ("Teach P1", "Teach P2", "Zero", "Cancel", "Load", "Fit", "Reset", "Verify P1")
 
 
 def _buttons(page: Browser) -> list[str]:

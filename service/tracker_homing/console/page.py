@@ -299,6 +299,10 @@ class _Controls:
         self.cancel.on_click(lambda _e: view.click("cancel"))
         self.load = gui.add_button("Load", color="gray", hint="the calibration file's frame")
         self.load.on_click(lambda _e: view.click("load"))
+        self.fit = gui.add_button(
+            "Fit", color="violet", hint="fit the frame to the points taught with teach --at"
+        )
+        self.fit.on_click(lambda _e: view.click("fit"))
         self.reset = gui.add_button("Reset", color="red", hint="forget homing and zero")
         self.reset.on_click(lambda _e: view.ask_reset())
         self.verify = []
@@ -620,6 +624,7 @@ class PageView:
             "teach": ready and not busy,
             "zero": ready and not busy,
             "load": ready and not busy,
+            "fit": ready and not busy,
             "reset": ready,
             "cancel": live and pending is not None,
             "verify": ready and not busy and status is not None and status.home_done,
@@ -634,6 +639,7 @@ class PageView:
             ("teach", controls.teach),
             ("zero", controls.zero),
             ("load", controls.load),
+            ("fit", controls.fit),
             ("reset", controls.reset),
             ("cancel", controls.cancel),
         ):
