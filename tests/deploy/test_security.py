@@ -401,6 +401,27 @@ def test_a_viewer_may_export_but_not_teach(secure_ep: str, tmp_path: Path) -> No
         assert get_replies(viewer, "tracker/vive1/cmd/teach") == []
 
 
+def test_a_viewer_may_list_the_history_but_not_fit_or_roll_back(
+    secure_ep: str, tmp_path: Path
+) -> None:
+    """History is a read (contract §11); fit, teach?at and load?revision are changes."""
+    with (
+        _secure_service(tmp_path, secure_ep),
+        open_role("viewer", secure_ep) as viewer,
+        open_role("operator", secure_ep) as operator,
+    ):
+        _status(viewer)  # the service answers
+        [(ok, payload)] = get_until_replied(viewer, "tracker/vive1/cmd/history")
+        assert ok and json.loads(payload)["entries"] == [], payload
+        for change in ("fit", "load?revision=1", "teach?at=0,0,0"):
+            assert get_replies(viewer, f"tracker/vive1/cmd/{change}") == [], change
+        viewer.put("tracker/vive1/cmd/fit", b"")
+        assert _status(viewer)["puts"]["executed"] == 0
+        # positive control: the operator's fit reaches the service (and is refused there)
+        [(ok, payload)] = get_until_replied(operator, "tracker/vive1/cmd/fit")
+        assert not ok and json.loads(payload)["error"] == "too_few_points", payload
+
+
 @contextmanager
 def _stopped_after(process: LoggedProcess) -> Iterator[LoggedProcess]:
     """``process``, stopped when the block ends while it still runs (a failed test)."""
@@ -488,7 +509,7 @@ def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_pa
         open_role("feed", secure_ep) as feed,
     ):
         line = service.wait_for_log("ROS 2 node /tracker_homing")
-        assert "8 Trigger services" in line, line
+        assert "9 Trigger services" in line, line
         assert not any("ROS 2 without access control" in x for x in service.lines)
         sub = viewer.declare_subscriber(pose_key, lambda s: poses.add("pose"))
         try:
@@ -501,6 +522,7 @@ def test_ros2_operators_call_triggers_viewers_read_topics(secure_ep: str, tmp_pa
             assert _status(viewer)["last_result"]["command"] == "reset"
             # a viewer's call is dropped by the router: no reply, nothing runs
             assert _trigger(viewer, "load") == []
+            assert _trigger(viewer, "fit") == []
             status = _status(viewer)
             assert status["last_error"] is None and status["pending"] is None, status
             # positive control: the same call from an operator runs (and fails: no file yet)

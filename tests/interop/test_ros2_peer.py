@@ -55,7 +55,17 @@ PUBLISHED = {  # RIHS01 hashes published for ROS 2 Jazzy (and Kilted)
         "RIHS01_eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f"
     ),
 }
-SERVICES = ("teach", "zero", "reset", "load", "cancel", "verify_p1", "verify_p2", "verify_p3")
+SERVICES = (
+    "teach",
+    "zero",
+    "reset",
+    "load",
+    "cancel",
+    "fit",
+    "verify_p1",
+    "verify_p2",
+    "verify_p3",
+)
 PUBLISHERS = {  # topic: (DDS type, QoS text)
     "/tracker_homing/vive1/pose": ("geometry_msgs::msg::dds_::PoseStamped_", "::,10:,:,:,,"),
     "/tf": ("tf2_msgs::msg::dds_::TFMessage_", "::,10:,:,:,,"),
@@ -562,7 +572,7 @@ def test_through_the_secure_acl_an_operator_calls_a_trigger_and_a_viewer_cannot(
         open_role("viewer", router) as viewer_session,
     ):
         line = service.wait_for_log("ROS 2 node /tracker_homing")
-        assert "8 Trigger services" in line, line
+        assert "9 Trigger services" in line, line
         sim = LoggedProcess(sim_cmd)
         peers: list[Peer] = []
         try:
