@@ -48,7 +48,8 @@ def known_frame(seed: int) -> tuple[FloatArray, FloatArray]:
 
 def measured(r_bc: FloatArray, origin: FloatArray, at_c: FloatArray) -> FloatArray:
     """Where the known points are in F_b, exactly."""
-    return at_c @ r_bc.T + origin
+    points: FloatArray = at_c @ r_bc.T + origin
+    return points
 
 
 def reference_fit(at_c: FloatArray, measured_b: FloatArray) -> tuple[FloatArray, FloatArray]:

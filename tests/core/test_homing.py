@@ -45,7 +45,7 @@ from support.cells import (
     still,
 )
 from support.strategies import PROPERTY_SETTINGS, BaseFrame, base_frames, unit_quaternions
-from tracker_homing.contract.calibration import CalibrationState, ZeroOffset
+from tracker_homing.contract.calibration import CalibrationState, Homing, ZeroOffset
 from tracker_homing.contract.params import MAX_WINDOW, HomingParams
 from tracker_homing.contract.payloads import Quaternion, Vector3
 from tracker_homing.core.homing import (
@@ -711,7 +711,7 @@ def test_load_of_an_empty_state_and_of_a_raw_zero() -> None:
 
 def _inconsistent_states() -> dict[str, CalibrationState]:
     good = _homed_state(zero=True)
-    assert good.homing is not None and good.zero is not None
+    assert isinstance(good.homing, Homing) and good.zero is not None
     r_bc = np.array(good.homing.r_bc)
     turned = r_bc @ Rotation.from_euler("z", 1.0, degrees=True).as_matrix()
     raw_zero = good.zero.model_copy(update={"frame": "raw"})
@@ -787,7 +787,7 @@ def test_per_call_samples_override() -> None:
     result = cell.ok(cell.teach(still(WORLD, P2_C, R_P2, n=1), n=1))
     assert result.model_dump(mode="json")["samples"] == 1
     proposal = cell.teach(still(WORLD, P3_C, R_P3, n=10), n=10)
-    assert isinstance(proposal, Proposal) and proposal.state.homing is not None
+    assert isinstance(proposal, Proposal) and isinstance(proposal.state.homing, Homing)
     assert proposal.state.homing.p3.samples == 10
 
 

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from support.calibration import TRACKER, make_calibration
 from support.strategies import BaseFrame, base_frames
-from tracker_homing.contract.calibration import Calibration, CalibrationState
+from tracker_homing.contract.calibration import Calibration, CalibrationState, Homing
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import Quaternion
 from tracker_homing.core.homing import Proposal, TrackerHoming
@@ -79,6 +79,7 @@ def could_have_been_taught(calibration: Calibration) -> bool:
     through zero with the file's (as after a restart with those)."""
     params = calibration.parameters
     homing, zero = calibration.homing, calibration.zero
+    assert homing is None or isinstance(homing, Homing)  # the strategy makes three-point ones
     th = TrackerHoming(params if homing is None else homing.parameters)
     now = 0.0
 
@@ -264,7 +265,7 @@ def test_a_version_1_file_loads(tmp_path: Path) -> None:
     _write(path, doc)
     loaded = load_calibration(path, TRACKER, "cellA")
     assert loaded.version == 3 and loaded.prefix == "cellA"
-    assert loaded.homing is not None and loaded.homing.parameters == loaded.parameters
+    assert isinstance(loaded.homing, Homing) and loaded.homing.parameters == loaded.parameters
     assert loaded.homing.p1.rms_mm == loaded.homing.p1.spread_mm == doc["homing"]["p1"]["spread_mm"]
 
 

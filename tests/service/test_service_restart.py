@@ -14,6 +14,7 @@ import pytest
 
 from support.service import ServiceProcess, finish_cli, open_cell, served
 from support.sessions import Collector
+from tracker_homing.contract.calibration import Homing
 from tracker_homing.io.calibration_store import load_calibration
 
 N = 30
@@ -92,7 +93,7 @@ def test_a_homing_taught_under_other_parameters_stays_usable(tmp_path: Path) -> 
     with served(tmp_path, SERVE) as cell:
         cell.home()
     taught = load_calibration(tmp_path / "vive1.json", "vive1")
-    assert taught.homing is not None and taught.homing.quality.p1_p2_m < 0.6
+    assert isinstance(taught.homing, Homing) and taught.homing.quality.p1_p2_m < 0.6
     windows = (taught.homing.p1, taught.homing.p2, taught.homing.p3)
     spread_mm = round(min(w.spread_mm for w in windows) / 2.0, 2)  # every window is beyond it
     assert spread_mm >= 0.05, windows
