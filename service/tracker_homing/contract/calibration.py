@@ -11,9 +11,9 @@ read and upgraded (:func:`upgrade_document`).
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Final, Literal
+from typing import Annotated, Any, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
 from .keys import TRACKER_ID_PATTERN
 from .params import HomingParams
@@ -114,7 +114,16 @@ class FittedHoming(BaseModel):
     )
 
 
-AnyHoming = Homing | FittedHoming
+def _method(value: Any) -> str:
+    """Which model a homing is: ``method`` (absent in files older than it: three-point)."""
+    method = value.get("method") if isinstance(value, dict) else getattr(value, "method", None)
+    return "fitted" if method == "fitted" else "three_point"
+
+
+AnyHoming = Annotated[
+    Annotated[Homing, Tag("three_point")] | Annotated[FittedHoming, Tag("fitted")],
+    Discriminator(_method),
+]
 """A taught frame, by either method (``method`` tells which)."""
 
 

@@ -55,6 +55,7 @@ _PROBE = "write-probe"
 _PROBE_RENAMED = "write-probe.renamed"
 _MAX_PID = 2**22  # Linux's pid_max limit
 _HEAD_FIELDS = ("format", "version", "prefix", "tracker", "saved_at", "parameters")
+_HOMING_TAGS = ("three_point", "fitted")
 
 
 class CalibrationError(Exception):
@@ -349,7 +350,8 @@ def _describe_validation(exc: ValidationError) -> str:
     errors = exc.errors(include_url=False)
     parts = []
     for error in errors[:3]:
-        loc = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in error["loc"])
+        path = [p for p in error["loc"] if p not in _HOMING_TAGS]  # the union's member
+        loc = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in path)
         got = error.get("input")
         shown = f" (got {got!r:.40})" if isinstance(got, (str, int, float, type(None))) else ""
         parts.append(f"field {loc.lstrip('.') or '(document)'}: {error['msg']}{shown}")
