@@ -141,7 +141,11 @@ def test_saves_write_through_a_symlinked_calibration_file(tmp_path: Path) -> Non
     assert link.is_symlink() and os.readlink(link) == str(target)
     assert f"{link} is a symbolic link to {target}" in "\n".join(service.lines)
     assert sorted(os.listdir(cells)) == ["vive1.json"]
-    assert sorted(os.listdir(storage)) == ["vive1.json", "vive1.json.bak"]
+    assert sorted(os.listdir(storage)) == [  # the history beside the file written too
+        "vive1.json",
+        "vive1.json.bak",
+        "vive1.json.history.jsonl",
+    ]
     assert load_calibration(storage / "vive1.json.bak", "vive1") == homed
     on_disk = load_calibration(target, "vive1")
     assert on_disk.zero is not None

@@ -282,6 +282,9 @@ COMMAND_ERRORS = {
     "no_file",
     "invalid_file",
     "bad_request",
+    "too_few_points",
+    "too_many_points",
+    "no_revision",
 }
 """Error codes a command of the served tracker may give here (``internal`` never)."""
 
