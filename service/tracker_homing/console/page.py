@@ -609,7 +609,9 @@ class PageView:
         self.progress_text.set_visible(pending is not None)
         if pending is not None:
             _set_value(self.progress, min(100.0, 100.0 * pending.collected / pending.target))
-            what = "zero" if pending.point is None else f"{pending.command} P{pending.point}"
+            what = (
+                pending.command if pending.point is None else f"{pending.command} P{pending.point}"
+            )
             self.progress_text.show(f"{what}: {pending.collected} of {pending.target} samples")
         self._draw_controls(snap, status, live)
         rows = [(o.text, TONE_COLOURS.get(o.tone, BAD_COLOUR)) for o in snap.outcomes]
