@@ -72,7 +72,8 @@ class FramePose:
 
 
 def taught_frame(homing: AnyHoming, parent: str, child: str) -> FramePose:
-    """F_c in F_b of a homing: R_bc, and P1 (the origin of F_c) as the translation."""
+    """F_c in F_b of a homing: R_bc, and the origin of F_c (P1, or the fitted origin) as the
+    translation."""
     r = homing.r_bc
     rotation: Mat3 = (
         (r[0][0], r[0][1], r[0][2]),

@@ -400,7 +400,8 @@ def pose_transform(pose: OutputPose, parent: str, child: str) -> TFMessage:
 def taught_frame(
     homing: AnyHoming, base_frame: str, frame: str, stamp_s: float
 ) -> TransformStamped:
-    """The taught frame F_c in F_b (``base_frame`` -> ``frame``): rotation R_bc, origin P1."""
+    """The taught frame F_c in F_b (``base_frame`` -> ``frame``): rotation R_bc, its origin (P1,
+    or the fitted origin)."""
     return transform_stamped(
         stamp_s,
         base_frame,
