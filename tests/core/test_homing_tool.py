@@ -14,7 +14,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from support.cells import P1_C, P2_C, P3_C, R_P1, R_P2, R_P3, WORLD, Cell, N, error_of, vec, wxyz
-from tracker_homing.contract.calibration import CalibrationState
+from tracker_homing.contract.calibration import CalibrationState, Homing
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import PivotResult, ToolOffset, ToolResult, Vector3
 from tracker_homing.core.homing import Proposal
@@ -89,7 +89,7 @@ def test_homing_with_the_tip_teaches_the_tip_s_points() -> None:
     proposal = cell.teach([tip_sample(P3_C, R_P3)] * N)
     assert isinstance(proposal, Proposal)
     homing = proposal.state.homing
-    assert homing is not None
+    assert isinstance(homing, Homing)
     for window, p_c in ((homing.p1, P1_C), (homing.p2, P2_C), (homing.p3, P3_C)):
         expected_b = WORLD.origin + WORLD.r_bc.apply(p_c)
         np.testing.assert_allclose(window.position.as_tuple(), expected_b, atol=1e-9, rtol=0)

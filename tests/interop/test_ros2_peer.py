@@ -50,6 +50,7 @@ SERVICES = (
     "load",
     "cancel",
     "pivot",
+    "fit",
     "verify_p1",
     "verify_p2",
     "verify_p3",
@@ -292,7 +293,7 @@ def test_through_the_secure_acl_an_operator_calls_a_trigger_and_a_viewer_cannot(
         open_role("viewer", router) as viewer_session,
     ):
         line = service.wait_for_log("ROS 2 node /tracker_homing")
-        assert "9 Trigger services" in line, line
+        assert "10 Trigger services" in line, line
         sim = LoggedProcess(sim_cmd)
         peers: list[Peer] = []
         try:

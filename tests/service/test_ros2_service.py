@@ -276,6 +276,20 @@ def test_a_pivot_trigger_runs_a_pivot(cell: Cell) -> None:
     assert last_error["command"] == "pivot" and last_error["error"] == "too_little_rotation"
 
 
+def test_the_fit_trigger_fits_the_points_taught_with_at(cell: Cell) -> None:
+    gid, fit = bytes(range(16)), "/tracker_homing/vive1/fit"
+    ((ok, payload, _),) = call(cell.session, fit, REQUEST, ros.encode_attachment(1, 0, gid))
+    response = decode(payload, "std_srvs/srv/Trigger_Response")
+    assert ok and response.success is False and "at least 3 points" in response.message
+    for at in ((0.0, 0.0, 0.0), (0.3, 0.0, 0.0), (0.1, 0.2, 0.0)):
+        cell.teach_at(at, params="at=" + ",".join(str(v) for v in at))
+    ((ok, payload, _),) = call(cell.session, fit, REQUEST, ros.encode_attachment(2, 0, gid))
+    response = decode(payload, "std_srvs/srv/Trigger_Response")
+    assert ok and response.success is True and "frame fitted to 3 points" in response.message
+    assert cell.status()["home_done"] is True
+    assert cell.calibration()["homing"]["method"] == "fitted"
+
+
 def test_calls_that_are_not_trigger_calls_run_nothing(cell: Cell) -> None:
     gid, teach = bytes(16), "/tracker_homing/vive1/teach"
     attachment = ros.encode_attachment(1, 0, gid)
@@ -303,7 +317,9 @@ def test_tokens_go_when_the_service_stops(tmp_path: Path) -> None:
         cell.service.wait_for_log("ROS 2 node /tracker_homing")
         declared = tokens(cell.session)
         kinds = collections.Counter(token.split("/")[5] for token in declared)
-        assert kinds == {"NN": 1, "MP": 4, "SS": 9}, declared  # 9 Triggers, pivot among them
+        assert kinds == {"NN": 1, "MP": 4, "SS": 10}, (
+            declared
+        )  # 10 Triggers, pivot and fit among them
         cell.service.stop()
         deadline = time.monotonic() + 10.0  # the Zenoh lease
         while tokens(cell.session) and time.monotonic() < deadline:

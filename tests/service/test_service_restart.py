@@ -14,6 +14,7 @@ import pytest
 
 from support.service import ServiceProcess, finish_cli, open_cell, served
 from support.sessions import Collector
+from tracker_homing.contract.calibration import Homing
 from tracker_homing.io.calibration_store import load_calibration
 
 N = 30
@@ -92,7 +93,7 @@ def test_a_homing_taught_under_other_parameters_stays_usable(tmp_path: Path) -> 
     with served(tmp_path, SERVE) as cell:
         cell.home()
     taught = load_calibration(tmp_path / "vive1.json", "vive1")
-    assert taught.homing is not None and taught.homing.quality.p1_p2_m < 0.6
+    assert isinstance(taught.homing, Homing) and taught.homing.quality.p1_p2_m < 0.6
     windows = (taught.homing.p1, taught.homing.p2, taught.homing.p3)
     spread_mm = round(min(w.spread_mm for w in windows) / 2.0, 2)  # every window is beyond it
     assert spread_mm >= 0.05, windows
@@ -140,7 +141,11 @@ def test_saves_write_through_a_symlinked_calibration_file(tmp_path: Path) -> Non
     assert link.is_symlink() and os.readlink(link) == str(target)
     assert f"{link} is a symbolic link to {target}" in "\n".join(service.lines)
     assert sorted(os.listdir(cells)) == ["vive1.json"]
-    assert sorted(os.listdir(storage)) == ["vive1.json", "vive1.json.bak"]
+    assert sorted(os.listdir(storage)) == [  # the history beside the file written too
+        "vive1.json",
+        "vive1.json.bak",
+        "vive1.json.history.jsonl",
+    ]
     assert load_calibration(storage / "vive1.json.bak", "vive1") == homed
     on_disk = load_calibration(target, "vive1")
     assert on_disk.zero is not None

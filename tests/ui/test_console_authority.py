@@ -31,6 +31,7 @@ CONTROLS = {
     "Zero",
     "Cancel",
     "Load",
+    "Fit",
     "Reset",
     "Pivot",
     "Verify P1",

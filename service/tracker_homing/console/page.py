@@ -300,6 +300,10 @@ class _Controls:
         self.cancel.on_click(lambda _e: view.click("cancel"))
         self.load = gui.add_button("Load", color="gray", hint="the calibration file's frame")
         self.load.on_click(lambda _e: view.click("load"))
+        self.fit = gui.add_button(
+            "Fit", color="violet", hint="fit the frame to the points taught with teach --at"
+        )
+        self.fit.on_click(lambda _e: view.click("fit"))
         self.reset = gui.add_button("Reset", color="red", hint="forget homing and zero")
         self.reset.on_click(lambda _e: view.ask_reset())
         self.pivot = gui.add_button(
@@ -631,6 +635,7 @@ class PageView:
             "zero": ready and not busy,
             "pivot": ready and not busy,
             "load": ready and not busy,
+            "fit": ready and not busy,
             "reset": ready,
             "cancel": live and pending is not None,
             "verify": ready and not busy and status is not None and status.home_done,
@@ -646,6 +651,7 @@ class PageView:
             ("zero", controls.zero),
             ("pivot", controls.pivot),
             ("load", controls.load),
+            ("fit", controls.fit),
             ("reset", controls.reset),
             ("cancel", controls.cancel),
         ):
@@ -717,7 +723,7 @@ class PageView:
             if in_sequence:
                 where = self._sequence.get(n)
                 text = f"P{n} (new)" if status is not None and status.home_done else text
-            elif taught.points_b is not None:
+            elif taught.points_b is not None and n <= len(taught.points_b):
                 where = taught.points_b[n - 1]
             marker.visible = where is not None
             label.text = text
@@ -732,7 +738,7 @@ class PageView:
             return
         frame_key = (
             sample.frame,
-            None if taught.points_b is None else taught.points_b[0].tobytes(),
+            None if taught.origin_b is None else taught.origin_b.tobytes(),
         )
         if frame_key != self._frame_key:  # another frame: the old curve and trail mean nothing
             self._frame_key = frame_key
@@ -779,8 +785,8 @@ class PageView:
         Homed, the view takes in P1..P3 and, when it is within 4 m, the origin of F_b.
         """
         to_world = frame_b_in_c(taught)
-        if to_world is not None and taught.points_b is not None:
-            key: tuple[Any, ...] = ("homed", self._selected, taught.points_b[0].tobytes())
+        if to_world is not None and taught.points_b is not None and taught.origin_b is not None:
+            key: tuple[Any, ...] = ("homed", self._selected, taught.origin_b.tobytes())
             seen = [to_world.position + to_world.rotation @ p for p in taught.points_b]
             if float(np.linalg.norm(to_world.position)) < 4.0:
                 seen.append(to_world.position)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..contract.calibration import Calibration
+from ..contract.calibration import Calibration, FittedHoming, Homing
 from ..contract.payloads import HomedPose, Quaternion, Vector3
 from ..core.rotations import FloatArray, matrix_to_quat, quat_to_matrix
 
@@ -49,18 +49,20 @@ class ZeroOffset:
 
 @dataclass(frozen=True)
 class Taught:
-    """The calibration in force: the taught frame (R_bc, P1..P3 in F_b) and the zero offset."""
+    """The calibration in force: the taught frame (R_bc, its origin O_c in F_b), the points it
+    was taught at in F_b (P1..P3, or the 3-32 points of a fitted frame) and the zero offset."""
 
     r_bc: FloatArray | None
-    points_b: tuple[FloatArray, FloatArray, FloatArray] | None
+    origin_b: FloatArray | None
+    points_b: tuple[FloatArray, ...] | None
     zero: ZeroOffset | None
 
     @property
     def homed(self) -> bool:
-        return self.r_bc is not None and self.points_b is not None
+        return self.r_bc is not None and self.origin_b is not None
 
 
-NOT_TAUGHT = Taught(None, None, None)
+NOT_TAUGHT = Taught(None, None, None, None)
 
 
 def vector(v: Vector3) -> FloatArray:
@@ -90,13 +92,19 @@ def taught_of(calibration: Calibration) -> Taught:
     homing, zero = calibration.homing, calibration.zero
     return Taught(
         r_bc=None if homing is None else np.array(homing.r_bc, dtype=float),
-        points_b=None
-        if homing is None
-        else (vector(homing.p1.position), vector(homing.p2.position), vector(homing.p3.position)),
+        origin_b=None if homing is None else vector(homing.origin),
+        points_b=None if homing is None else _taught_points(homing),
         zero=None
         if zero is None
         else ZeroOffset(zero.frame, vector(zero.position), _matrix(zero.orientation)),
     )
+
+
+def _taught_points(homing: Homing | FittedHoming) -> tuple[FloatArray, ...]:
+    """Where the frame was taught in F_b: P1, P2, P3, or each point of a fitted frame."""
+    if isinstance(homing, FittedHoming):
+        return tuple(vector(point.window.position) for point in homing.points)
+    return (vector(homing.p1.position), vector(homing.p2.position), vector(homing.p3.position))
 
 
 def unzeroed(sample: PoseSample, taught: Taught) -> Pose | None:
@@ -118,24 +126,24 @@ def base_pose(sample: PoseSample, taught: Taught) -> Pose | None:
     pose = unzeroed(sample, taught)
     if pose is None or sample.frame == "raw":
         return pose
-    if taught.r_bc is None or taught.points_b is None:
+    if taught.r_bc is None or taught.origin_b is None:
         return None
-    return Pose(taught.r_bc @ pose.position + taught.points_b[0], taught.r_bc @ pose.rotation)
+    return Pose(taught.r_bc @ pose.position + taught.origin_b, taught.r_bc @ pose.rotation)
 
 
 def frame_c_in_b(taught: Taught) -> Pose | None:
-    """F_c's pose in F_b: origin P1, axes the columns of R_bc."""
-    if taught.r_bc is None or taught.points_b is None:
+    """F_c's pose in F_b: origin O_c (P1 of a three-point frame), axes the columns of R_bc."""
+    if taught.r_bc is None or taught.origin_b is None:
         return None
-    return Pose(taught.points_b[0], taught.r_bc)
+    return Pose(taught.origin_b, taught.r_bc)
 
 
 def frame_b_in_c(taught: Taught) -> Pose | None:
-    """F_b's pose in F_c (the inverse of :func:`frame_c_in_b`): ``-R_bcᵀ P1``, ``R_bcᵀ``."""
-    if taught.r_bc is None or taught.points_b is None:
+    """F_b's pose in F_c (the inverse of :func:`frame_c_in_b`): ``-R_bcᵀ O_c``, ``R_bcᵀ``."""
+    if taught.r_bc is None or taught.origin_b is None:
         return None
     r_cb = taught.r_bc.T
-    return Pose(-r_cb @ taught.points_b[0], r_cb)
+    return Pose(-r_cb @ taught.origin_b, r_cb)
 
 
 def wxyz(rotation: FloatArray) -> tuple[float, float, float, float]:

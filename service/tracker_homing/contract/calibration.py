@@ -12,13 +12,21 @@ pivot calibration found (contract §10); a file without one has no tool.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Final, Literal
+from typing import Annotated, Any, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
 from .keys import TRACKER_ID_PATTERN
 from .params import HomingParams
-from .payloads import FrameQuality, FrameUncertainty, Matrix3, Quaternion, ToolOffset, Vector3
+from .payloads import (
+    FitQuality,
+    FrameQuality,
+    FrameUncertainty,
+    Matrix3,
+    Quaternion,
+    ToolOffset,
+    Vector3,
+)
 
 CALIBRATION_FORMAT: Final = "tracker-homing/calibration"
 CALIBRATION_VERSION: Final = 3
@@ -60,6 +68,9 @@ class Homing(BaseModel):
 
     model_config = _MODEL
 
+    method: Literal["three_point"] = Field(
+        "three_point", description="taught with the three-point method (absent in older files)"
+    )
     p1: Window
     p2: Window
     p3: Window
@@ -75,6 +86,54 @@ class Homing(BaseModel):
         description="the parameters P1, P2 and P3 were taught under: the points, R_bc and "
         "the quality are checked against these, whatever the parameters in force"
     )
+
+    @property
+    def origin(self) -> Vector3:
+        """O_c in F_b [m]: P1."""
+        return self.p1.position
+
+
+class FitPoint(BaseModel):
+    """A point of a fitted frame: its known position in F_c and the window measured there."""
+
+    model_config = _MODEL
+
+    at_c: Vector3 = Field(description="the point's known position in F_c [m]")
+    window: Window = Field(description="the averaged window measured at it, in F_b")
+
+
+class FittedHoming(BaseModel):
+    """The frame F_c fitted by rigid least squares to 3-32 points of known position in F_c."""
+
+    model_config = _MODEL
+
+    method: Literal["fitted"]
+    points: list[FitPoint] = Field(description="the points it was fitted to, in the order taught")
+    origin: Vector3 = Field(description="O_c in F_b [m]")
+    r_bc: Matrix3 = Field(description="R_bc, columns = F_c axes in F_b, row-major")
+    quality: FitQuality
+    uncertainty: FrameUncertainty | None = Field(
+        None, description="1σ of the frame; null when a window had a single sample"
+    )
+    reference: ReferencePose | None = Field(
+        None, description="the reference tracker's pose at the first point; null without one"
+    )
+    parameters: HomingParams = Field(
+        description="the parameters the points were taught and fitted under"
+    )
+
+
+def _method(value: Any) -> str:
+    """Which model a homing is: ``method`` (absent in files older than it: three-point)."""
+    method = value.get("method") if isinstance(value, dict) else getattr(value, "method", None)
+    return "fitted" if method == "fitted" else "three_point"
+
+
+AnyHoming = Annotated[
+    Annotated[Homing, Tag("three_point")] | Annotated[FittedHoming, Tag("fitted")],
+    Discriminator(_method),
+]
+"""A taught frame, by either method (``method`` tells which)."""
 
 
 class ZeroOffset(BaseModel):
@@ -97,7 +156,7 @@ class CalibrationState(BaseModel):
 
     model_config = _MODEL
 
-    homing: Homing | None = None
+    homing: AnyHoming | None = None
     zero: ZeroOffset | None = None
     tool: ToolOffset | None = Field(
         None,
@@ -150,3 +209,26 @@ def upgrade_document(doc: dict[str, Any], prefix: str) -> dict[str, Any]:
     if isinstance(doc.get("zero"), dict):
         upgraded["zero"] = window(doc["zero"])
     return upgraded
+
+
+HISTORY_KEPT: Final = 100
+"""Entries kept in ``{name}.history.jsonl``: the last ones."""
+
+
+class HistoryEntry(BaseModel):
+    """One line of ``{name}.history.jsonl``: a calibration as it was saved (contract §10)."""
+
+    model_config = _MODEL
+
+    revision: int = Field(
+        ge=1, description="1, 2, 3, … with every save of the tracker, never reused"
+    )
+    saved_at: float = Field(description="when it was saved (UNIX time) [s]")
+    kind: str = Field(description="the command whose save made it: teach, fit, zero, load, …")
+    method: Literal["three_point", "fitted"] | None = Field(
+        description="how its frame was taught; null: no homing"
+    )
+    quality: FrameQuality | FitQuality | None = Field(description="the homing's quality figures")
+    uncertainty: FrameUncertainty | None = Field(description="the homing's 1σ uncertainty")
+    tool: dict[str, Any] | None = Field(None, description="the tool tip saved with it; null: none")
+    calibration: Calibration = Field(description="the calibration saved, as in the file")

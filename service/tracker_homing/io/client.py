@@ -52,8 +52,13 @@ from ..contract.payloads import (
     CommandError,
     CommandReply,
     ExportReply,
+    FitReply,
+    HistoryReply,
+    LoadReply,
+    LoadRevisionReply,
     PivotReply,
     Status,
+    TeachAtReply,
     TeachHomedReply,
     TeachPointReply,
     TeachReply,
@@ -459,6 +464,29 @@ class TrackerClient:
         reader: Reader[CommandReply] = reading(CommandReply)
         return self.request(self.keys.cmd(name), name, reader, timeout_s=timeout_s)
 
+    def fit(self, drop: int | None = None, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply[FitReply]:
+        """Fit the frame to the points taught with ``teach(at=...)`` (without point ``drop``)."""
+        params = {} if drop is None else {"drop": drop}
+        key = self.keys.cmd("fit")
+        return self.request(key, "fit", reading(FitReply), params=params, timeout_s=timeout_s)
+
+    def history(self, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reply[HistoryReply]:
+        """The saved calibrations, oldest first, with the change of frame between them."""
+        key = self.keys.cmd("history")
+        return self.request(key, "history", reading(HistoryReply), timeout_s=timeout_s)
+
+    def load(
+        self, revision: int | None = None, timeout_s: float = DEFAULT_TIMEOUT_S
+    ) -> Reply[LoadReply | LoadRevisionReply]:
+        """Load the calibration file again, or restore ``revision`` of the history (saved as a
+        new revision)."""
+        key = self.keys.cmd("load")
+        if revision is None:
+            return self.request(key, "load", reading(LoadReply), timeout_s=timeout_s)
+        reader: Reader[LoadRevisionReply] = reading(LoadRevisionReply)
+        params = {"revision": revision}
+        return self.request(key, "load", reader, params=params, timeout_s=timeout_s)
+
     def cancel(self, timeout_s: float = CANCEL_TIMEOUT_S) -> Reply[CancelReply]:
         """End an averaging in progress (its caller gets ``cancelled``); ok no-op otherwise."""
         key = self.keys.cmd("cancel")
@@ -466,11 +494,17 @@ class TrackerClient:
 
     # --- averaging commands -------------------------------------------------------------
     def teach(
-        self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S
-    ) -> Reply[TeachPointReply | TeachHomedReply]:
-        """Teach the next point (held until its window is averaged)."""
-        reader: Reader[TeachPointReply | TeachHomedReply] = reading(TeachReply)
-        return self.averaging("teach", reader, timeout_s=timeout_s, samples=samples)
+        self,
+        *,
+        samples: int | None = None,
+        at: Sequence[float] | None = None,
+        timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S,
+    ) -> Reply[TeachPointReply | TeachHomedReply | TeachAtReply]:
+        """Teach the next point (held until its window is averaged); with ``at`` (x, y, z in
+        F_c [m]) record a point of known position for :meth:`fit` instead."""
+        params = {} if at is None else {"at": ",".join(repr(float(v)) for v in at)}
+        reader: Reader[TeachPointReply | TeachHomedReply | TeachAtReply] = reading(TeachReply)
+        return self.averaging("teach", reader, timeout_s=timeout_s, samples=samples, params=params)
 
     def zero(
         self, *, samples: int | None = None, timeout_s: float = DEFAULT_AVERAGING_TIMEOUT_S
