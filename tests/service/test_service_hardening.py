@@ -148,6 +148,10 @@ def test_a_second_service_for_the_same_tracker_exits_2_naming_the_first(tmp_path
                 first.endpoint,
             ]
         )
+        # The 5 s are for the check, not for the start of a Python process (its imports
+        # alone take seconds on a loaded machine): they run from the line the service logs
+        # just before it opens its Zenoh session, after every import.
+        second.wait_for_log(" session: listening on ", 60.0)
         started = time.monotonic()
         code = second.wait_exit(5.0)
         took = time.monotonic() - started

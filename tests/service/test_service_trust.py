@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -280,7 +281,15 @@ def test_a_base_bumped_during_teaching_refuses_the_next_point(tmp_path: Path) ->
         r.bump(BaseOffset(translate_mm=BUMP_MM))
         ok, reply = _teach_reply(r, TEACH[1])
         assert not ok and reply["error"] == "reference_moved", reply
-        assert "moved 20.0 mm" in reply["message"] and "teach again from P1" in reply["message"]
+        assert "teach again from P1" in reply["message"], reply
+        # The drift is the distance between two window means of ref1 (at P1 and at P2), each
+        # off by N(0, (noise / sqrt(N))^2) per axis: which samples fall in a window depends on
+        # the timing, so a 3-sigma bound on the difference (sphere through the box corners)
+        # plus the message's rounding to 0.1 mm, not one printed figure.
+        moved = re.search(r"moved (\d+\.\d) mm", reply["message"])
+        assert moved is not None, reply
+        bound_mm = 3.0 * math.sqrt(3.0) * NOISE_MM * math.sqrt(2.0 / N) + 0.05
+        assert abs(float(moved[1]) - BUMP_MM[0]) <= bound_mm, (reply, bound_mm)
         status = r.status()
         assert status["teach_point_order"] == 0 and status["home_done"] is False, status
         for point, p_c in enumerate(TEACH, 1):
