@@ -62,8 +62,14 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
+# pytest-xdist runs the test files in PYTEST_WORKERS processes (default: one per core; 0 runs
+# them in this process). Most tests wait on service processes, so two workers on a 2-core
+# machine nearly halve the time. --dist loadfile gives each file to one worker, whose tests
+# then run in their order: a module fixture is set up once, and the tests of one file never
+# race each other for what they share (a port such as the demo tests' 7447, a fixture's files).
+PYTEST_WORKERS ?= auto
 pytest: $(STAMP)
-	$(BIN)/pytest --ignore=tests/ui --ignore=tests/interop
+	$(BIN)/pytest -n $(PYTEST_WORKERS) --dist loadfile --ignore=tests/ui --ignore=tests/interop
 
 # The operator console in headless Chromium (Debian's chromium + chromium-driver).
 test-ui: $(STAMP)

@@ -10,6 +10,7 @@ from typing import Any
 
 import pytest
 import zenoh
+from hypothesis import settings
 
 from support.sessions import Mode, RouterProcess, SessionFactory, open_session
 
@@ -17,6 +18,12 @@ from support.sessions import Mode, RouterProcess, SessionFactory, open_session
 # setting): one exported in the shell that runs the tests must not reach their processes.
 for _name in [name for name in os.environ if name.upper().startswith("TRACKER_HOMING_")]:
     del os.environ[_name]
+
+# Hypothesis fails an example that takes over 200 ms by the clock, not by what it asserts: a
+# loaded machine (or the other pytest-xdist worker) stretches any example past that. No
+# deadline for every property test, new ones included; tests keep their own other settings.
+settings.register_profile("tests", deadline=None)
+settings.load_profile("tests")
 
 
 @pytest.fixture
