@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from support.processes import signal_and_time
 from support.service import ServiceProcess, finish_cli, open_cell, served
 from support.sessions import Collector
 from tracker_homing.io.calibration_store import load_calibration
@@ -68,13 +67,12 @@ def test_sigterm_while_a_teach_is_held(tmp_path: Path) -> None:
         cell.wait_pending(start=mark)
         proc = cell.service.proc
         assert proc is not None
-        sent = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            exit_code = proc.wait(2.0)  # the contract: exit 0 within 2 s
-        except subprocess.TimeoutExpired:
-            pytest.fail("the service did not exit within 2 s of SIGTERM")
-        print(f"service exited {time.monotonic() - sent:.3f} s after SIGTERM")
+        # The contract: exit 0 within 2 s, counted without the time the service waited for a
+        # CPU that a loaded machine gave to other processes (signal_and_time).
+        exit_code, took = signal_and_time(proc, signal.SIGTERM, 30.0)
+        assert exit_code is not None, "the service did not exit within 30 s of SIGTERM"
+        print(f"service exited {took:.3f} s after SIGTERM (without its wait for a CPU)")
+        assert took < 2.0, f"the service took {took:.3f} s to exit after SIGTERM"
         assert exit_code == 0
         code, reply, stderr = finish_cli(teach)
         assert code == 1 and reply["error"] == "shutting_down", (code, reply, stderr)

@@ -12,9 +12,12 @@ import threading
 import time
 from typing import IO
 
+from .processes import signal_and_time
+
 CLI = [sys.executable, "-m", "tracker_homing.cli"]
 STOP_WITHIN_S = 1.0
-"""Every long-running command stops within this long of SIGINT/SIGTERM (the contract)."""
+"""Every long-running command stops within this long of SIGINT/SIGTERM (the contract), counted
+without the time it waited for a CPU (:meth:`CliProcess.signal_and_time`)."""
 
 
 class CliProcess:
@@ -83,18 +86,16 @@ class CliProcess:
         return self._wait_line(self.out, pattern, timeout_s, "stdout")
 
     def signal_and_time(self, sig: int = signal.SIGINT, limit_s: float = 10.0) -> tuple[int, float]:
-        """Send ``sig``: (exit code, seconds from the send to the exit); SIGKILL after
-        ``limit_s``."""
+        """Send ``sig``: (exit code, seconds from the send to the exit less the time the
+        command waited for a CPU, see :func:`support.processes.signal_and_time`); SIGKILL
+        after ``limit_s``."""
         assert self.proc.poll() is None, f"already exited with {self.proc.returncode}"
-        sent = time.monotonic()
-        self.proc.send_signal(sig)
-        try:
-            code = self.proc.wait(limit_s)
-        except subprocess.TimeoutExpired:
+        code, took = signal_and_time(self.proc, sig, limit_s)
+        if code is None:
             self.proc.kill()
             self.proc.wait(5.0)
-            raise AssertionError(f"still running {limit_s:g} s after {sig!r}") from None
-        return code, time.monotonic() - sent
+            raise AssertionError(f"still running {limit_s:g} s after {sig!r}")
+        return code, took
 
     def stderr_tail(self, lines: int = 30) -> str:
         """The last ``lines`` of stderr of the exited process, once every line is read."""

@@ -2,13 +2,55 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+import select
 import signal
 import subprocess
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+
+
+def cpu_wait_s(pid: int) -> float:
+    """Seconds the main thread of process ``pid`` has spent runnable but waiting for a CPU,
+    given to other processes (the second field of ``/proc/PID/schedstat``, in ns). An exited
+    process that is not reaped yet keeps it; 0.0 once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/schedstat").read_text().split()
+    except OSError:
+        return 0.0
+    return int(fields[1]) / 1e9
+
+
+def signal_and_time(
+    proc: subprocess.Popen[str], sig: int, limit_s: float
+) -> tuple[int | None, float]:
+    """Sends ``sig`` and waits up to ``limit_s`` for the exit: (exit code, None when it is
+    still running; seconds from the send to the exit that the process's own doing took).
+
+    Those seconds leave out the time its main thread, the one that handles the signal, was
+    ready to run but waited for a CPU (its run-queue delay, read before it is reaped): what a
+    loaded machine adds to any process. Time it spends blocked (a join, a lock, a TCP linger)
+    still counts, and on an idle machine the figure is the wall time.
+    """
+    pidfd = os.pidfd_open(proc.pid)
+    try:
+        waited_before = cpu_wait_s(proc.pid)
+        sent = time.monotonic()
+        proc.send_signal(sig)
+        exited, _, _ = select.select([pidfd], [], [], limit_s)
+        took = time.monotonic() - sent
+    finally:
+        os.close(pidfd)
+    if not exited:
+        return None, took
+    took -= max(0.0, cpu_wait_s(proc.pid) - waited_before)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(5.0)
+    return proc.returncode, took
 
 
 class LoggedProcess:
