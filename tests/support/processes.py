@@ -85,16 +85,24 @@ class LoggedProcess:
             self._cond.notify_all()
 
     def wait_for_match(
-        self, pattern: str, timeout_s: float = 10.0, start: int = 0
+        self, pattern: str, timeout_s: float = 10.0, start: int = 0, *, own_time: bool = False
     ) -> re.Match[str]:
-        """The first match of ``pattern`` in a stderr line from index ``start`` on."""
+        """The first match of ``pattern`` in a stderr line from index ``start`` on.
+
+        ``own_time``: ``timeout_s`` counts the process's own time only, without the time its
+        main thread waited for a CPU (:func:`cpu_wait_s`): a start-up that imports for 1 s of
+        CPU takes ten on a loaded machine, yet a process that hangs still runs out of time.
+        """
         deadline = time.monotonic() + timeout_s
+        waited_before = cpu_wait_s(self.proc.pid) if own_time else 0.0
         with self._cond:
             while True:
                 for line in self.lines[start:]:
                     if match := re.search(pattern, line):
                         return match
                 remaining = deadline - time.monotonic()
+                if own_time:
+                    remaining += cpu_wait_s(self.proc.pid) - waited_before
                 # stderr closed: the process exited and every line it wrote has been read
                 if remaining <= 0 or self._eof:
                     state = "exited" if self._eof else "still running"
@@ -105,9 +113,12 @@ class LoggedProcess:
                     )
                 self._cond.wait(min(remaining, 0.2))
 
-    def wait_for_log(self, text: str, timeout_s: float = 10.0, start: int = 0) -> str:
-        """The first stderr line from index ``start`` on that contains ``text``."""
-        return self.wait_for_match(re.escape(text), timeout_s, start).string
+    def wait_for_log(
+        self, text: str, timeout_s: float = 10.0, start: int = 0, *, own_time: bool = False
+    ) -> str:
+        """The first stderr line from index ``start`` on that contains ``text`` (``own_time``:
+        see :meth:`wait_for_match`)."""
+        return self.wait_for_match(re.escape(text), timeout_s, start, own_time=own_time).string
 
     def log_mark(self) -> int:
         """Index of the next stderr line (for ``start=``)."""

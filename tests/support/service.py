@@ -76,11 +76,13 @@ class ServiceProcess:
         return cmd + self.args
 
     def start(self, timeout_s: float = 20.0) -> ServiceProcess:
-        """Starts the process and waits for its ready line; a process that is not ready in
-        time is stopped (never left running after the test)."""
+        """Starts the process and waits for its ready line, ``timeout_s`` of the process's own
+        time (its waits for a CPU on a loaded machine not counted, see
+        :meth:`LoggedProcess.wait_for_match`); a process that is not ready in time is stopped
+        (never left running after the test)."""
         process = self.launch()
         try:
-            self.wait_for_log(READY_LINE, timeout_s)
+            process.wait_for_log(READY_LINE, timeout_s, own_time=True)
         except BaseException:
             process.stop(signal.SIGKILL)
             raise
