@@ -14,6 +14,10 @@ from support.service import TEACH_POINTS, TEACH_ROTATIONS, Cell, finish_cli, ser
 
 N = 30
 SERVE = ["--avg-samples", str(N)]
+HOLD_S = 120.0
+"""How long a held teach may wait for its samples: the test runs CLI commands meanwhile, each
+a Python process whose start alone takes seconds on a loaded machine, so the service's
+default averaging timeout (10 s) must not end the hold first."""
 
 
 def _refused(result: tuple[int, Any, str], code: str) -> dict[str, Any]:
@@ -75,7 +79,7 @@ def test_busy_while_another_averaging_runs(tmp_path: Path) -> None:
     with served(tmp_path, SERVE) as cell, ThreadPoolExecutor(1) as pool:
         cell.sim.pause()
         mark = cell.statuses["vive1"].mark()
-        held = pool.submit(cell.command, "teach")
+        held = pool.submit(cell.command, "teach", f"timeout={HOLD_S:g}", None, HOLD_S + 15.0)
         pending = cell.wait_pending(start=mark)["pending"]
         assert pending == {
             "command": "teach",
@@ -97,7 +101,7 @@ def test_reset_cancels_a_held_teach(tmp_path: Path) -> None:
         cell.home()
         cell.sim.pause()
         mark = cell.statuses["vive1"].mark()
-        held = pool.submit(cell.command, "teach")
+        held = pool.submit(cell.command, "teach", f"timeout={HOLD_S:g}", None, HOLD_S + 15.0)
         cell.wait_pending(start=mark)
         code, reply, err = cell.cli("reset")
         assert code == 0 and reply["home_done"] is False, (reply, err)
