@@ -12,6 +12,7 @@ import pytest
 import zenoh
 from hypothesis import settings
 
+from support.processes import kill_leftovers
 from support.sessions import Mode, RouterProcess, SessionFactory, open_session
 
 # The service and the client commands read TRACKER_HOMING_* (an endpoint, a Zenoh config, any
@@ -24,6 +25,15 @@ for _name in [name for name in os.environ if name.upper().startswith("TRACKER_HO
 # deadline for every property test, new ones included; tests keep their own other settings.
 settings.register_profile("tests", deadline=None)
 settings.load_profile("tests")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _no_process_outlives_its_file() -> Iterator[None]:
+    """After a test file, SIGKILLs what its tests started and left running (a test that failed
+    before it stopped its process): such a process would load the machine for the rest of the
+    run, the other worker's tests included (one feeder of a failed test ran on for 27 min)."""
+    yield
+    kill_leftovers()
 
 
 @pytest.fixture

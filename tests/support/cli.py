@@ -12,7 +12,7 @@ import threading
 import time
 from typing import IO
 
-from .processes import signal_and_time
+from .processes import signal_and_time, started
 
 CLI = [sys.executable, "-m", "tracker_homing.cli"]
 STOP_WITHIN_S = 1.0
@@ -37,13 +37,15 @@ class CliProcess:
         self.out: list[str] = []
         self.err: list[str] = []
         self._open_streams = 0
-        self.proc = subprocess.Popen(
-            [*CLI, *args],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE if stdout is None else stdout,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, **(env or {})},
+        self.proc = started(
+            subprocess.Popen(
+                [*CLI, *args],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE if stdout is None else stdout,
+                stderr=subprocess.PIPE,
+                text=True,
+                env={**os.environ, **(env or {})},
+            )
         )
         for stream, lines in ((self.proc.stdout, self.out), (self.proc.stderr, self.err)):
             if stream is not None:

@@ -13,6 +13,30 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+_STARTED: list[subprocess.Popen[str]] = []
+
+
+def started(proc: subprocess.Popen[str]) -> subprocess.Popen[str]:
+    """Registers a process a test started, for :func:`kill_leftovers`; returns it."""
+    _STARTED[:] = [p for p in _STARTED if p.poll() is None]
+    _STARTED.append(proc)
+    return proc
+
+
+def kill_leftovers() -> list[str]:
+    """SIGKILLs every registered process that still runs (a test that failed before it stopped
+    what it started); returns their command lines."""
+    killed = []
+    for proc in _STARTED:
+        if proc.poll() is None:
+            proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(5.0)
+            args = proc.args
+            killed.append(" ".join(map(str, args)) if isinstance(args, list) else str(args))
+    _STARTED.clear()
+    return killed
+
 
 def cpu_wait_s(pid: int) -> float:
     """Seconds the main thread of process ``pid`` has spent runnable but waiting for a CPU,
@@ -63,14 +87,16 @@ class LoggedProcess:
         self.lines: list[str] = []
         self._eof = False
         self._cond = threading.Condition()
-        self.proc = subprocess.Popen(
-            self.cmd,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-            cwd=cwd,
+        self.proc = started(
+            subprocess.Popen(
+                self.cmd,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=env,
+                cwd=cwd,
+            )
         )
         threading.Thread(target=self._read, daemon=True).start()
 

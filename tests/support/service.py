@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from tracker_homing.contract.keys import TrackerKeys
 from tracker_homing.sim.simulator import SimulatedTracker, sample_to_json
 
-from .processes import LoggedProcess
+from .processes import LoggedProcess, started
 from .sessions import Collector, free_port, get_json, open_session
 
 READY_LINE = " under "  # "serving vive1 under tracker/": every queryable declared
@@ -141,12 +141,14 @@ def run_cli(
 
 def start_cli(*args: str) -> subprocess.Popen[str]:
     """Starts a `tracker-homing` client command without waiting (e.g. a teach held open)."""
-    return subprocess.Popen(
-        [*CLI, *args],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    return started(
+        subprocess.Popen(
+            [*CLI, *args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
     )
 
 

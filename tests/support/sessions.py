@@ -27,6 +27,8 @@ import zenoh
 from tracker_homing.io.zenoh_config import WAIT_FOREVER, build_config
 from tracker_homing.io.zenoh_config import Mode as Mode
 
+from .processes import started
+
 T = TypeVar("T")
 
 TESTS_DIR = Path(__file__).resolve().parent
@@ -205,14 +207,16 @@ class RouterProcess:
         self.returncode = None
         env = dict(os.environ if self.env is None else self.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        proc = subprocess.Popen(
-            self.command(),
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            bufsize=1,
-            env=env,
+        proc = started(
+            subprocess.Popen(
+                self.command(),
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                bufsize=1,
+                env=env,
+            )
         )
         self._proc = proc
         self._reader = threading.Thread(target=self._drain, args=(proc,), daemon=True)
