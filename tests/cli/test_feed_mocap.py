@@ -137,7 +137,9 @@ def test_mock_feed_homes_the_known_frame_and_a_missing_body_is_lost(
 
     # frames keep coming (with ref1's body "other" in them) but hold no "tool"
     lost_before = _status(session, "vive1")["lost_count"]
+    ref1 = Collector(session, "tracker/ref1/homed")
     other = _feeder(service, ["other(1,2,3,1,0,0,0)"], "tool=vive1", "other=ref1")
+    ref1.wait_for(1, timeout_s=20.0)  # its frames reach the service (a loaded start lags)
     _stop(holder)
     statuses = Collector(session, "tracker/vive1/status")
     statuses.wait_for_match(lambda r: r.json()["tracking"] == "lost", timeout_s=10.0)
