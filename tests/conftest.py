@@ -11,7 +11,9 @@ from typing import Any
 
 import pytest
 import zenoh
+from hypothesis import settings
 
+from support.processes import kill_leftovers
 from support.sessions import Mode, RouterProcess, SessionFactory, open_session
 
 # The service and the client commands read TRACKER_HOMING_* (an endpoint, a Zenoh config, any
@@ -42,6 +44,22 @@ def pytest_report_header(config: pytest.Config) -> str:
     from tracker_homing.io.sample_kernel import KERNEL, KERNEL_ORIGIN
 
     return f"sample kernel: {KERNEL} ({KERNEL_ORIGIN})"
+
+
+# Hypothesis fails an example that takes over 200 ms by the clock, not by what it asserts: a
+# loaded machine (or the other pytest-xdist worker) stretches any example past that. No
+# deadline for every property test, new ones included; tests keep their own other settings.
+settings.register_profile("tests", deadline=None)
+settings.load_profile("tests")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _no_process_outlives_its_file() -> Iterator[None]:
+    """After a test file, SIGKILLs what its tests started and left running (a test that failed
+    before it stopped its process): such a process would load the machine for the rest of the
+    run, the other worker's tests included (one feeder of a failed test ran on for 27 min)."""
+    yield
+    kill_leftovers()
 
 
 @pytest.fixture

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from tracker_homing.contract.keys import TrackerKeys
 from tracker_homing.sim.simulator import SimulatedTracker, sample_to_json
 
-from .processes import LoggedProcess
+from .processes import LoggedProcess, started
 from .sessions import Collector, free_port, get_json, open_session
 
 READY_LINE = " under "  # "serving vive1 under tracker/": every queryable declared
@@ -76,11 +76,13 @@ class ServiceProcess:
         return cmd + self.args
 
     def start(self, timeout_s: float = 20.0) -> ServiceProcess:
-        """Starts the process and waits for its ready line; a process that is not ready in
-        time is stopped (never left running after the test)."""
+        """Starts the process and waits for its ready line, ``timeout_s`` of the process's own
+        time (its waits for a CPU on a loaded machine not counted, see
+        :meth:`LoggedProcess.wait_for_match`); a process that is not ready in time is stopped
+        (never left running after the test)."""
         process = self.launch()
         try:
-            self.wait_for_log(READY_LINE, timeout_s)
+            process.wait_for_log(READY_LINE, timeout_s, own_time=True)
         except BaseException:
             process.stop(signal.SIGKILL)
             raise
@@ -139,12 +141,14 @@ def run_cli(
 
 def start_cli(*args: str) -> subprocess.Popen[str]:
     """Starts a `tracker-homing` client command without waiting (e.g. a teach held open)."""
-    return subprocess.Popen(
-        [*CLI, *args],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    return started(
+        subprocess.Popen(
+            [*CLI, *args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
     )
 
 
