@@ -81,6 +81,15 @@ def test_after_a_pivot_the_raw_output_is_the_tip() -> None:
     np.testing.assert_allclose(pose.position, expected_b, atol=1e-9, rtol=0)
 
 
+def test_a_tool_keeps_every_sample_on_the_python_path() -> None:
+    """The native kernel applies no tool: with one in force output_state() hands it nothing,
+    so every sample goes through feed(), which does (None before the pivot, as a control)."""
+    cell = Cell(params())
+    assert cell.th.output_state() is not None
+    pivoted(cell)
+    assert cell.th.output_state() is None
+
+
 def test_homing_with_the_tip_teaches_the_tip_s_points() -> None:
     cell = Cell(params())
     pivoted(cell)

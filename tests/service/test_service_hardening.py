@@ -86,8 +86,8 @@ def test_a_file_of_another_prefix_stops_the_second_cell_at_start(tmp_path: Path)
     the file and the prefix it belongs to, and A's file is untouched."""
     with served(tmp_path, [*ARGS, "--prefix", "cellA"], prefix="cellA") as cell:
         cell.home()
-    file = tmp_path / "vive1.json"
-    theirs = file.read_bytes()
+    file, history = tmp_path / "vive1.json", tmp_path / "vive1.json.history.jsonl"
+    theirs, their_history = file.read_bytes(), history.read_bytes()
     assert load_calibration(file, "vive1", "cellA").homing is not None
     second = LoggedProcess(
         [
@@ -109,8 +109,8 @@ def test_a_file_of_another_prefix_stops_the_second_cell_at_start(tmp_path: Path)
     assert code == 2, log
     assert f"calibration file {file} belongs to prefix 'cellA', not 'cellB'" in log, log
     assert "Traceback" not in log, log
-    assert file.read_bytes() == theirs
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["vive1.json"]
+    assert file.read_bytes() == theirs and history.read_bytes() == their_history
+    assert sorted(p.name for p in tmp_path.iterdir()) == [file.name, history.name]
 
 
 def test_a_file_of_another_prefix_is_never_moved_aside_by_a_save(tmp_path: Path) -> None:

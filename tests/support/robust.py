@@ -599,7 +599,8 @@ class KillLoop:
         names = sorted(os.listdir(self.folder))
         log = "\n".join(service.lines[-20:])
         assert code == 0, (code, log)
-        assert names == ["vive1.json", "vive1.json.bak"], (names, log)
+        # the file, its backup and its history, and no temporary file of any of them
+        assert names == ["vive1.json", "vive1.json.bak", "vive1.json.history.jsonl"], (names, log)
         self.file_index()
         kill_index_of(load_calibration(self.folder / "vive1.json.bak", "vive1"))
 

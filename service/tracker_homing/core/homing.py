@@ -393,9 +393,9 @@ class TrackerHoming:
 
     def output_state(self) -> OutputState | None:
         """What the output pose of the next sample depends on, when it depends on nothing else:
-        None while a window averages or a proposal waits (then every sample goes to
-        :meth:`feed`)."""
-        if self._averaging is not None or self._proposal is not None:
+        None while a window averages or a proposal waits, and while a tool tip is in force (the
+        native kernel knows no tool: then every sample goes to :meth:`feed`)."""
+        if self._averaging is not None or self._proposal is not None or self._tip is not None:
             return None
         state = self._state
         return OutputState(
