@@ -13,7 +13,7 @@ import pytest
 import zenoh
 from hypothesis import settings
 
-from support.processes import kill_leftovers
+from support.processes import inside_test_body, kill_leftovers
 from support.sessions import Mode, RouterProcess, SessionFactory, open_session
 
 # The service and the client commands read TRACKER_HOMING_* (an endpoint, a Zenoh config, any
@@ -53,11 +53,19 @@ settings.register_profile("tests", deadline=None)
 settings.load_profile("tests")
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Iterator[None]:
+    """The processes a test function starts are its own (a fixture's live with the fixture)."""
+    with inside_test_body():
+        return (yield)
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _no_process_outlives_its_file() -> Iterator[None]:
-    """After a test file, SIGKILLs what its tests started and left running (a test that failed
-    before it stopped its process): such a process would load the machine for the rest of the
-    run, the other worker's tests included (one feeder of a failed test ran on for 27 min)."""
+    """After a test file, SIGKILLs what its test functions started and left running (a test
+    that failed before it stopped its process): such a process would load the machine for the
+    rest of the run, the other worker's tests included (one feeder of a failed test ran on for
+    27 min). Processes of module and session fixtures are not touched: their fixtures end them."""
     yield
     kill_leftovers()
 

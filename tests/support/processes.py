@@ -10,16 +10,30 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 _STARTED: list[subprocess.Popen[str]] = []
+_IN_TEST_BODY = threading.Event()
+"""Set while a test function runs (conftest's ``pytest_runtest_call``), not while fixtures set
+up: a process a module or session fixture starts lives as long as its fixture."""
+
+
+@contextlib.contextmanager
+def inside_test_body() -> Iterator[None]:
+    """Marks the processes started inside the block as the test's own (:func:`started`)."""
+    _IN_TEST_BODY.set()
+    try:
+        yield
+    finally:
+        _IN_TEST_BODY.clear()
 
 
 def started(proc: subprocess.Popen[str]) -> subprocess.Popen[str]:
-    """Registers a process a test started, for :func:`kill_leftovers`; returns it."""
-    _STARTED[:] = [p for p in _STARTED if p.poll() is None]
-    _STARTED.append(proc)
+    """Registers a process a test body started, for :func:`kill_leftovers`; returns it."""
+    if _IN_TEST_BODY.is_set():
+        _STARTED[:] = [p for p in _STARTED if p.poll() is None]
+        _STARTED.append(proc)
     return proc
 
 

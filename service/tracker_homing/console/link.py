@@ -40,6 +40,7 @@ from ..contract.reading import Unreadable, read, read_json
 from ..io.client import (
     DEFAULT_AVG_TIMEOUT_S,
     ClientError,
+    NoReply,
     PendingQuery,
     Reply,
     choose_reply,
@@ -344,10 +345,13 @@ class ServiceLink:
         """The one reply to ``selector`` within ``timeout_s``, as :func:`choose_reply` chooses
         it (NoReply, also without a session; AmbiguousReply)."""
         session = self._session
-        pending = None if session is None else PendingQuery(session, selector, None, timeout_s)
-        if pending is not None:
-            pending.wait(time.monotonic() + timeout_s + QUERY_GRACE_S)
-        return choose_reply([] if pending is None else pending.replies, selector)
+        if session is None:
+            raise NoReply(f"no reply to {selector}: no Zenoh session")
+        pending = PendingQuery(session, selector, None, timeout_s)
+        pending.wait(time.monotonic() + timeout_s + QUERY_GRACE_S)
+        if not pending.replies:  # how long it waited says more than choose_reply's sentence
+            raise NoReply(f"no reply within {timeout_s:g} s to {selector}")
+        return choose_reply(pending.replies, selector)
 
     def _fetch_status(self, tracker: str) -> None:
         with contextlib.suppress(ClientError):  # no answer: the publications keep it current
