@@ -29,9 +29,16 @@ def inside_test_body() -> Iterator[None]:
         _IN_TEST_BODY.clear()
 
 
-def started(proc: subprocess.Popen[str]) -> subprocess.Popen[str]:
-    """Registers a process a test body started, for :func:`kill_leftovers`; returns it."""
-    if _IN_TEST_BODY.is_set():
+def in_test_body() -> bool:
+    """Whether a test function runs now (not a fixture's set-up)."""
+    return _IN_TEST_BODY.is_set()
+
+
+def started(proc: subprocess.Popen[str], owned: bool | None = None) -> subprocess.Popen[str]:
+    """Registers a process a test body started, for :func:`kill_leftovers`; returns it.
+    ``owned``: whether its test owns it, when that was decided earlier (a fixture's router that
+    a test restarts stays the fixture's); default: whether a test body starts it now."""
+    if in_test_body() if owned is None else owned:
         _STARTED[:] = [p for p in _STARTED if p.poll() is None]
         _STARTED.append(proc)
     return proc

@@ -27,7 +27,7 @@ import zenoh
 from tracker_homing.io.zenoh_config import WAIT_FOREVER, build_config
 from tracker_homing.io.zenoh_config import Mode as Mode
 
-from .processes import started
+from .processes import in_test_body, started
 
 T = TypeVar("T")
 
@@ -169,6 +169,7 @@ class RouterProcess:
         self.overrides = dict(overrides or {})
         self.ready_timeout_s = ready_timeout_s
         self.stop_timeout_s = stop_timeout_s
+        self._test_owned = in_test_body()  # a fixture's router stays the fixture's on restart
         self.env = dict(env) if env is not None else None
         self.output: collections.deque[str] = collections.deque(maxlen=2000)
         self.returncode: int | None = None
@@ -216,7 +217,8 @@ class RouterProcess:
                 text=True,
                 bufsize=1,
                 env=env,
-            )
+            ),
+            owned=self._test_owned,
         )
         self._proc = proc
         self._reader = threading.Thread(target=self._drain, args=(proc,), daemon=True)
