@@ -29,7 +29,7 @@ from tracker_homing.io.calibration_store import (
     save_calibration,
 )
 
-HELPER = Path(__file__).resolve().parents[1] / "support" / "history_worker.py"
+HELPER = Path(__file__).resolve().parents[1] / "support" / "calibration.py"
 KILLS = 100
 SEED = 20261225
 MAX_KILL_DELAY_S = 0.02  # longer than one save and its history line
@@ -96,7 +96,7 @@ def test_sigkill_during_saves_leaves_a_valid_history(tmp_path: Path) -> None:
     rng = random.Random(SEED)
     path = tmp_path / "calibration" / "vive1.json"
     server = subprocess.Popen(
-        [sys.executable, str(HELPER), "forkserver", str(path)],
+        [sys.executable, str(HELPER), "forkserver", str(path), "--with-history"],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         env={**os.environ, "PYTHONPATH": str(HELPER.parents[1])},

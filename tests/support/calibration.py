@@ -12,9 +12,11 @@ Run as a script (the child side of the tests):
   line ``{"ok": true}`` or ``{"ok": false, "code": ..., "message": ...}``.
 - ``enospc FOLDER``: save calibration 1 in FOLDER, fill the filesystem, try to save
   calibration 2, print a JSON report (for a small tmpfs mounted by the test).
-- ``forkserver PATH``: print ``ready``; for each ``run N`` line on stdin fork a worker that
-  prints ``pid P`` then saves calibrations N, N+1, ... to PATH printing ``saved K`` after
-  each, until killed; when the worker has ended print ``exited P STATUS`` (waitpid status).
+- ``forkserver PATH [--with-history]``: print ``ready``; for each ``run N`` line on stdin fork
+  a worker that prints ``pid P`` then saves calibrations N, N+1, ... to PATH printing ``saved
+  K`` after each, until killed; with ``--with-history`` each save also appends its history
+  line, as the service's save does (the file, then its history); when the worker has ended
+  print ``exited P STATUS`` (waitpid status).
 """
 
 from __future__ import annotations
@@ -41,7 +43,11 @@ from tracker_homing.contract.calibration import (
 from tracker_homing.contract.keys import DEFAULT_PREFIX
 from tracker_homing.contract.params import HomingParams
 from tracker_homing.contract.payloads import FrameQuality, Quaternion, Vector3
-from tracker_homing.io.calibration_store import CalibrationError, save_calibration
+from tracker_homing.io.calibration_store import (
+    CalibrationError,
+    append_history,
+    save_calibration,
+)
 
 TRACKER = "vive1"
 BASE_TIME = datetime(2025, 12, 14, 9, 30, 0, tzinfo=timezone.utc)
@@ -166,7 +172,7 @@ def _enospc(folder: Path) -> dict[str, object]:
     return report
 
 
-def _forkserver(path: Path) -> int:
+def _forkserver(path: Path, with_history: bool) -> int:
     print("ready", flush=True)
     for line in sys.stdin:
         command, _, arg = line.strip().partition(" ")
@@ -178,7 +184,10 @@ def _forkserver(path: Path) -> int:
             try:
                 os.write(1, f"pid {os.getpid()}\n".encode())
                 for n in itertools.count(int(arg)):
-                    save_calibration(path, make_calibration(n))
+                    calibration = make_calibration(n)
+                    save_calibration(path, calibration)
+                    if with_history:
+                        append_history(path, calibration, "zero", float(n))
                     os.write(1, f"saved {n}\n".encode())
             finally:
                 os._exit(3)
@@ -196,10 +205,12 @@ def main(argv: list[str] | None = None) -> int:
     save.add_argument("n", type=int)
     save.add_argument("--fsize-limit", type=int)
     sub.add_parser("enospc").add_argument("folder", type=Path)
-    sub.add_parser("forkserver").add_argument("path", type=Path)
+    forkserver = sub.add_parser("forkserver")
+    forkserver.add_argument("path", type=Path)
+    forkserver.add_argument("--with-history", action="store_true")
     args = parser.parse_args(argv)
     if args.mode == "forkserver":
-        return _forkserver(args.path)
+        return _forkserver(args.path, args.with_history)
     if args.mode == "enospc":
         print(json.dumps(_enospc(args.folder)), flush=True)
         return 0
