@@ -450,9 +450,7 @@ class TrackerHoming:
             return failure("verify", "not_homed", "verify needs a homing; teach P1, P2, P3 first")
         if (target.point is None) == (target.expected_c is None):
             return failure("verify", "bad_request", "verify needs a point (1, 2, 3) or expected")
-        if target.expected_c is not None and not all(
-            math.isfinite(v) and abs(v) <= MAX_ABS_ZERO_OFFSET_M for v in target.expected_c
-        ):
+        if target.expected_c is not None and not _within_reach(target.expected_c):
             shown = ", ".join(f"{v:g}" for v in target.expected_c)
             return failure(
                 "verify",
@@ -481,7 +479,7 @@ class TrackerHoming:
                 f"{MAX_FIT_POINTS} points are recorded, the most a fit takes: fit, drop one "
                 "(fit --drop N) or reset",
             )
-        if not all(math.isfinite(v) and abs(v) <= MAX_ABS_ZERO_OFFSET_M for v in at_c):
+        if not _within_reach(at_c):
             shown = ", ".join(f"{v:g}" for v in at_c)
             return failure(
                 "teach",
@@ -1185,3 +1183,9 @@ def _spread(window: Window) -> _Spread:
 
 def _window_fields(window: Window) -> _WindowFields:
     return {"samples": window.samples, **_spread(window)}
+
+
+def _within_reach(point_c: Vec3) -> bool:
+    """Whether a point given in F_c [m] (a verify's expected one, a fit's known one) is finite
+    and within ±MAX_ABS_ZERO_OFFSET_M, as every homed point is."""
+    return all(math.isfinite(v) and abs(v) <= MAX_ABS_ZERO_OFFSET_M for v in point_c)
